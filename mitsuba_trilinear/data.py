@@ -1,0 +1,66 @@
+"""Synthetic volumes: the paper's exponential blobs and the Marschner-Lobb test signal.
+
+All generators sample a function on ``[-1, 1]^3`` and return a
+:class:`~mitsuba_trilinear.volume.Volume` that places those samples there
+(spacing ``2 / (n - 1)``, offset ``-1``), so world coordinates equal the
+function's coordinates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .volume import Volume
+
+#: Blob centres of the paper's figures: cube corners (Fig. 2), tetrahedron vertices (Fig. 3).
+BLOB_CENTRES = {
+    "cube": np.array([[x, y, z] for z in (-0.5, 0.5) for y in (-0.5, 0.5) for x in (-0.5, 0.5)]),
+    "tetrahedron": 0.55 * np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=np.float64),
+}
+
+#: Iso values at which the paper's figures show each blob arrangement
+#: (separate blobs, blobs joined by necks, one body with holes).
+BLOB_ISO_VALUES = {"cube": (0.6, 0.35, 0.2), "tetrahedron": (0.6, 0.35, 0.2)}
+
+
+def _grid(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if int(n) != n or n < 2:
+        raise ValueError(f"n: expected an integer >= 2, got {n!r}")
+    axis = np.linspace(-1.0, 1.0, int(n))
+    z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
+    return x, y, z
+
+
+def _placed(values: np.ndarray, n: int) -> Volume:
+    return Volume(values.astype(np.float32), spacing=2.0 / (n - 1), offset=(-1.0, -1.0, -1.0))
+
+
+def blobs(arrangement: str = "cube", n: int = 64, sharpness: float = 8.0) -> Volume:
+    """Sum of exponential blobs ``sum_i exp(-sharpness * |p - c_i|^2)`` on ``[-1, 1]^3``.
+
+    Parameters
+    ----------
+    arrangement : {"cube", "tetrahedron"}
+        Centres at the 8 corners of a cube of side 1, or the 4 vertices of a
+        regular tetrahedron.
+    n : int
+        Samples per axis.
+    sharpness : float
+        Exponent scale (1 / length^2); larger gives smaller, more separate blobs.
+    """
+    if arrangement not in BLOB_CENTRES:
+        raise ValueError(f"arrangement: expected one of {sorted(BLOB_CENTRES)}, got {arrangement!r}")
+    x, y, z = _grid(n)
+    f = np.zeros_like(x)
+    for cx, cy, cz in BLOB_CENTRES[arrangement]:
+        f += np.exp(-sharpness * ((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2))
+    return _placed(f, n)
+
+
+def marschner_lobb(n: int = 41, f_m: float = 6.0, alpha: float = 0.25) -> Volume:
+    """Marschner and Lobb's (1994) test signal on ``[-1, 1]^3``; its classic iso value is 0.5."""
+    x, y, z = _grid(n)
+    r = np.sqrt(x**2 + y**2)
+    rho_r = np.cos(2 * np.pi * f_m * np.cos(np.pi * r / 2))
+    f = (1 - np.sin(np.pi * z / 2) + alpha * (1 + rho_r)) / (2 * (1 + alpha))
+    return _placed(f, n)

@@ -1,0 +1,122 @@
+"""Volume file loaders, chosen by file-name suffix.
+
+Each loader takes a path (and loader options) and returns a
+:class:`~mitsuba_trilinear.volume.Volume`. New formats register with
+:func:`register_loader`; every error names the file.
+
+=========  ==========================================================
+suffix     format
+=========  ==========================================================
+``.npy``   NumPy array ``[z, y, x]`` (pickles are never loaded)
+``.vol``   Mitsuba's binary grid volume (version 3, float32, 1 channel)
+=========  ==========================================================
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .volume import Volume
+
+Loader = Callable[..., Volume]
+_LOADERS: dict[str, Loader] = {}
+
+
+class VolumeFileError(ValueError):
+    """A volume file is missing, unreadable, truncated or not supported."""
+
+
+def register_loader(suffix: str, loader: Loader) -> None:
+    """Make ``loader(path, **options)`` handle files ending in ``suffix``."""
+    _LOADERS[suffix.lower()] = loader
+
+
+def supported_suffixes() -> list[str]:
+    return sorted(_LOADERS)
+
+
+def load(path: str | os.PathLike, **options) -> Volume:
+    """Load ``path`` with the loader registered for its suffix."""
+    path = Path(path)
+    name = path.name.lower()
+    suffix = next((s for s in sorted(_LOADERS, key=len, reverse=True) if name.endswith(s)), None)
+    if suffix is None:
+        raise VolumeFileError(
+            f"{path}: unsupported volume format; supported suffixes: {', '.join(supported_suffixes())}"
+        )
+    if not path.is_file():
+        raise VolumeFileError(f"{path}: no such file")
+    try:
+        return _LOADERS[suffix](path, **options)
+    except VolumeFileError:
+        raise
+    except (OSError, ValueError, EOFError) as exc:
+        raise VolumeFileError(f"{path}: {exc}") from None
+
+
+def _load_npy(path: Path, spacing=(1, 1, 1), offset=(0, 0, 0)) -> Volume:
+    try:
+        values = np.load(path, allow_pickle=False)
+    except ValueError as exc:
+        # numpy reports object arrays as "allow_pickle=False"; say what it means
+        if "pickle" in str(exc):
+            raise VolumeFileError(f"{path}: holds Python objects (pickled data), which are never loaded") from None
+        raise VolumeFileError(f"{path}: not a readable .npy file ({exc})") from None
+    if isinstance(values, np.lib.npyio.NpzFile):  # np.load sniffs zip archives
+        values.close()
+        raise VolumeFileError(f"{path}: is an .npz archive, expected a single .npy array")
+    return Volume(values, spacing=spacing, offset=offset, source=str(path))
+
+
+_VOL_HEADER = struct.Struct("<3sB i 3i i 6f")
+
+
+def _load_vol(path: Path) -> Volume:
+    """Mitsuba grid volume: header, then float32 data ``((z*ny + y)*nx + x)*channels + c``.
+
+    The bounding box in the header becomes the placement (offset and spacing).
+    """
+    raw = path.read_bytes()
+    if len(raw) < _VOL_HEADER.size:
+        raise VolumeFileError(f"{path}: truncated header ({len(raw)} bytes, expected {_VOL_HEADER.size})")
+    magic, version, encoding, nx, ny, nz, channels, *bbox = _VOL_HEADER.unpack_from(raw)
+    if magic != b"VOL":
+        raise VolumeFileError(f"{path}: not a Mitsuba .vol file (magic {magic!r}, expected b'VOL')")
+    if version != 3:
+        raise VolumeFileError(f"{path}: .vol version {version}, only version 3 is supported")
+    if encoding != 1:
+        raise VolumeFileError(f"{path}: .vol encoding {encoding}, only 1 (float32) is supported")
+    if channels != 1:
+        raise VolumeFileError(f"{path}: .vol has {channels} channels, expected 1 (a scalar volume)")
+    if min(nx, ny, nz) < 2:
+        raise VolumeFileError(f"{path}: resolution {nx}x{ny}x{nz}, expected at least 2 samples per axis")
+    count = nx * ny * nz
+    expected = _VOL_HEADER.size + 4 * count
+    if len(raw) < expected:
+        raise VolumeFileError(f"{path}: truncated data ({len(raw)} bytes, expected {expected} for {nx}x{ny}x{nz})")
+    values = np.frombuffer(raw, dtype="<f4", count=count, offset=_VOL_HEADER.size).reshape(nz, ny, nx)
+    lo, hi = np.array(bbox[:3]), np.array(bbox[3:])
+    if not (np.all(np.isfinite(bbox)) and np.all(hi > lo)):
+        raise VolumeFileError(f"{path}: invalid bounding box {tuple(bbox)}")
+    spacing = (hi - lo) / (np.array([nx, ny, nz]) - 1)
+    return Volume(values, spacing=spacing, offset=lo, source=str(path))
+
+
+def write_vol(path: str | os.PathLike, volume: Volume) -> None:
+    """Write ``volume`` as a Mitsuba .vol file (float32, 1 channel), atomically."""
+    from .output import atomic_write_bytes
+
+    nz, ny, nx = volume.shape
+    lo = np.array(volume.offset)
+    hi = lo + np.array(volume.extent)
+    header = _VOL_HEADER.pack(b"VOL", 3, 1, nx, ny, nz, 1, *lo, *hi)
+    atomic_write_bytes(path, header + volume.values.astype("<f4").tobytes())
+
+
+register_loader(".npy", _load_npy)
+register_loader(".vol", _load_vol)
