@@ -1,0 +1,245 @@
+"""Public Python API: an isosurface of a volume, intersected with numpy rays.
+
+:class:`Isosurface` owns the device-side grid and runs the same drjit kernel
+(:mod:`mitsuba_trilinear.kernel`) that the renderer uses; the numpy methods
+are a thin wrapper that converts arrays and world coordinates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from . import accel, kernel
+from .volume import Volume, as_volume, validate_iso
+
+#: Intersection methods selectable with ``method=``.
+METHODS = ("interval",)
+NORMALS = ("analytic", "smooth")
+
+
+@dataclass
+class Hits:
+    """Result of :meth:`Isosurface.intersect` for N rays.
+
+    Attributes
+    ----------
+    t : (N,) float32
+        Ray parameter of the first crossing (units of the given direction),
+        ``np.inf`` on a miss.
+    normal : (N, 3) float32
+        Unit world-space normal ``-grad f / |grad f|`` (pointing toward lower
+        values); zeros on a miss.
+    cell : (N,) int64
+        Flat index ``(k*(ny-1) + j)*(nx-1) + i`` of the hit cell, -1 on a miss.
+    local : (N, 3) float32
+        Hit coordinates inside the cell, in [0, 1]^3 (zeros on a miss).
+    """
+
+    t: np.ndarray
+    normal: np.ndarray
+    cell: np.ndarray
+    local: np.ndarray
+
+    @property
+    def hit(self) -> np.ndarray:
+        """(N,) bool: which rays hit."""
+        return np.isfinite(self.t)
+
+
+def _check_options(method: str, options: dict) -> dict:
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    known = {"depth", "tol", "normals"}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise TypeError(
+            f"unknown option(s) {', '.join(unknown)} for method {method!r}; expected {', '.join(sorted(known))}"
+        )
+    depth = options.get("depth", kernel.DEFAULT_DEPTH)
+    if isinstance(depth, bool) or int(depth) != depth or not 1 <= int(depth) <= kernel.MAX_DEPTH:
+        raise ValueError(f"depth: expected an integer in [1, {kernel.MAX_DEPTH}], got {depth!r}")
+    tol = options.get("tol", 0.0)
+    try:
+        tol = float(tol)
+    except (TypeError, ValueError):
+        raise ValueError(f"tol: expected a number of cells >= 0, got {tol!r}") from None
+    if not (np.isfinite(tol) and tol >= 0):
+        raise ValueError(f"tol: expected a finite number of cells >= 0, got {tol!r}")
+    normals = options.get("normals", "analytic")
+    if normals not in NORMALS:
+        raise ValueError(f"normals: expected one of {', '.join(NORMALS)}, got {normals!r}")
+    return {"depth": int(depth), "tol": tol, "normals": normals}
+
+
+def _rays(name: str, array) -> np.ndarray:
+    a = np.asarray(array, dtype=np.float64)
+    if a.ndim == 1 and a.shape == (3,):
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name}: expected an array of shape (N, 3), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return a
+
+
+def _ray_bound(name: str, value, n: int, default: float) -> np.ndarray:
+    a = np.asarray(default if value is None else value, dtype=np.float64)
+    if a.ndim == 0:
+        a = np.full(n, float(a))
+    if a.shape != (n,):
+        raise ValueError(f"{name}: expected a number or an array of shape ({n},), got shape {a.shape}")
+    if np.any(np.isnan(a)):
+        raise ValueError(f"{name}: contains NaN")
+    return a
+
+
+class Isosurface:
+    """The iso-value surface of the trilinear interpolant of a volume.
+
+    Parameters
+    ----------
+    values : array_like (nz, ny, nx) or Volume
+        Samples indexed ``[z, y, x]``. A :class:`Volume` brings its own
+        spacing and offset.
+    iso : float
+        Iso value; the surface is where the interpolant crosses it.
+    spacing : float or (sx, sy, sz)
+        Sample spacing along x, y, z in world units.
+    offset : (ox, oy, oz)
+        World position of sample ``[0, 0, 0]``.
+    method : str
+        Intersection method; ``"interval"`` (interval bisection on t).
+    depth : int, optional
+        Maximum bisection depth per cell segment (default 14).
+    tol : float, optional
+        Stop bisecting below this sub-segment length in cells (default 0:
+        depth only).
+    normals : {"analytic", "smooth"}, optional
+        Gradient of the interpolant itself, or trilinear interpolation of
+        per-sample central differences.
+    """
+
+    def __init__(
+        self,
+        values,
+        iso: float,
+        spacing: Sequence[float] | float = (1, 1, 1),
+        offset: Sequence[float] = (0, 0, 0),
+        method: str = "interval",
+        **options,
+    ) -> None:
+        if isinstance(values, Volume) and (
+            np.any(np.asarray(spacing) != 1) or np.any(np.asarray(offset) != 0)
+        ):
+            raise ValueError("spacing/offset: a Volume carries its own; do not pass them as well")
+        self.volume = as_volume(values, spacing, offset)
+        self.method = method
+        self.options = _check_options(method, options)
+        self._cell_min, self._cell_max = accel.cell_ranges(self.volume.values)
+        self._iso = validate_iso(iso)
+        gradients = None
+        if self.options["normals"] == "smooth":
+            gradients = accel.vertex_gradients(self.volume.values)
+        self.grid = kernel.make_grid(
+            self.volume.values, self._occupancy(self._iso), self._iso, gradients
+        )
+
+    # -- iso value ---------------------------------------------------------
+    @property
+    def iso(self) -> float:
+        return self._iso
+
+    def set_iso(self, iso: float) -> None:
+        """Change the iso value; only the occupancy bits are recomputed."""
+        iso = validate_iso(iso)
+        self._iso = iso
+        self.grid.bits = mi.UInt32(self._occupancy(iso))
+        self.grid.iso = dr.opaque(mi.Float, iso, 1)
+
+    def _occupancy(self, iso: float) -> np.ndarray:
+        return accel.occupancy_bits(self._cell_min, self._cell_max, iso)
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held beyond the samples themselves (bounds, bits, gradients)."""
+        extra = self._cell_min.nbytes + self._cell_max.nbytes + 4 * dr.width(self.grid.bits)
+        if self.grid.gradients is not None:
+            extra += 4 * dr.width(self.grid.gradients)
+        return extra
+
+    # -- drjit level (shared with the renderer) ----------------------------
+    def intersect_grid(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True) -> kernel.GridHit:
+        """Kernel call on grid-space rays (see :func:`kernel.intersect_grid`)."""
+        return kernel.intersect_grid(
+            self.grid, o, d, mi.Float(tmin), mi.Float(tmax), mi.Bool(active),
+            depth=self.options["depth"], tol=self.options["tol"],
+        )
+
+    def grid_gradient(self, hit: kernel.GridHit, active=True) -> mi.Vector3f:
+        """Gradient of the field at ``hit`` in grid units (per the ``normals`` option)."""
+        if self.options["normals"] == "smooth":
+            return kernel.smooth_gradient(self.grid, hit, mi.Bool(active))
+        return kernel.analytic_gradient(self.grid, hit, mi.Bool(active))
+
+    # -- numpy level -------------------------------------------------------
+    def intersect(self, origins, directions, tmin=0.0, tmax=np.inf) -> Hits:
+        """First crossings of world-space rays ``origins + t * directions``.
+
+        ``origins``/``directions`` are (N, 3) arrays; ``tmin``/``tmax`` numbers
+        or (N,) arrays. Computation is in float32.
+        """
+        o = _rays("origins", origins)
+        d = _rays("directions", directions)
+        if o.shape != d.shape:
+            raise ValueError(f"origins and directions: shapes differ, {o.shape} vs {d.shape}")
+        n = o.shape[0]
+        lo = _ray_bound("tmin", tmin, n, 0.0)
+        hi = _ray_bound("tmax", tmax, n, np.inf)
+        if n == 0:
+            z = np.zeros((0, 3), np.float32)
+            return Hits(np.zeros(0, np.float32), z, np.zeros(0, np.int64), z.copy())
+
+        spacing = np.array(self.volume.spacing)
+        og = ((o - np.array(self.volume.offset)) / spacing).astype(np.float32)
+        dg = (d / spacing).astype(np.float32)
+        o_mi = mi.Point3f(*(mi.Float(og[:, a]) for a in range(3)))
+        d_mi = mi.Vector3f(*(mi.Float(dg[:, a]) for a in range(3)))
+        hit = self.intersect_grid(o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)))
+        valid = hit.is_valid()
+        grad = self.grid_gradient(hit, valid)
+        # World gradient: f_world(x) = f_grid((x - offset) / spacing).
+        grad_world = grad / mi.Vector3f(*(float(s) for s in spacing))
+        normal = dr.select(valid, -dr.normalize(grad_world), 0.0)
+        dr.eval(hit, normal)
+
+        t = np.array(hit.t)
+        valid_np = np.isfinite(t)
+        return Hits(
+            t=t,
+            normal=np.nan_to_num(np.array(normal).T.astype(np.float32)),
+            cell=np.where(valid_np, np.array(hit.cell).astype(np.int64), -1),
+            local=np.array(hit.local).T.astype(np.float32),
+        )
+
+
+def intersect_rays(
+    values,
+    iso: float,
+    origins,
+    directions,
+    spacing: Sequence[float] | float = (1, 1, 1),
+    offset: Sequence[float] = (0, 0, 0),
+    method: str = "interval",
+    tmin=0.0,
+    tmax=np.inf,
+    **options,
+) -> Hits:
+    """One-shot :meth:`Isosurface.intersect` (builds the isosurface, traces, returns hits)."""
+    return Isosurface(values, iso, spacing, offset, method, **options).intersect(
+        origins, directions, tmin=tmin, tmax=tmax
+    )

@@ -1,0 +1,372 @@
+"""Ray / trilinear-isosurface intersection by interval bisection, in drjit.
+
+Everything here works in *grid space*: sample ``(i, j, k)`` sits at ``(i, j,
+k)``, so cell ``(i, j, k)`` is the unit box ``[i, i+1] x [j, j+1] x [k, k+1]``.
+Affine maps keep the ray parameter, so callers transform rays into grid space
+and get world ``t`` back unchanged. The kernel knows nothing of Mitsuba
+shapes; it runs on plain ``mi.Point3f`` / ``mi.Vector3f`` / ``mi.Float``
+arrays, vectorised over rays, so that a future Python ``mi.Shape`` can call it
+from ``ray_intersect_preliminary``.
+
+Method (per ray, one flat symbolic loop):
+
+1. Clip the ray to the grid box and ``[tmin, tmax]``; re-base it at the entry
+   point so that cell-local coordinates stay small and exact.
+2. Walk the cells with a 3-D DDA. A cell whose occupancy bit is off (its
+   corners do not bracket the iso value) is skipped.
+3. In an occupied cell the field along the ray is a cubic in the segment
+   parameter ``s`` in ``[0, 1]``. Its Bernstein coefficients are blossom
+   values of the (multi-affine) trilinear interpolant at the segment's end
+   points, and they bound the cubic on the segment (convex hull property).
+   A stack-free depth-first bisection over dyadic sub-segments ``(depth,
+   index)`` keeps the leftmost sub-segment whose bound contains zero, drops
+   the others, and at the leaf depth accepts a sign change between the leaf's
+   end values, refined by one secant step.
+
+Watertightness: a cell's exit point is snapped onto the face it leaves through
+and becomes the next cell's entry point bit for bit; trilinear evaluation is
+ordered (x, then y, then z, with the exact lerp ``fma(b, t, fma(-a, t, a))``)
+so that the two cells sharing a face compute identical values there. Every
+sign change of the field along the ray therefore falls into some cell's
+segment: no ray slips through a face, edge or corner.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+#: Default bisection depth: leaves of 2^-14 of a cell segment, refined by a
+#: secant step, reach float32 resolution of t.
+DEFAULT_DEPTH = 14
+MAX_DEPTH = 22  # dyadic indices must stay exact in float32
+
+
+class GridHit:
+    """Result of :func:`intersect_grid`: where a ray first crosses the iso value.
+
+    ``t`` is ``+inf`` on a miss; ``cell`` is the flat cell index ``(k*(ny-1) +
+    j)*(nx-1) + i``; ``local`` the hit's coordinates in that cell, in [0, 1]^3.
+    """
+
+    DRJIT_STRUCT = {"t": mi.Float, "cell": mi.UInt32, "local": mi.Vector3f}
+
+    def __init__(self, t=None, cell=None, local=None):
+        self.t = t
+        self.cell = cell
+        self.local = local
+
+    def is_valid(self) -> mi.Bool:
+        return self.t < dr.inf
+
+
+@dataclass
+class GridData:
+    """Device-side grid: samples, occupancy bits and the iso value.
+
+    ``values`` holds the samples flattened ``[z, y, x]``; ``bits`` one bit per
+    cell (see :func:`mitsuba_trilinear.accel.occupancy_bits`); ``iso`` is a
+    one-element opaque array, so a new iso value reuses compiled kernels.
+    ``gradients`` (x, y, z interleaved per sample) backs smooth normals.
+    """
+
+    res: tuple[int, int, int]  # (nx, ny, nz)
+    values: mi.Float
+    bits: mi.UInt32
+    iso: mi.Float
+    gradients: mi.Float | None = None
+
+
+def _lerp(a, b, t):
+    # Exact at t = 0 and t = 1, which the face snapping relies on.
+    return dr.fma(b, t, dr.fma(-a, t, a))
+
+
+def _gather_corners(grid: GridData, cell: mi.Vector3i, active) -> list:
+    """The 8 corner samples minus iso, ordered by bits (x | y << 1 | z << 2)."""
+    nx, ny, _ = grid.res
+    base = mi.UInt32((cell.z * ny + cell.y) * nx + cell.x)
+    corners = []
+    for corner in range(8):
+        dx, dy, dz = corner & 1, (corner >> 1) & 1, corner >> 2
+        index = base + (dz * ny + dy) * nx + dx
+        corners.append(dr.gather(mi.Float, grid.values, index, active) - grid.iso)
+    return corners
+
+
+def _blossom_box(c: list, a: mi.Vector3f, b: mi.Vector3f) -> dict:
+    """Trilinear values at the 8 mixed points ``(a|b).x, (a|b).y, (a|b).z``.
+
+    Key ``(X, Y, Z)`` with 0 = coordinate from ``a``, 1 = from ``b``. The
+    evaluation order (x, y, z) is that of a plain trilinear lookup, so
+    ``[0,0,0]`` and ``[1,1,1]`` are bit-identical to evaluating at ``a``/``b``.
+    """
+    ex = {}
+    for X, u in ((0, a.x), (1, b.x)):
+        for y in (0, 1):
+            for z in (0, 1):
+                ex[X, y, z] = _lerp(c[(y << 1) | (z << 2)], c[1 | (y << 1) | (z << 2)], u)
+    exy = {}
+    for X in (0, 1):
+        for Y, v in ((0, a.y), (1, b.y)):
+            for z in (0, 1):
+                exy[X, Y, z] = _lerp(ex[X, 0, z], ex[X, 1, z], v)
+    out = {}
+    for X in (0, 1):
+        for Y in (0, 1):
+            for Z, w in ((0, a.z), (1, b.z)):
+                out[X, Y, Z] = _lerp(exy[X, Y, 0], exy[X, Y, 1], w)
+    return out
+
+
+def bernstein_coefficients(c: list, a: mi.Vector3f, b: mi.Vector3f):
+    """Bernstein coefficients of the cubic ``f(lerp(a, b, s))``, s in [0, 1].
+
+    They are the blossom values of the multi-affine interpolant: ``b0 =
+    f(a)``, ``b3 = f(b)``, and ``b1``/``b2`` average the three points that take
+    one/two coordinates from ``b``.
+    """
+    m = _blossom_box(c, a, b)
+    b1 = (m[1, 0, 0] + m[0, 1, 0] + m[0, 0, 1]) * (1.0 / 3.0)
+    b2 = (m[0, 1, 1] + m[1, 0, 1] + m[1, 1, 0]) * (1.0 / 3.0)
+    return m[0, 0, 0], b1, b2, m[1, 1, 1]
+
+
+def _pow2_neg(d: mi.UInt32) -> mi.Float:
+    """Exactly 2^-d for 0 <= d < 127, built from the float's exponent bits."""
+    return dr.reinterpret_array(mi.Float, (mi.UInt32(127) - d) << 23)
+
+
+def clip_to_box(res, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float, tmax: mi.Float):
+    """Ray interval ``[t_enter, t_exit]`` inside the grid box ``[0, n-1]^3`` and ``[tmin, tmax]``.
+
+    Zero direction components are handled explicitly (the slab is then the
+    whole line or nothing), so rays along grid planes never produce NaN.
+    """
+    hi = mi.Vector3f(res[0] - 1, res[1] - 1, res[2] - 1)
+    inv_d = dr.rcp(d)
+    t_lo = (0.0 - o) * inv_d
+    t_hi = (hi - o) * inv_d
+    zero = d == 0
+    within = (o >= 0) & (o <= hi)
+    t_a = dr.select(zero, dr.select(within, -dr.inf, dr.inf), dr.minimum(t_lo, t_hi))
+    t_b = dr.select(zero, dr.select(within, dr.inf, -dr.inf), dr.maximum(t_lo, t_hi))
+    t_enter = dr.maximum(dr.maximum(dr.maximum(t_a.x, t_a.y), t_a.z), tmin)
+    t_exit = dr.minimum(dr.minimum(dr.minimum(t_b.x, t_b.y), t_b.z), tmax)
+    return t_enter, t_exit
+
+
+@dr.syntax
+def intersect_grid(
+    grid: GridData,
+    o: mi.Point3f,
+    d: mi.Vector3f,
+    tmin: mi.Float,
+    tmax: mi.Float,
+    active: mi.Bool,
+    depth: int = DEFAULT_DEPTH,
+    tol: float = 0.0,
+) -> GridHit:
+    """First crossing of the iso value along ``o + t d`` (grid space), ``t`` in ``[tmin, tmax]``.
+
+    Parameters
+    ----------
+    grid : GridData
+    o, d : ray origin and direction in grid space (``d`` need not be unit length).
+    tmin, tmax : accepted ray-parameter range.
+    active : lanes to trace.
+    depth : maximum bisection depth per cell segment (1 .. 22).
+    tol : if > 0, stop bisecting once a sub-segment is shorter than ``tol``
+        cells (never deeper than ``depth``).
+    """
+    nx, ny, nz = grid.res
+    cell_max = mi.Vector3i(nx - 2, ny - 2, nz - 2)
+
+    # -- Stage 1: clip to the box, re-base at the entry point -------------
+    t_enter, t_exit = clip_to_box(grid.res, o, d, tmin, tmax)
+    active = mi.Bool(active) & (t_enter <= t_exit)
+    t_enter = dr.select(active, t_enter, 0.0)
+    t_span = dr.select(active, t_exit - t_enter, 0.0)
+    p0 = dr.select(active, dr.fma(d, t_enter, o), 0.0)
+
+    positive = d > 0
+    inv_d = dr.rcp(d)  # unused on axes with d == 0 (their boundary is at +inf)
+    step = dr.select(positive, mi.Vector3i(1), dr.select(d < 0, mi.Vector3i(-1), mi.Vector3i(0)))
+    ahead = dr.select(positive, mi.Vector3i(1), mi.Vector3i(0))  # next boundary = cell + ahead
+    exit_face = dr.select(positive, mi.Vector3f(1.0), mi.Vector3f(0.0))
+    entry_face = dr.select(positive, mi.Vector3f(0.0), mi.Vector3f(1.0))
+
+    cell = dr.clip(mi.Vector3i(dr.floor(p0)), 0, cell_max)
+    u_in = dr.clip(p0 - mi.Vector3f(cell), 0.0, 1.0)
+    t_in = mi.Float(0.0)
+
+    # -- Loop state ---------------------------------------------------------
+    u_out = mi.Vector3f(u_in)
+    t_out = mi.Float(0.0)
+    c0, c1, c2, c3 = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
+    c4, c5, c6, c7 = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
+    level = mi.UInt32(0)  # bisection node: depth ...
+    index = mi.UInt32(0)  # ... and position 0 <= index < 2^level
+    leaf = mi.UInt32(depth)
+    entering = mi.Bool(True)  # set up the current cell before searching it
+    found = mi.Bool(False)
+    hit_t = mi.Float(dr.inf)
+    hit_cell = mi.UInt32(0)
+    hit_local = mi.Vector3f(0.0)
+
+    while active:
+        # -- Stage 2: set up the cell (segment, occupancy, corners) --------
+        if entering:
+            t_next = dr.select(d == 0, dr.inf, (mi.Vector3f(cell + ahead) - p0) * inv_d)
+            t_out = dr.minimum(dr.minimum(dr.minimum(t_next.x, t_next.y), t_next.z), t_span)
+            # Exit point, snapped exactly onto the face the ray leaves through.
+            u_out = dr.clip(dr.fma(d, t_out, p0) - mi.Vector3f(cell), 0.0, 1.0)
+            leave_x = (t_next.x <= t_next.y) & (t_next.x <= t_next.z) & (t_next.x <= t_span)
+            leave_y = ~leave_x & (t_next.y <= t_next.z) & (t_next.y <= t_span)
+            leave_z = ~leave_x & ~leave_y & (t_next.z <= t_span)
+            u_out = mi.Vector3f(
+                dr.select(leave_x, exit_face.x, u_out.x),
+                dr.select(leave_y, exit_face.y, u_out.y),
+                dr.select(leave_z, exit_face.z, u_out.z),
+            )
+            flat = mi.UInt32((cell.z * (ny - 1) + cell.y) * (nx - 1) + cell.x)
+            word = dr.gather(mi.UInt32, grid.bits, flat >> 5, active)
+            occupied = ((word >> (flat & 31)) & 1) == 1
+            corners = _gather_corners(grid, cell, active & occupied)
+            c0, c1, c2, c3 = corners[0], corners[1], corners[2], corners[3]
+            c4, c5, c6, c7 = corners[4], corners[5], corners[6], corners[7]
+            level = mi.UInt32(0)
+            index = mi.UInt32(0)
+            if dr.hint(tol > 0, mode="scalar"):
+                length = dr.norm(u_out - u_in)
+                need = dr.ceil(dr.log2(dr.maximum(length, 1e-30) / tol))
+                leaf = mi.UInt32(dr.clip(need, 0.0, float(depth)))
+            entering = ~occupied  # an empty cell goes straight to the step below
+
+        # -- Stage 3: one bisection step on node (level, index) ------------
+        advance = mi.Bool(entering)
+        if ~entering:
+            scale = _pow2_neg(level)
+            s_a = mi.Float(index) * scale
+            s_b = mi.Float(index + 1) * scale
+            p_a = _lerp(u_in, u_out, s_a)
+            p_b = _lerp(u_in, u_out, s_b)
+            b0, b1, b2, b3 = bernstein_coefficients([c0, c1, c2, c3, c4, c5, c6, c7], p_a, p_b)
+            lo = dr.minimum(dr.minimum(b0, b1), dr.minimum(b2, b3))
+            hi = dr.maximum(dr.maximum(b0, b1), dr.maximum(b2, b3))
+            may_cross = (lo <= 0) & (hi >= 0)
+            at_leaf = level >= leaf
+            crossing = may_cross & at_leaf & ((b0 <= 0) & (b3 >= 0) | (b0 >= 0) & (b3 <= 0))
+            descend = may_cross & ~at_leaf
+            if crossing:
+                # Secant step inside the leaf; b0 != b3 unless both are 0.
+                denom = b0 - b3
+                frac = dr.select(denom != 0, b0 / denom, 0.0)
+                s_hit = dr.fma(s_b - s_a, dr.clip(frac, 0.0, 1.0), s_a)
+                hit_t = t_enter + dr.fma(t_out - t_in, s_hit, t_in)
+                hit_local = _lerp(u_in, u_out, s_hit)
+                hit_cell = mi.UInt32((cell.z * (ny - 1) + cell.y) * (nx - 1) + cell.x)
+                found = mi.Bool(True)
+            elif descend:
+                level += 1
+                index = index << 1
+            else:
+                # Next node in depth-first order: climb past right children.
+                nxt = index + 1
+                up = dr.tzcnt(nxt)
+                advance = up >= level  # every node of this cell is done
+                level = dr.select(advance, 0, level - up)
+                index = dr.select(advance, 0, nxt >> up)
+
+        # -- Stage 4: step the DDA to the neighbouring cell ----------------
+        active &= ~found
+        if advance & active:
+            t_next = dr.select(d == 0, dr.inf, (mi.Vector3f(cell + ahead) - p0) * inv_d)
+            go_x = (t_next.x <= t_next.y) & (t_next.x <= t_next.z)
+            go_y = ~go_x & (t_next.y <= t_next.z)
+            go_z = ~go_x & ~go_y
+            done = t_out >= t_span
+            cell = cell + mi.Vector3i(
+                dr.select(go_x, step.x, 0), dr.select(go_y, step.y, 0), dr.select(go_z, step.z, 0)
+            )
+            # The exit point is the new entry point; only the crossed axis flips side.
+            u_in = mi.Vector3f(
+                dr.select(go_x, entry_face.x, u_out.x),
+                dr.select(go_y, entry_face.y, u_out.y),
+                dr.select(go_z, entry_face.z, u_out.z),
+            )
+            t_in = mi.Float(t_out)
+            outside = dr.any((cell < 0) | (cell > cell_max))
+            active &= ~done & ~outside
+            entering = mi.Bool(True)
+
+    return GridHit(
+        dr.select(found, hit_t, dr.inf),
+        dr.select(found, hit_cell, 0),
+        dr.select(found, hit_local, 0.0),
+    )
+
+
+def cell_coordinates(res, cell: mi.UInt32) -> mi.Vector3i:
+    """Inverse of the flat cell index: ``(i, j, k)``."""
+    nx, ny, _ = res
+    i = cell % (nx - 1)
+    rest = cell // (nx - 1)
+    return mi.Vector3i(mi.Int32(i), mi.Int32(rest % (ny - 1)), mi.Int32(rest // (ny - 1)))
+
+
+def analytic_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
+    """Gradient of the trilinear interpolant at ``hit``, in grid units."""
+    c = _gather_corners(grid, cell_coordinates(grid.res, hit.cell), active)
+    u, v, w = hit.local.x, hit.local.y, hit.local.z
+
+    def bilerp(c00, c10, c01, c11, s, r):
+        return _lerp(_lerp(c00, c10, s), _lerp(c01, c11, s), r)
+
+    # Differences along one axis, interpolated over the other two.
+    gx = bilerp(c[1] - c[0], c[3] - c[2], c[5] - c[4], c[7] - c[6], v, w)
+    gy = bilerp(c[2] - c[0], c[3] - c[1], c[6] - c[4], c[7] - c[5], u, w)
+    gz = bilerp(c[4] - c[0], c[5] - c[1], c[6] - c[2], c[7] - c[3], u, v)
+    return mi.Vector3f(gx, gy, gz)
+
+
+def smooth_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
+    """Trilinear interpolation of per-sample central-difference gradients (grid units).
+
+    Falls back to the analytic gradient where the sample gradients are not
+    finite (next to NaN data).
+    """
+    nx, ny, _ = grid.res
+    cell = cell_coordinates(grid.res, hit.cell)
+    base = mi.UInt32((cell.z * ny + cell.y) * nx + cell.x)
+    u, v, w = hit.local.x, hit.local.y, hit.local.z
+    g = []
+    for corner in range(8):
+        dx, dy, dz = corner & 1, (corner >> 1) & 1, corner >> 2
+        index = (base + (dz * ny + dy) * nx + dx) * 3
+        g.append(
+            mi.Vector3f(
+                dr.gather(mi.Float, grid.gradients, index, active),
+                dr.gather(mi.Float, grid.gradients, index + 1, active),
+                dr.gather(mi.Float, grid.gradients, index + 2, active),
+            )
+        )
+    ex = [_lerp(g[2 * e], g[2 * e + 1], u) for e in range(4)]
+    grad = _lerp(_lerp(ex[0], ex[1], v), _lerp(ex[2], ex[3], v), w)
+    fallback = ~dr.all(dr.isfinite(grad)) | (dr.squared_norm(grad) == 0)
+    return dr.select(fallback, analytic_gradient(grid, hit, active), grad)
+
+
+def make_grid(values: np.ndarray, bits: np.ndarray, iso: float, gradients: np.ndarray | None = None) -> GridData:
+    """Upload numpy data (``values`` ``[z, y, x]`` float32) into a :class:`GridData`."""
+    nz, ny, nx = values.shape
+    return GridData(
+        res=(nx, ny, nz),
+        values=mi.Float(np.ascontiguousarray(values, dtype=np.float32).ravel()),
+        bits=mi.UInt32(bits),
+        iso=dr.opaque(mi.Float, iso, 1),
+        gradients=None if gradients is None else mi.Float(gradients.ravel()),
+    )

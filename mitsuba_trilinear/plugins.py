@@ -1,0 +1,30 @@
+"""Registers the package's Mitsuba plugins for the active variant.
+
+Plugin classes derive from variant-specific Mitsuba classes (``mi.Mesh``,
+``mi.SamplingIntegrator``), so their modules are re-imported for every newly
+selected variant, as Mitsuba does for its own Python integrators.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import mitsuba as mi
+
+_seen_variant: str | None = None
+
+
+def _fresh(name: str):
+    module = importlib.import_module(name, package=__package__)
+    if _seen_variant is not None and _seen_variant != mi.variant():
+        module = importlib.reload(module)
+    return module
+
+
+def register_all() -> None:
+    global _seen_variant
+    shape = _fresh(".shape")
+    mi.register_shape("trilinear", lambda props: shape.TrilinearShape(props))
+    integrators = _fresh(".integrators")
+    integrators.register_all(_fresh)
+    _seen_variant = mi.variant()
