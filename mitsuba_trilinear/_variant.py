@@ -31,6 +31,14 @@ def default_variant() -> str:
     return "llvm_ad_rgb"
 
 
+def _set(variant: str) -> None:
+    try:
+        mi.set_variant(variant)
+    except ImportError as exc:  # drjit cannot start the backend (e.g. no libLLVM)
+        hint = _INSTALL_HINT if variant.startswith("llvm") else "check the CUDA driver"
+        raise VariantError(f"cannot start Mitsuba variant {variant!r} ({exc}); {hint}") from None
+
+
 def ensure_variant(variant: str | None = None) -> str:
     """Select ``variant`` (or keep the active one, or pick the default) and check it.
 
@@ -43,9 +51,9 @@ def ensure_variant(variant: str | None = None) -> str:
                 f"unknown Mitsuba variant {variant!r}; available: {', '.join(mi.variants())}"
             )
         if mi.variant() != variant:
-            mi.set_variant(variant)
+            _set(variant)
     elif mi.variant() is None:
-        mi.set_variant(default_variant())
+        _set(default_variant())
 
     active = mi.variant()
     if active.startswith("scalar"):

@@ -37,7 +37,7 @@ def _volume_from_props(props: mi.Properties, shape_id: str) -> Volume:
         from .loaders import load
 
         name = str(props["filename"])
-        resolved = mi.Thread.thread().file_resolver().resolve(name)
+        resolved = mi.file_resolver().resolve(name)
         return load(str(resolved))
     data = props["data"]
     if isinstance(data, Volume):

@@ -1,0 +1,141 @@
+"""The ``trilinear`` shape plugin: parameters, placement, errors."""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import mitsuba_trilinear as mt
+from mitsuba_trilinear import data
+from mitsuba_trilinear.loaders import write_vol
+from mitsuba_trilinear.shape import TrilinearShape, iso_shapes
+
+
+def _to_world(vol: mt.Volume) -> mi.ScalarTransform4f:
+    return mi.ScalarTransform4f().translate(list(vol.offset)).scale(list(vol.extent))
+
+
+def _rays(n=2000, seed=0):
+    rng = np.random.default_rng(seed)
+    o = rng.normal(size=(n, 3))
+    o = 3 * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = rng.uniform(-0.7, 0.7, size=(n, 3)) - o
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _shape_hits(shape: TrilinearShape, o, d):
+    ray = mi.Ray3f(mi.Point3f(*(mi.Float(o[:, a]) for a in range(3))), mi.Vector3f(*(mi.Float(d[:, a]) for a in range(3))))
+    hit = shape.intersect_preliminary(ray)
+    si = shape.compute_interaction(ray, hit)
+    dr.eval(hit, si)
+    return np.array(hit.t), np.array(si.n).T, np.array(si.p).T
+
+
+def test_shape_matches_isosurface_api():
+    vol = mt.Volume(data.blobs("tetrahedron", 24).values, spacing=(0.1, 0.08, 0.09), offset=(-1.1, -0.9, -1.0))
+    iso = 0.35
+    scene = mt.load_dict({
+        "type": "scene",
+        "integrator": {"type": "iso_path"},
+        "blob": {"type": "trilinear", "data": mi.TensorXf(vol.values), "iso": iso, "to_world": _to_world(vol)},
+    })
+    (shape,) = iso_shapes(scene)
+    o, d = _rays()
+    t, n, p = _shape_hits(shape, o, d)
+    ref = mt.Isosurface(vol, iso).intersect(o, d)
+    assert ref.hit.sum() > 300
+    np.testing.assert_array_equal(np.isfinite(t), ref.hit)
+    np.testing.assert_allclose(t[ref.hit], ref.t[ref.hit], rtol=2e-5, atol=2e-5)
+    np.testing.assert_allclose(n[ref.hit], ref.normal[ref.hit], atol=1e-3)
+    # The interaction's position lies on the ray at t.
+    np.testing.assert_allclose(p[ref.hit], o[ref.hit] + t[ref.hit, None] * d[ref.hit], atol=1e-4)
+    # The box corners are the mesh vertices, so the scene's bounding box holds the volume.
+    bbox = scene.bbox()
+    np.testing.assert_allclose([bbox.min, bbox.max], [vol.offset, np.add(vol.offset, vol.extent)], atol=1e-5)
+
+
+def test_xml_filename_npy_and_vol(tmp_path):
+    vol = data.blobs("cube", 16)
+    np.save(tmp_path / "blobs.npy", vol.values)
+    write_vol(tmp_path / "blobs.vol", vol)
+    o, d = _rays(500, seed=1)
+    results = []
+    for name in ("blobs.npy", "blobs.vol"):
+        xml = f"""<scene version="3.0.0">
+            <integrator type="iso_path"/>
+            <shape type="trilinear" id="s">
+                <string name="filename" value="{name}"/>
+                <float name="iso" value="0.4"/>
+                <transform name="to_world"><scale value="2"/><translate value="-1, -1, -1"/></transform>
+                <bsdf type="diffuse"/>
+            </shape>
+        </scene>"""
+        (tmp_path / "scene.xml").write_text(xml)
+        scene = mt.load_file(tmp_path / "scene.xml")
+        (shape,) = iso_shapes(scene)
+        assert shape.iso == pytest.approx(0.4)
+        results.append(_shape_hits(shape, o, d)[0])
+    np.testing.assert_array_equal(results[0], results[1])
+    ref = mt.Isosurface(vol, 0.4).intersect(o, d)
+    np.testing.assert_allclose(results[0][ref.hit], ref.t[ref.hit], rtol=2e-5, atol=2e-5)
+    assert np.isfinite(results[0]).sum() == ref.hit.sum() > 50
+
+
+def test_inside_flips_normals_and_set_iso():
+    vol = data.blobs("cube", 16)
+    common = {"type": "trilinear", "data": mi.TensorXf(vol.values), "iso": 0.4, "to_world": _to_world(vol)}
+    above = mi.load_dict(common)
+    below = mi.load_dict({**common, "data": mi.TensorXf(-vol.values), "iso": -0.4, "inside": "below"})
+    o, d = _rays(500, seed=2)
+    t_a, n_a, _ = _shape_hits(above, o, d)
+    t_b, n_b, _ = _shape_hits(below, o, d)
+    hit = np.isfinite(t_a)
+    np.testing.assert_array_equal(hit, np.isfinite(t_b))
+    np.testing.assert_allclose(n_a[hit], n_b[hit], atol=1e-5)
+    # Outward: normals face the incoming rays.
+    assert np.all(np.sum(n_a[hit] * d[hit], axis=1) < 1e-3)
+
+    above.set_iso(0.6)
+    t_new, _, _ = _shape_hits(above, o, d)
+    fresh = mt.Isosurface(vol, 0.6).intersect(o, d)
+    np.testing.assert_allclose(t_new[fresh.hit], fresh.t[fresh.hit], rtol=2e-5, atol=2e-5)
+    assert np.array_equal(np.isfinite(t_new), fresh.hit)
+    with pytest.raises(ValueError, match="parameter 'iso': expected a finite number"):
+        above.set_iso(np.nan)
+
+
+def test_smooth_normals_option():
+    vol = data.blobs("cube", 24)
+    shape = mi.load_dict({"type": "trilinear", "data": mi.TensorXf(vol.values), "iso": 0.4,
+                          "to_world": _to_world(vol), "normals": "smooth"})
+    o, d = _rays(500, seed=3)
+    t, n, _ = _shape_hits(shape, o, d)
+    ref = mt.Isosurface(vol, 0.4, normals="smooth").intersect(o, d)
+    hit = ref.hit
+    np.testing.assert_allclose(n[hit], ref.normal[hit], atol=1e-3)
+    np.testing.assert_allclose(np.linalg.norm(n[hit], axis=1), 1, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "params, message",
+    [
+        ({}, "give exactly one of 'filename' or 'data'"),
+        ({"data": "X", "filename": "a.npy", "iso": 0}, "give exactly one of 'filename' or 'data'"),
+        ({"data": "X"}, "parameter 'iso' is required"),
+        ({"data": "X", "iso": 0, "normals": "flat"}, "'normals' must be one of analytic, smooth, got 'flat'"),
+        ({"data": "X", "iso": 0, "inside": "out"}, "'inside' must be one of above, below"),
+        ({"data": "X", "iso": 0, "depth": 40}, "depth: expected an integer in \\[1, 22\\]"),
+        ({"data": "X", "iso": 0, "method": "magic"}, "method: expected one of interval"),
+        ({"data": "X", "iso": 0, "emitter": {"type": "area"}}, "cannot be an emitter"),
+        ({"data": mi.TensorXf(np.zeros((3, 3, 3, 2), np.float32)), "iso": 0}, "has 2 channels, expected 1"),
+        ({"data": mi.TensorXf(np.zeros((3, 3), np.float32)), "iso": 0}, "expected a 3-D array"),
+        ({"filename": "does_not_exist.npy", "iso": 0}, "does_not_exist.npy: no such file"),
+    ],
+)
+def test_shape_errors(params, message):
+    params = {k: (mi.TensorXf(np.zeros((3, 3, 3), np.float32)) if isinstance(v, str) and v == "X" else v)
+              for k, v in params.items()}
+    with pytest.raises(Exception, match=message):
+        mi.load_dict({"type": "trilinear", **params})

@@ -1,0 +1,48 @@
+"""Import-time variant checks: clear errors instead of crashes inside LLVM."""
+
+from __future__ import annotations
+
+import glob
+import os
+import subprocess
+import sys
+
+import pytest
+
+
+def _import_in_subprocess(prelude: str = "", env: dict | None = None) -> subprocess.CompletedProcess:
+    code = f"{prelude}\nimport mitsuba_trilinear as mt\nimport mitsuba as mi\nprint('variant', mi.variant())"
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, **(env or {})}, timeout=120
+    )
+
+
+def test_default_variant_is_jit():
+    out = _import_in_subprocess()
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] in ("llvm_ad_rgb", "cuda_ad_rgb")
+
+
+def test_scalar_variant_refused():
+    out = _import_in_subprocess("import mitsuba as mi; mi.set_variant('scalar_rgb')")
+    assert out.returncode != 0
+    assert "VariantError: Mitsuba variant 'scalar_rgb' is scalar" in out.stderr
+    assert "llvm_ad_rgb" in out.stderr
+
+
+def test_missing_llvm_refused():
+    out = _import_in_subprocess(env={"DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so"})
+    if "cuda_ad_rgb" in out.stdout:
+        pytest.skip("a CUDA device is present, so the LLVM backend is not needed")
+    assert out.returncode != 0
+    assert "VariantError" in out.stderr and "apt-get install -y libllvm19" in out.stderr
+
+
+@pytest.mark.skipif(not glob.glob("/usr/lib/*/libLLVM-15.so*"), reason="needs the system's libLLVM 15")
+def test_old_llvm_refused_without_crash():
+    old = sorted(glob.glob("/usr/lib/*/libLLVM-15.so*"))[0]
+    out = _import_in_subprocess(env={"DRJIT_LIBLLVM_PATH": old})
+    if "cuda_ad_rgb" in out.stdout:
+        pytest.skip("a CUDA device is present, so the LLVM backend is not needed")
+    assert out.returncode == 1, out.stderr  # a Python exception, not an abort inside LLVM
+    assert "libLLVM 15" in out.stderr and "libllvm19" in out.stderr

@@ -1,0 +1,178 @@
+"""Volume data, loaders and their error messages."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+
+import mitsuba_trilinear as mt
+from mitsuba_trilinear import accel
+from mitsuba_trilinear.loaders import VolumeFileError, write_vol
+
+
+def _vol_bytes(nx, ny, nz, channels=1, version=3, encoding=1, magic=b"VOL", data=None):
+    header = struct.pack("<3sBi3ii6f", magic, version, encoding, nx, ny, nz, channels, 0, 0, 0, 1, 2, 3)
+    if data is None:
+        data = np.arange(nx * ny * nz * channels, dtype="<f4")
+    return header + np.asarray(data, "<f4").tobytes()
+
+
+def test_volume_placement_and_conversion():
+    values = np.arange(24, dtype=np.int16).reshape(2, 3, 4)
+    vol = mt.Volume(values, spacing=(0.5, 1.0, 2.0), offset=(1, 2, 3))
+    assert vol.values.dtype == np.float32 and vol.values.flags.c_contiguous
+    assert vol.shape == (2, 3, 4) and vol.resolution == (4, 3, 2)
+    assert vol.extent == (1.5, 2.0, 2.0)
+    assert mt.Volume(values, spacing=2).spacing == (2.0, 2.0, 2.0)
+
+
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        (np.zeros((4, 4)), "expected a 3-D array indexed \\[z, y, x\\], got 2-D"),
+        (np.zeros((2, 2, 2, 2)), "got 4-D"),
+        (np.zeros((4, 1, 4)), "at least 2 samples"),
+        (np.array([["a"]] * 2), "numeric array"),
+        (np.zeros((2, 2, 2), complex), "real values"),
+    ],
+)
+def test_bad_values(values, message):
+    with pytest.raises(ValueError, match=message):
+        mt.Volume(values)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"spacing": (1, 0, 1)}, "spacing: expected positive"),
+        ({"spacing": (1, 1)}, "spacing: expected 3 numbers"),
+        ({"offset": (0, np.nan, 0)}, "offset: expected finite"),
+    ],
+)
+def test_bad_placement(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        mt.Volume(np.zeros((2, 2, 2)), **kwargs)
+
+
+@pytest.mark.parametrize("iso", [np.nan, np.inf, -np.inf, "abc", None])
+def test_bad_iso(iso):
+    with pytest.raises(ValueError, match="iso: expected a"):
+        mt.Isosurface(np.zeros((2, 2, 2)), iso)
+    surf = mt.Isosurface(np.zeros((2, 2, 2)), 0.5)
+    with pytest.raises(ValueError, match="iso: expected a"):
+        surf.set_iso(iso)
+
+
+def test_bad_options():
+    values = np.zeros((3, 3, 3))
+    with pytest.raises(ValueError, match="method: expected one of interval, got 'newton'"):
+        mt.Isosurface(values, 0, method="newton")
+    with pytest.raises(TypeError, match="unknown option\\(s\\) stepsize"):
+        mt.Isosurface(values, 0, stepsize=1)
+    with pytest.raises(ValueError, match="depth: expected an integer in \\[1, 22\\], got 0"):
+        mt.Isosurface(values, 0, depth=0)
+    with pytest.raises(ValueError, match="tol: expected a finite number"):
+        mt.Isosurface(values, 0, tol=-1)
+    with pytest.raises(ValueError, match="normals: expected one of analytic, smooth"):
+        mt.Isosurface(values, 0, normals="flat")
+
+
+def test_bad_rays():
+    surf = mt.Isosurface(np.zeros((3, 3, 3)), 0.5)
+    with pytest.raises(ValueError, match="origins: expected an array of shape \\(N, 3\\), got shape \\(2, 2\\)"):
+        surf.intersect(np.zeros((2, 2)), np.ones((2, 3)))
+    with pytest.raises(ValueError, match="directions: contains non-finite"):
+        surf.intersect(np.zeros((1, 3)), [[np.nan, 0, 1]])
+    with pytest.raises(ValueError, match="shapes differ"):
+        surf.intersect(np.zeros((2, 3)), np.ones((3, 3)))
+    with pytest.raises(ValueError, match="tmax: expected a number or an array of shape \\(2,\\)"):
+        surf.intersect(np.zeros((2, 3)), np.ones((2, 3)), tmax=np.ones(3))
+    empty = surf.intersect(np.zeros((0, 3)), np.zeros((0, 3)))
+    assert empty.t.shape == (0,) and empty.normal.shape == (0, 3)
+
+
+def test_npy_roundtrip_and_errors(tmp_path):
+    values = np.random.default_rng(0).random((3, 4, 5)).astype(np.float32)
+    np.save(tmp_path / "v.npy", values)
+    vol = mt.load_volume(tmp_path / "v.npy", spacing=(1, 2, 3))
+    np.testing.assert_array_equal(vol.values, values)
+    assert vol.spacing == (1.0, 2.0, 3.0)
+
+    np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(VolumeFileError, match="obj.npy: holds Python objects"):
+        mt.load_volume(tmp_path / "obj.npy")
+
+    raw = (tmp_path / "v.npy").read_bytes()
+    (tmp_path / "cut.npy").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(VolumeFileError, match="cut.npy"):
+        mt.load_volume(tmp_path / "cut.npy")
+
+    (tmp_path / "junk.npy").write_bytes(b"not numpy at all")
+    with pytest.raises(VolumeFileError, match="junk.npy"):
+        mt.load_volume(tmp_path / "junk.npy")
+
+    np.save(tmp_path / "flat.npy", np.zeros((4, 4)))
+    with pytest.raises(ValueError, match="flat.npy: expected a 3-D array"):
+        mt.load_volume(tmp_path / "flat.npy")
+
+    with pytest.raises(VolumeFileError, match="missing.npy: no such file"):
+        mt.load_volume(tmp_path / "missing.npy")
+    with pytest.raises(VolumeFileError, match="unsupported volume format"):
+        mt.load_volume(tmp_path / "v.xyz")
+
+
+def test_vol_roundtrip(tmp_path):
+    values = np.random.default_rng(1).random((3, 4, 5)).astype(np.float32)
+    vol = mt.Volume(values, spacing=(0.5, 0.25, 2.0), offset=(-1, 0, 3))
+    write_vol(tmp_path / "v.vol", vol)
+    back = mt.load_volume(tmp_path / "v.vol")
+    np.testing.assert_array_equal(back.values, values)
+    np.testing.assert_allclose(back.spacing, vol.spacing, rtol=1e-6)
+    np.testing.assert_allclose(back.offset, vol.offset, rtol=1e-6)
+
+
+def test_vol_layout_matches_mitsuba(tmp_path):
+    """Mitsuba's own gridvolume reads our .vol with the same [z, y, x] indexing."""
+    import drjit as dr
+    import mitsuba as mi
+
+    values = np.random.default_rng(2).random((3, 4, 5)).astype(np.float32)
+    path = tmp_path / "m.vol"
+    write_vol(path, mt.Volume(values))
+    grid = mi.VolumeGrid(str(path))
+    np.testing.assert_array_equal(np.array(grid).reshape(3, 4, 5), values)
+    assert tuple(grid.size()) == (5, 4, 3)
+    del dr
+
+
+@pytest.mark.parametrize(
+    "blob, message",
+    [
+        (_vol_bytes(2, 2, 2, channels=3), "3 channels, expected 1"),
+        (_vol_bytes(2, 2, 2)[:-4], "truncated data"),
+        (_vol_bytes(2, 2, 2)[:20], "truncated header"),
+        (_vol_bytes(2, 2, 2, magic=b"XYZ"), "not a Mitsuba .vol file"),
+        (_vol_bytes(2, 2, 2, version=2), "version 2"),
+        (_vol_bytes(2, 2, 2, encoding=2), "encoding 2"),
+        (_vol_bytes(1, 2, 2), "at least 2 samples"),
+    ],
+)
+def test_bad_vol(tmp_path, blob, message):
+    path = tmp_path / "bad.vol"
+    path.write_bytes(blob)
+    with pytest.raises(VolumeFileError, match=f"bad.vol: .*{message}"):
+        mt.load_volume(path)
+
+
+def test_occupancy_bits_and_nan():
+    values = np.zeros((3, 3, 3), np.float32)
+    values[2, 2, 2] = 1.0  # only the last cell (flat index 7) brackets 0.5
+    lo, hi = accel.cell_ranges(values)
+    bits = accel.occupancy_bits(lo, hi, 0.5)
+    assert bits.dtype == np.uint32 and bits.tolist() == [1 << 7]
+    assert accel.occupancy_bits(lo, hi, 0.0).tolist() == [0xFF]  # iso equal to vertex values
+    values[0, 0, 0] = np.nan  # cell 0 touches the NaN
+    lo, hi = accel.cell_ranges(values)
+    assert accel.occupancy_bits(lo, hi, 0.0).tolist() == [0xFE]
