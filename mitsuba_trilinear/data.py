@@ -15,12 +15,14 @@ from .volume import Volume
 #: Blob centres of the paper's figures: cube corners (Fig. 2), tetrahedron vertices (Fig. 3).
 BLOB_CENTRES = {
     "cube": np.array([[x, y, z] for z in (-0.5, 0.5) for y in (-0.5, 0.5) for x in (-0.5, 0.5)]),
-    "tetrahedron": 0.55 * np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=np.float64),
+    "tetrahedron": 0.35 * np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=np.float64),
 }
 
-#: Iso values at which the paper's figures show each blob arrangement
-#: (separate blobs, blobs joined by necks, one body with holes).
-BLOB_ISO_VALUES = {"cube": (0.6, 0.35, 0.2), "tetrahedron": (0.6, 0.35, 0.2)}
+#: Iso values at which the paper's figures show each arrangement at sharpness 8.
+#: Cube: separate blobs; joined along the edges (edge midpoints reach 0.27);
+#: a frame with holes in the faces (face centres 0.073). Tetrahedron: separate;
+#: a frame with open faces (edge midpoints 0.29, face centres 0.225); one body.
+BLOB_ISO_VALUES = {"cube": (0.6, 0.22, 0.1), "tetrahedron": (0.6, 0.25, 0.15)}
 
 
 def _grid(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,0 +1,230 @@
+"""The ``mitsuba-trilinear`` command.
+
+``mitsuba-trilinear render SCENE.xml -o OUT.exr [--spp N] [-D name=value ...] [--variant V]``
+    Render a Mitsuba XML scene (with ``trilinear`` shapes) to OUT.exr and a
+    PNG preview OUT.png.
+
+``mitsuba-trilinear demo --out DIR [--spp N] [--res N]``
+    Render the paper's blob scenes (built in, no data files) into DIR.
+
+Every failure prints one line ``mitsuba-trilinear: error: ...`` to stderr and
+exits with status 1, leaving no output file; ``--debug`` shows the traceback.
+Notices (e.g. an integrator replaced by its isosurface-aware version) are
+printed as ``mitsuba-trilinear: note: ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import re
+import sys
+import time
+import traceback
+import warnings
+from pathlib import Path
+from typing import Iterator, Sequence
+
+PROG = "mitsuba-trilinear"
+
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_SOURCE_TAG = re.compile(r"\[[A-Za-z0-9_]+\.(?:cpp|h|py):\d+\] ")
+
+
+class CliError(Exception):
+    """A failure reported to the user as one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # argparse would print usage and exit 2
+        raise CliError(f"{message} (see '{self.prog} --help')")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _define(text: str) -> tuple[str, str]:
+    name, sep, value = text.partition("=")
+    name = name.strip()
+    if not sep or not _NAME.match(name):
+        raise argparse.ArgumentTypeError(f"expected name=value, got {text!r}")
+    return name, value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=PROG,
+        description="Direct ray tracing of trilinear isosurfaces in Mitsuba 3.",
+    )
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    render = sub.add_parser("render", help="render an XML scene to EXR + PNG")
+    render.add_argument("scene", metavar="SCENE.xml", help="Mitsuba XML scene file")
+    render.add_argument("-o", "--output", metavar="OUT.exr", required=True, help="output EXR (the PNG goes next to it)")
+    render.add_argument("--spp", type=_positive_int, metavar="N", help="samples per pixel (default: the scene's sampler)")
+    render.add_argument(
+        "-D",
+        dest="defines",
+        action="append",
+        type=_define,
+        default=[],
+        metavar="name=value",
+        help="set a scene parameter ($name / <default>), repeatable",
+    )
+    render.add_argument("--variant", metavar="V", help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
+    render.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="PNG preview exposure in stops (default 0)")
+    render.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
+    render.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+
+    demo = sub.add_parser("demo", help="render the paper's blob scenes (built in)")
+    demo.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    demo.add_argument("--spp", type=_positive_int, metavar="N", help="samples per pixel (default 64)")
+    demo.add_argument("--res", type=_positive_int, metavar="N", help="image width and height (default 384)")
+    demo.add_argument("--variant", metavar="V", help="Mitsuba variant")
+    demo.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    return parser
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    if isinstance(exc, KeyError) and exc.args:
+        text = str(exc.args[0])
+    if isinstance(exc, OSError) and exc.strerror:
+        text = f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
+    text = " ".join(text.split())
+    return _SOURCE_TAG.sub("", text)  # Mitsuba's "[parser.cpp:451] " prefixes
+
+
+def _say(kind: str, text: str) -> None:
+    print(f"{PROG}: {kind}: {' '.join(str(text).split())}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _notices() -> Iterator[None]:
+    """Print every Python warning raised inside as one ``note`` line."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            yield
+        finally:
+            seen = set()
+            for w in caught:
+                if issubclass(w.category, (DeprecationWarning, PendingDeprecationWarning)):
+                    continue  # for developers, not for users of the command
+                text = str(w.message)
+                if text not in seen:
+                    seen.add(text)
+                    _say("note", text)
+
+
+def _select_variant(variant: str | None) -> None:
+    """Activate ``variant`` before the package chooses one on import."""
+    import mitsuba as mi
+
+    if variant is not None:
+        if variant not in mi.variants():
+            raise CliError(f"unknown Mitsuba variant {variant!r}; available: {', '.join(mi.variants())}")
+        import drjit as dr
+
+        backends = {"cuda": dr.JitBackend.CUDA, "llvm": dr.JitBackend.LLVM}
+        backend = backends.get(variant.split("_", 1)[0])
+        if backend is not None and not dr.has_backend(backend):
+            raise CliError(f"Mitsuba variant {variant!r} needs the {backend.name} backend, which is not usable here")
+        if mi.variant() != variant:
+            mi.set_variant(variant)
+    import mitsuba_trilinear
+
+    mitsuba_trilinear.register(variant)
+
+
+def _check_output(path: Path) -> None:
+    if path.suffix.lower() != ".exr":
+        raise CliError(f"{path}: the output must be an .exr file")
+    if path.is_dir():
+        raise CliError(f"{path}: is a directory")
+
+
+def _render(args) -> int:
+    scene_path = Path(args.scene)
+    out = Path(args.output)
+    _check_output(out)
+    if not scene_path.is_file():
+        raise CliError(f"{scene_path}: no such scene file")
+    _select_variant(args.variant)
+
+    import mitsuba as mi
+
+    from .image import film_channels, write_outputs
+    from .scene import load_file, render, render_metadata
+
+    params = dict(args.defines)
+    scene = load_file(scene_path, **params)
+    if not isinstance(scene, mi.Scene):
+        raise CliError(f"{scene_path}: describes a {type(scene).__name__}, not a <scene>")
+    if not scene.sensors():
+        raise CliError(f"{scene_path}: the scene has no sensor")
+    sensor = scene.sensors()[0]
+    spp = args.spp or sensor.sampler().sample_count()
+    start = time.perf_counter()
+    render(scene, spp=args.spp, seed=args.seed)
+    seconds = time.perf_counter() - start
+    metadata = render_metadata(
+        scene,
+        spp,
+        seconds,
+        scene=scene_path,
+        parameters=" ".join(f"{k}={v}" for k, v in params.items()),
+        seed=args.seed,
+    )
+    exr, png = write_outputs(out, film_channels(sensor.film()), metadata=metadata, exposure=args.exposure)
+    print(f"wrote {exr} and {png} ({seconds:.1f} s, {spp} spp)")
+    return 0
+
+
+def _demo(args) -> int:
+    _select_variant(args.variant)
+    from . import demo
+
+    res = args.res or demo.DEFAULT_RES
+    spp = args.spp or demo.DEFAULT_SPP
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"{out}: exists and is not a directory")
+    print(f"rendering {len(demo.demo_jobs())} images ({res}x{res}, {spp} spp) into {out}")
+    demo.run_demo(out, res=res, spp=spp, report=lambda line: print(f"wrote {line}", flush=True))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        debug = debug or args.debug
+        if args.command is None:
+            raise CliError(f"missing command: render or demo (see '{PROG} --help')")
+        with _notices():
+            return _render(args) if args.command == "render" else _demo(args)
+    except KeyboardInterrupt:
+        _say("error", "interrupted")
+        return 1
+    except SystemExit as exc:  # --help prints and exits 0
+        return exc.code if isinstance(exc.code, int) else 0
+    except Exception as exc:
+        if debug:
+            traceback.print_exc()
+        _say("error", _one_line(exc))
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,243 @@
+"""The ``mitsuba-trilinear`` command: render, demo, errors, and the EXR / PNG it writes."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+mi = pytest.importorskip("mitsuba")
+mt = pytest.importorskip("mitsuba_trilinear")
+
+from mitsuba_trilinear import cli, data, demo, image  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENES = ROOT / "scenes"
+PREFIX = "mitsuba-trilinear: "
+
+
+@pytest.fixture
+def scene_dir(tmp_path):
+    """A copy of scenes/blobs_cube.xml with its data, plus variants of it, in ``tmp_path/scenes``."""
+    target = tmp_path / "scenes"
+    (target / "data").mkdir(parents=True)
+    shutil.copy(SCENES / "blobs_cube.xml", target)
+    shutil.copy(SCENES / "data" / "blobs_cube.npy", target / "data")
+    text = (target / "blobs_cube.xml").read_text()
+    variants = {
+        "path.xml": text.replace('<integrator type="iso_path">', '<integrator type="path">'),
+        "volpath.xml": text.replace('<integrator type="iso_path">', '<integrator type="volpath">'),
+        "missing_volume.xml": text.replace("data/blobs_cube.npy", "data/absent.npy"),
+        "broken.xml": text.replace("</scene>", ""),
+    }
+    for name, content in variants.items():
+        assert content != text
+        (target / name).write_text(content)
+    return target
+
+
+def _run(capsys, *args) -> tuple[int, str, str]:
+    rc = cli.main([str(a) for a in args])
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
+def _files(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.rglob("*")) if folder.exists() else []
+
+
+SMALL = ("--spp", "2", "-D", "res=16")
+
+
+def test_render_writes_exr_with_metadata_and_png(scene_dir, tmp_path, capsys):
+    out = tmp_path / "out" / "cube.exr"
+    rc, stdout, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", out, *SMALL, "-D", "iso=0.35")
+    assert rc == 0, stderr
+    assert stderr == ""
+    assert _files(out.parent) == ["cube.exr", "cube.png"]  # nothing else (no temporary files)
+    assert str(out) in stdout
+
+    channels = image.read_exr(out)
+    assert set(channels) == {"R", "G", "B", "A"}
+    for plane in channels.values():
+        assert plane.shape == (16, 16) and plane.dtype == np.float32 and np.all(np.isfinite(plane))
+    assert channels["A"].min() > 0.99  # every pixel sees the floor or the sky
+    rgb = np.stack([channels[c] for c in "RGB"], axis=-1)
+    # the orange blobs make red clearly exceed blue somewhere
+    assert (rgb[..., 0] - rgb[..., 2]).max() > 0.1
+
+    header = image.read_exr_header(out)
+    assert header["iso"] == "0.35"
+    assert header["spp"] == "2"
+    assert header["method"] == "interval"
+    assert header["normals"] == "smooth"
+    assert header["integrator"] == "iso_path"
+    assert header["mitsuba_trilinear_version"] == mt.__version__
+    assert header["parameters"] == "res=16 iso=0.35"
+    assert float(header["render_time_s"]) > 0
+
+    png = image.read_png(out.with_suffix(".png"))
+    assert png.shape == (16, 16, 3) and png.dtype == np.uint8
+    np.testing.assert_array_equal(png, image.tonemap(rgb))
+
+
+def test_define_changes_the_scene(scene_dir, tmp_path, capsys):
+    outs = {}
+    for iso in (0.6, 0.2):
+        outs[iso] = tmp_path / f"iso{iso}.exr"
+        rc, _, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", outs[iso], *SMALL, "-D", f"iso={iso}")
+        assert rc == 0, stderr
+    a, b = (image.read_exr(outs[iso])["R"] for iso in (0.6, 0.2))
+    assert np.abs(a - b).max() > 0.05  # bigger blobs at the lower iso value
+    assert image.read_exr_header(outs[0.2])["iso"] == "0.2"
+    rc, _, _ = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", tmp_path / "r12.exr", "--spp", "1", "-D", "res=12")
+    assert rc == 0 and image.read_exr(tmp_path / "r12.exr")["R"].shape == (12, 12)
+
+
+def test_render_maps_path_integrator_with_one_line_notice(scene_dir, tmp_path, capsys):
+    out = tmp_path / "p.exr"
+    rc, _, stderr = _run(capsys, "render", scene_dir / "path.xml", "-o", out, *SMALL)
+    assert rc == 0
+    assert stderr.splitlines() == [
+        PREFIX + "note: integrator 'path' replaced by 'iso_path' with the same parameters, "
+        "because Mitsuba's 'path' cannot see trilinear isosurfaces"
+    ]
+    assert image.read_exr_header(out)["integrator"] == "iso_path"
+
+
+FAILURES = {
+    "missing scene": (["render", "{dir}/nope.xml", "-o", "{out}"], "nope.xml: no such scene file"),
+    "bad -D value": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "-D", "iso=abc"], 'could not parse floating point value "abc"'),
+    "-D without =": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "-D", "iso"], "expected name=value"),
+    "unused -D": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "-D", "isso=0.3"], "unused parameters"),
+    "non-finite iso": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "-D", "iso=inf"], "'iso': expected a finite number"),
+    "missing volume": (["render", "{dir}/missing_volume.xml", "-o", "{out}"], "absent.npy: no such file"),
+    "broken xml": (["render", "{dir}/broken.xml", "-o", "{out}"], "not well-formed XML"),
+    "volpath": (["render", "{dir}/volpath.xml", "-o", "{out}"], "integrator 'volpath'"),
+    "unknown variant": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--variant", "llvm_ad_nope"], "unknown Mitsuba variant 'llvm_ad_nope'"),
+    "bad spp": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--spp", "0"], "--spp: expected a positive integer"),
+    "not exr": (["render", "{dir}/blobs_cube.xml", "-o", "{outdir}/x.png"], "must be an .exr file"),
+    "no command": ([], "missing command"),
+    "unknown option": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--fast"], "unrecognized arguments: --fast"),
+}
+
+
+@pytest.mark.parametrize("case", list(FAILURES))
+def test_failures_print_one_line_and_leave_no_file(case, scene_dir, tmp_path, capsys):
+    args, expected = FAILURES[case]
+    outdir = tmp_path / "out"
+    fill = {"dir": scene_dir, "out": outdir / "x.exr", "outdir": outdir}
+    rc, stdout, stderr = _run(capsys, *[a.format(**fill) for a in args])
+    assert rc == 1
+    lines = stderr.splitlines()
+    assert len(lines) == 1, stderr
+    assert lines[0].startswith(PREFIX + "error: ")
+    assert expected in lines[0]
+    assert "Traceback" not in stderr
+    assert _files(outdir) == []
+
+
+def test_failed_png_write_leaves_neither_file(scene_dir, tmp_path, capsys, monkeypatch):
+    from mitsuba_trilinear.output import atomic_path
+
+    def broken_png(path, *args, **kwargs):  # fails half-way, like a full disk
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(b"partial")
+            raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(image, "write_png", broken_png)
+    out = tmp_path / "out" / "x.exr"
+    rc, _, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", out, *SMALL)
+    assert rc == 1 and stderr.startswith(PREFIX + "error: ") and "No space left" in stderr
+    assert _files(out.parent) == []
+
+
+def test_debug_shows_traceback(scene_dir, tmp_path, capsys):
+    rc, _, stderr = _run(capsys, "--debug", "render", scene_dir / "missing_volume.xml", "-o", tmp_path / "x.exr")
+    assert rc == 1
+    assert "Traceback" in stderr
+    assert stderr.splitlines()[-1].startswith(PREFIX + "error: ")
+
+
+def test_console_script_entry_point_and_exit_status(tmp_path):
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert project["project"]["scripts"]["mitsuba-trilinear"] == "mitsuba_trilinear.cli:main"
+    # a separate process shows the real exit status and stderr
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run(
+        [sys.executable, "-m", "mitsuba_trilinear.cli", "render", str(tmp_path / "none.xml"), "-o", str(tmp_path / "o.exr")],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert proc.returncode == 1
+    assert proc.stderr.strip().splitlines() == [f"{PREFIX}error: {tmp_path / 'none.xml'}: no such scene file"]
+    assert _files(tmp_path) == []
+
+
+def test_demo_writes_every_paper_image(tmp_path, capsys):
+    out = tmp_path / "demo"
+    rc, stdout, stderr = _run(capsys, "demo", "--out", out, "--res", "12", "--spp", "1")
+    assert rc == 0, stderr
+    expected = [demo.output_stem(a, iso) for a in demo.ARRANGEMENTS for iso in data.BLOB_ISO_VALUES[a]]
+    assert len(expected) == 6
+    assert _files(out) == sorted([f"{s}.exr" for s in expected] + [f"{s}.png" for s in expected])
+    assert "blobs_cube_iso0.6.exr" in _files(out) and "blobs_tetrahedron_iso0.15.png" in _files(out)
+    for stem in expected:
+        assert str(out / f"{stem}.exr") in stdout
+    header = image.read_exr_header(out / "blobs_tetrahedron_iso0.25.exr")
+    assert header["iso"] == "0.25" and header["spp"] == "1" and header["normals"] == "smooth"
+    assert image.read_exr(out / "blobs_cube_iso0.1.exr")["R"].shape == (12, 12)
+    # the three iso values give three different images
+    reds = [image.read_exr(out / f"blobs_cube_iso{iso:g}.exr")["R"] for iso in data.BLOB_ISO_VALUES["cube"]]
+    assert np.abs(reds[0] - reds[1]).max() > 1e-3 and np.abs(reds[1] - reds[2]).max() > 1e-3
+
+
+# --------------------------------------------------------------------------
+# image.py on its own
+# --------------------------------------------------------------------------
+
+
+def test_exr_round_trip_keeps_names_values_and_metadata(tmp_path):
+    rng = np.random.default_rng(5)
+    pixels = rng.normal(size=(5, 7, 5)).astype(np.float32)
+    names = ["R", "G", "B", "dd.T", "nn.X"]
+    path = image.write_exr(tmp_path / "a.exr", pixels, names, metadata={"iso": 0.5, "note": "x y"})
+    back = image.read_exr(path)
+    assert sorted(back) == sorted(names)
+    for i, name in enumerate(names):
+        np.testing.assert_array_equal(back[name], pixels[:, :, i])
+    header = image.read_exr_header(path)
+    assert header["iso"] == "0.5" and header["note"] == "x y"
+    with pytest.raises(ValueError, match="reserved"):
+        image.write_exr(tmp_path / "b.exr", pixels, names, metadata={"channels": "no"})
+    with pytest.raises(ValueError, match="5 channels but 2 names"):
+        image.write_exr(tmp_path / "b.exr", pixels, ["R", "G"])
+    assert _files(tmp_path) == ["a.exr"]
+
+
+def test_tonemap_is_clipped_srgb():
+    linear = np.array([0.0, 0.0031308, 0.2, 1.0, 4.0, -1.0, np.nan])
+    assert image.tonemap(linear).tolist() == [0, 10, 124, 255, 255, 0, 0]
+    assert image.tonemap(np.array([0.5]), exposure=1.0).tolist() == [255]
+
+
+def test_unusable_backend_is_one_line_error(scene_dir, tmp_path, capsys):
+    import drjit as dr
+
+    if dr.has_backend(dr.JitBackend.CUDA):
+        pytest.skip("a CUDA device is usable here")
+    out = tmp_path / "out" / "x.exr"
+    rc, _, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", out, "--variant", "cuda_ad_rgb")
+    assert rc == 1
+    assert stderr.splitlines() == [PREFIX + "error: Mitsuba variant 'cuda_ad_rgb' needs the CUDA backend, which is not usable here"]
+    assert _files(out.parent) == []
