@@ -1,0 +1,204 @@
+"""Ray queries that see both Mitsuba's own geometry and the trilinear isosurfaces.
+
+Mitsuba's ray tracer (Embree) never calls Python intersection code, so the
+``trilinear`` shape is invisible to ``scene.ray_intersect``. Every integrator
+of this package therefore traces rays through the two functions here:
+
+* :func:`intersect` -- nearest hit among the scene's geometry and every
+  trilinear shape, as one ``mi.SurfaceInteraction3f`` (plus a mask of the
+  lanes whose winner is an isosurface);
+* :func:`ray_test` -- shadow-ray occlusion against both.
+
+The trilinear shapes of a scene are a Python list; each shape adds its own
+kernel to the traced program (a Python loop over the shapes at trace time).
+
+This module also holds the helpers the integrators share: property parsing
+with clear errors and the power-heuristic MIS weight.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+
+# --------------------------------------------------------------------------
+# Scene queries
+# --------------------------------------------------------------------------
+
+
+def iso_shapes(scene: mi.Scene) -> list:
+    """Return the trilinear shapes of ``scene`` (Python objects, maybe none)."""
+    # Imported at call time: the shape module is re-imported per variant.
+    from .. import shape as shape_mod
+
+    return list(shape_mod.iso_shapes(scene))
+
+
+def intersect(
+    scene: mi.Scene,
+    shapes: list,
+    ray: mi.Ray3f,
+    active: mi.Bool = True,
+    coherent: bool = False,
+) -> tuple[mi.SurfaceInteraction3f, mi.Bool]:
+    """Nearest surface interaction along ``ray`` over the scene and ``shapes``.
+
+    The scene's own geometry is intersected first; its hit distance becomes
+    ``maxt`` for the first trilinear shape, whose hit (if nearer) shortens it
+    for the next one, and so on, so every shape stops marching at the
+    nearest surface found so far. Ties go to the earlier candidate (scene,
+    then shapes in list order). Only the winner of each lane builds its full
+    interaction: the scene for lanes it wins or where nothing is hit (so that
+    misses carry the usual ``wi``/``t = inf`` that environment emitters
+    expect), the winning trilinear shape elsewhere.
+
+    Returns ``(si, on_iso)``: ``on_iso`` marks lanes whose hit lies on an
+    isosurface; there ``si.prim_index`` is the hit cell's flat index and
+    ``si.shape`` the trilinear shape.
+    """
+    active = mi.Bool(active)
+    pi = scene.ray_intersect_preliminary(ray, coherent=coherent, active=active)
+    if not shapes:
+        si = pi.compute_surface_interaction(ray, mi.RayFlags.All, active)
+        return si, mi.Bool(False)
+
+    # Nearest-so-far distance, used as maxt of the following queries.
+    ray_near = mi.Ray3f(ray)
+    ray_near.maxt = dr.select(active & pi.is_valid(), pi.t, ray.maxt)
+    winner = mi.UInt32(0)  # 0: scene (or miss), k + 1: shapes[k]
+    hits = []
+    for k, shape in enumerate(shapes):
+        hit = shape.intersect_preliminary(ray_near, active)
+        nearer = active & hit.is_valid() & (hit.t < ray_near.maxt)
+        ray_near.maxt = dr.select(nearer, hit.t, ray_near.maxt)
+        winner = dr.select(nearer, k + 1, winner)
+        hits.append(hit)
+
+    scene_wins = active & (winner == 0)
+    si = pi.compute_surface_interaction(ray, mi.RayFlags.All, scene_wins)
+    for k, (shape, hit) in enumerate(zip(shapes, hits)):
+        won = active & (winner == k + 1)
+        si_iso = shape.compute_interaction(ray, hit, won)
+        si = dr.select(won, si_iso, si)
+    return si, active & (winner != 0)
+
+
+def ray_test(scene: mi.Scene, shapes: list, ray: mi.Ray3f, active: mi.Bool = True) -> mi.Bool:
+    """Is anything (scene geometry or an isosurface) hit with ``0 <= t <= ray.maxt``?
+
+    Shapes are only queried on lanes that are still unoccluded.
+    """
+    active = mi.Bool(active)
+    occluded = scene.ray_test(ray, active)
+    for shape in shapes:
+        occluded |= shape.ray_test(ray, active & ~occluded)
+    return active & occluded
+
+
+def skip_area_emitters(
+    scene: mi.Scene,
+    shapes: list,
+    ray: mi.Ray3f,
+    si: mi.SurfaceInteraction3f,
+    on_iso: mi.Bool,
+    active: mi.Bool,
+) -> tuple[mi.SurfaceInteraction3f, mi.Bool]:
+    """Continue ``ray`` through every area emitter it hits (for ``hide_emitters``).
+
+    ``si``/``on_iso`` are the ray's first interaction; returns the first
+    interaction that is not on an area emitter (or a miss).
+    """
+    return _skip_area_emitters(scene, shapes, ray, si, on_iso, mi.Bool(active))
+
+
+@dr.syntax
+def _skip_area_emitters(scene, shapes, ray, si, on_iso, active):
+    ray = mi.Ray3f(ray)
+    skipping = active & si.is_valid() & (si.shape.emitter() != None)  # noqa: E711
+    while skipping:
+        ray = si.spawn_ray(ray.d)
+        si, on_iso = intersect(scene, shapes, ray, skipping)
+        skipping &= si.is_valid() & (si.shape.emitter() != None)  # noqa: E711
+    return si, on_iso
+
+
+def spawn_shadow_ray(si: mi.SurfaceInteraction3f, ds: mi.DirectionSample3f) -> mi.Ray3f:
+    """Shadow ray from ``si`` towards an emitter sample, as Mitsuba builds it."""
+    return si.spawn_ray_to(ds.p)
+
+
+# --------------------------------------------------------------------------
+# Shared helpers
+# --------------------------------------------------------------------------
+
+
+def check_variant(plugin: str) -> None:
+    """Refuse polarized variants (the integrators do not track Mueller matrices)."""
+    if mi.is_polarized:
+        raise ValueError(
+            f"{plugin}: polarized variant {mi.variant()!r} is not supported; "
+            "use an rgb, spectral or mono variant"
+        )
+
+
+def mis_weight(pdf_a, pdf_b):
+    """Power heuristic (exponent 2) weight of technique ``a``; 0 where undefined."""
+    a2 = dr.square(pdf_a)
+    w = a2 / (a2 + dr.square(pdf_b))
+    return dr.select(dr.isfinite(w), w, 0.0)
+
+
+class PropertyReader:
+    """Reads plugin properties with messages that name the plugin and property.
+
+    Call :meth:`finish` at the end of the constructor: it rejects properties
+    the plugin does not know (typos would otherwise be silently ignored).
+    """
+
+    def __init__(self, plugin: str, props: mi.Properties):
+        self.plugin = plugin
+        self.props = props
+        self.known: set[str] = set()
+
+    def _raw(self, name, default):
+        self.known.add(name)
+        if name not in self.props:
+            return default
+        try:
+            return self.props[name]
+        except Exception as exc:  # pragma: no cover - unusual property types
+            raise ValueError(f"{self.plugin}: cannot read property {name!r} ({exc})") from None
+
+    def has(self, name: str) -> bool:
+        return name in self.props
+
+    def int(self, name: str, default: int, minimum: int | None = None) -> int:
+        value = self._raw(name, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value:
+            raise ValueError(f"{self.plugin}: {name!r} must be an integer, got {value!r}")
+        value = int(value)
+        if minimum is not None and value < minimum:
+            raise ValueError(f"{self.plugin}: {name!r} must be >= {minimum}, got {value}")
+        return value
+
+    def bool(self, name: str, default: bool) -> bool:
+        value = self._raw(name, default)
+        if not isinstance(value, bool):
+            raise ValueError(f"{self.plugin}: {name!r} must be a boolean, got {value!r}")
+        return value
+
+    def string(self, name: str, default: str) -> str:
+        value = self._raw(name, default)
+        if not isinstance(value, str):
+            raise ValueError(f"{self.plugin}: {name!r} must be a string, got {value!r}")
+        return value
+
+    def finish(self) -> None:
+        """Raise ``ValueError`` for properties that were never read (typos)."""
+        unknown = sorted(self.props.unqueried())
+        if unknown:
+            raise ValueError(
+                f"{self.plugin}: unknown parameter(s) {', '.join(repr(n) for n in unknown)}; "
+                f"known: {', '.join(sorted(self.known))} (and Mitsuba's block_size, timeout)"
+            )
