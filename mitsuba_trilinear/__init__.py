@@ -29,6 +29,7 @@ def register(variant: str | None = None) -> str:
 
 register()
 
+from . import data  # noqa: E402
 from .volume import Volume, load_volume  # noqa: E402
 from .isosurface import Hits, Isosurface, intersect_rays  # noqa: E402
 from .scene import load_dict, load_file, render  # noqa: E402

@@ -19,10 +19,12 @@ BLOB_CENTRES = {
 }
 
 #: Iso values at which the paper's figures show each arrangement at sharpness 8.
-#: Cube: separate blobs; joined along the edges (edge midpoints reach 0.27);
-#: a frame with holes in the faces (face centres 0.073). Tetrahedron: separate;
-#: a frame with open faces (edge midpoints 0.29, face centres 0.225); one body.
-BLOB_ISO_VALUES = {"cube": (0.6, 0.22, 0.1), "tetrahedron": (0.6, 0.25, 0.15)}
+#: Cube: separate blobs; thin necks along the edges (edge midpoints reach
+#: 0.27, face centres only 0.073, so the faces stay open); a thick frame.
+#: Tetrahedron: separate; a frame with small open faces (edge midpoints 0.29,
+#: face centres 0.225); one body. All surfaces stay inside [-1, 1]^3 (a blob
+#: alone reaches radius 0.49 at iso 0.15), so none is cut by the grid box.
+BLOB_ISO_VALUES = {"cube": (0.6, 0.25, 0.15), "tetrahedron": (0.6, 0.25, 0.15)}
 
 
 def _grid(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

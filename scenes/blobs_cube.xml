@@ -5,9 +5,9 @@
 
   The volume data/blobs_cube.npy (64^3 float32, [z, y, x]) is
   mitsuba_trilinear.data.blobs("cube", 64): it samples the blob function on
-  [-1, 1]^3, so the grid box is placed there. Paper iso values: 0.6, 0.22, 0.1.
+  [-1, 1]^3, so the grid box is placed there. Paper iso values: 0.6, 0.25, 0.15.
 
-  mitsuba-trilinear render scenes/blobs_cube.xml -o out/blobs_cube.exr -D iso=0.22
+  mitsuba-trilinear render scenes/blobs_cube.xml -o out/blobs_cube.exr -D iso=0.25
 -->
 <scene version="3.0.0">
     <default name="iso" value="0.6"/>

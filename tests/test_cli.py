@@ -196,7 +196,7 @@ def test_demo_writes_every_paper_image(tmp_path, capsys):
         assert str(out / f"{stem}.exr") in stdout
     header = image.read_exr_header(out / "blobs_tetrahedron_iso0.25.exr")
     assert header["iso"] == "0.25" and header["spp"] == "1" and header["normals"] == "smooth"
-    assert image.read_exr(out / "blobs_cube_iso0.1.exr")["R"].shape == (12, 12)
+    assert image.read_exr(out / "blobs_cube_iso0.15.exr")["R"].shape == (12, 12)
     # the three iso values give three different images
     reds = [image.read_exr(out / f"blobs_cube_iso{iso:g}.exr")["R"] for iso in data.BLOB_ISO_VALUES["cube"]]
     assert np.abs(reds[0] - reds[1]).max() > 1e-3 and np.abs(reds[1] - reds[2]).max() > 1e-3
