@@ -139,3 +139,21 @@ def test_shape_errors(params, message):
               for k, v in params.items()}
     with pytest.raises(Exception, match=message):
         mi.load_dict({"type": "trilinear", **params})
+
+
+def test_set_iso_rerenders_without_reload_or_recompile():
+    from mitsuba_trilinear import demo
+
+    scene = mt.load_dict(demo.paper_scene("cube", 0.6, res=32, spp=2))
+    (shape,) = iso_shapes(scene)
+    mt.render(scene, spp=2)
+    shape.set_iso(0.25)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        changed = np.array(mt.render(scene, spp=2))
+        history = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert history and all(k["cache_hit"] for k in history), "a new iso value must reuse the compiled kernels"
+    fresh = np.array(mt.render(mt.load_dict(demo.paper_scene("cube", 0.25, res=32, spp=2)), spp=2))
+    np.testing.assert_allclose(changed, fresh, atol=1e-5)
