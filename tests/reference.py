@@ -152,23 +152,23 @@ class Reference:
             idx[self.cross_ray[first]] = np.nonzero(first)[0]
         return idx
 
+    def _at_first(self, per_crossing: np.ndarray, fill: float) -> np.ndarray:
+        """(N,) ``per_crossing`` at each ray's first crossing, ``fill`` where none."""
+        idx = self._first_index()
+        out = np.full(self.n_rays, fill)
+        ok = idx >= 0
+        out[ok] = per_crossing[idx[ok]]
+        return out
+
     @property
     def t_first(self) -> np.ndarray:
         """(N,) t of each ray's first crossing, inf where none."""
-        idx = self._first_index()
-        out = np.full(self.n_rays, np.inf)
-        ok = idx >= 0
-        out[ok] = self.cross_t[idx[ok]]
-        return out
+        return self._at_first(self.cross_t, np.inf)
 
     @property
     def slope_first(self) -> np.ndarray:
         """(N,) df/dt at the first crossing, per unit t (nan where none)."""
-        idx = self._first_index()
-        out = np.full(self.n_rays, np.nan)
-        ok = idx >= 0
-        out[ok] = self.cross_slope[idx[ok]]
-        return out
+        return self._at_first(self.cross_slope, np.nan)
 
     @property
     def slope_first_cells(self) -> np.ndarray:
@@ -178,11 +178,8 @@ class Reference:
 
     @property
     def cell_first(self) -> np.ndarray:
-        idx = self._first_index()
-        out = np.full(self.n_rays, -1, dtype=np.int64)
-        ok = idx >= 0
-        out[ok] = self.cross_cell[idx[ok]]
-        return out
+        """(N,) flat cell index of the first crossing, -1 where none."""
+        return self._at_first(self.cross_cell, -1).astype(np.int64)
 
     def t_nth(self, n: int) -> np.ndarray:
         """(N,) t of each ray's n-th crossing (n = 0 is the first), inf where there are fewer."""
