@@ -144,7 +144,8 @@ def run_demo(
     ``shape.set_iso``; ``report(line)`` hears about every finished image.
     """
     from .image import film_channels, write_outputs
-    from .scene import load_dict, render, render_metadata, scene_iso_shapes
+    from .scene import load_dict, render, render_metadata
+    from .shape import iso_shapes
 
     out = Path(out)
     written = []
@@ -153,7 +154,7 @@ def run_demo(
         if arrangement not in scenes:
             scenes[arrangement] = load_dict(paper_scene(arrangement, iso, res=res, spp=spp))
         scene = scenes[arrangement]
-        (shape,) = scene_iso_shapes(scene)
+        (shape,) = iso_shapes(scene)
         shape.set_iso(iso)
         start = time.perf_counter()
         render(scene)

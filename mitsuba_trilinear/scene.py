@@ -31,6 +31,8 @@ from typing import Any, Mapping
 import drjit as dr
 import mitsuba as mi
 
+from .shape import iso_shapes
+
 #: Built-in integrators and the isosurface-aware integrator that replaces each.
 ISO_REPLACEMENTS = {"path": "iso_path", "direct": "iso_direct", "aov": "iso_aov"}
 
@@ -446,13 +448,6 @@ def load_dict(d: Mapping, **kwargs) -> mi.Scene:
 # --------------------------------------------------------------------------
 
 
-def scene_iso_shapes(scene: mi.Scene) -> list:
-    """The trilinear shapes of a loaded scene."""
-    from . import shape as shape_mod
-
-    return list(shape_mod.iso_shapes(scene))
-
-
 def integrator_name(integrator) -> str:
     """Plugin name of one of this package's integrators, else Mitsuba's class name."""
     if integrator is None:
@@ -476,7 +471,7 @@ def iso_metadata(scene: mi.Scene) -> dict[str, str]:
     ``iso``, ``method``, ``normals`` and ``inside`` are comma-separated, one
     entry per shape; ``iso_shapes`` names the shapes. Empty without shapes.
     """
-    shapes = scene_iso_shapes(scene)
+    shapes = iso_shapes(scene)
     if not shapes:
         return {}
 
@@ -512,7 +507,7 @@ def check_renderable(scene: mi.Scene) -> None:
     """Raise :class:`IsoIntegratorError` if trilinear shapes meet an integrator that cannot see them."""
     if not isinstance(scene, mi.Scene):
         raise TypeError(f"scene: expected a mitsuba Scene, got {type(scene).__name__}")
-    if not scene_iso_shapes(scene):
+    if not iso_shapes(scene):
         return
     integrator = scene.integrator()
     if integrator is None or not _is_ours(integrator):

@@ -28,6 +28,7 @@ import mitsuba_trilinear as mt
 from mitsuba_trilinear import data
 from mitsuba_trilinear.integrators import common
 from mitsuba_trilinear.integrators.iso_aov import AOV_TYPES, parse_aovs
+from mitsuba_trilinear.shape import iso_shapes
 from reference import reference_crossings
 
 T = mi.ScalarTransform4f
@@ -467,7 +468,7 @@ def test_spawned_rays_do_not_rehit_their_isosurface():
     """Secondary rays from hits on a sphere-like isosurface: no hit at t ~ 0."""
     vol = _sphere_volume()
     scene = mi.load_dict({"type": "scene", "s": _trilinear(vol, 0.0, {"type": "diffuse"})})
-    shapes = common.iso_shapes(scene)
+    shapes = iso_shapes(scene)
     assert len(shapes) == 1
     rng = np.random.default_rng(5)
     n = 4000
@@ -544,7 +545,7 @@ def test_two_isosurfaces_combine_by_nearest_hit(blobs48):
 
     both = stage(parts)
     only_a, only_b = stage({"a": parts["a"]}), stage({"b": parts["b"]})
-    assert len(common.iso_shapes(both)) == 2
+    assert len(iso_shapes(both)) == 2
     aovs = "dd:depth,cc:cell,aa:albedo,ss:shape_index"
     # spp=1: each pixel is one camera ray, the same ray in every scene.
     r, ra, rb = (_aov(s, aovs, spp=1, seed=4) for s in (both, only_a, only_b))

@@ -15,6 +15,7 @@ mt = pytest.importorskip("mitsuba_trilinear")
 from mitsuba_trilinear import data, demo  # noqa: E402
 from mitsuba_trilinear import scene as msc  # noqa: E402
 from mitsuba_trilinear.image import film_channels  # noqa: E402
+from mitsuba_trilinear.shape import iso_shapes  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
@@ -213,7 +214,7 @@ def test_load_file_without_integrator_gets_iso_path(xml_scene, tmp_path, monkeyp
     monkeypatch.chdir(tmp_path.parent)  # the volume path is relative to the scene file, not the cwd
     scene = mt.load_file(path)
     assert _integrator_plugin(scene) == "iso_path"
-    (shape,) = msc.scene_iso_shapes(scene)
+    (shape,) = iso_shapes(scene)
     assert shape.iso == pytest.approx(0.4)
 
 
@@ -225,9 +226,9 @@ def test_load_file_leaves_the_file_resolver_as_it_was(xml_scene):
 
 def test_load_file_parameters_and_defaults(xml_scene):
     path = xml_scene()
-    (shape,) = msc.scene_iso_shapes(mt.load_file(path, iso="0.25"))
+    (shape,) = iso_shapes(mt.load_file(path, iso="0.25"))
     assert shape.iso == pytest.approx(0.25)
-    (shape,) = msc.scene_iso_shapes(mt.load_file(path, iso=0.3))
+    (shape,) = iso_shapes(mt.load_file(path, iso=0.3))
     assert shape.iso == pytest.approx(0.3)
     with pytest.raises(RuntimeError, match=r"(?s)unused parameters.*nope"):
         mt.load_file(path, nope="1")
@@ -283,7 +284,7 @@ def test_load_file_sees_trilinear_shape_in_included_file(tmp_path):
     with pytest.warns(msc.IntegratorSubstitution):
         scene = mt.load_file(main)
     assert _integrator_plugin(scene) == "iso_path"
-    assert len(msc.scene_iso_shapes(scene)) == 1
+    assert len(iso_shapes(scene)) == 1
 
 
 def test_load_file_errors_name_the_file_and_line(xml_scene, tmp_path):

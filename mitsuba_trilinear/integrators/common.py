@@ -27,14 +27,6 @@ import mitsuba as mi
 # --------------------------------------------------------------------------
 
 
-def iso_shapes(scene: mi.Scene) -> list:
-    """Return the trilinear shapes of ``scene`` (Python objects, maybe none)."""
-    # Imported at call time: the shape module is re-imported per variant.
-    from .. import shape as shape_mod
-
-    return list(shape_mod.iso_shapes(scene))
-
-
 def intersect(
     scene: mi.Scene,
     shapes: list,

@@ -8,6 +8,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import common
+from ..shape import iso_shapes
 
 #: AOV type -> channel suffixes, in output order.
 AOV_TYPES: dict[str, tuple[str, ...]] = {
@@ -195,7 +196,7 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
         return color, color_valid, channels
 
     def _surface_aovs(self, scene, ray, active) -> list:
-        shapes = common.iso_shapes(scene)
+        shapes = iso_shapes(scene)
         si, on_iso = common.intersect(scene, shapes, mi.Ray3f(ray), active, coherent=True)
         valid = active & si.is_valid()
         si[~valid] = dr.zeros(mi.SurfaceInteraction3f)

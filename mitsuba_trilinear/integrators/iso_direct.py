@@ -6,6 +6,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import common
+from ..shape import iso_shapes
 
 
 class IsoDirectIntegrator(mi.SamplingIntegrator):
@@ -91,7 +92,7 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
 
     @dr.syntax
     def sample(self, scene, sampler, ray, medium=None, active=True):
-        shapes = common.iso_shapes(scene)
+        shapes = iso_shapes(scene)
         bsdf_ctx = mi.BSDFContext()
         frac_em, frac_bsdf = self.frac_em, self.frac_bsdf
         weight_em, weight_bsdf = self.weight_em, self.weight_bsdf

@@ -6,6 +6,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import common
+from ..shape import iso_shapes
 
 #: ``max_depth = -1`` (unbounded) as the unsigned depth limit used in the loop.
 _UNBOUNDED = 2**32 - 1
@@ -83,7 +84,7 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
         if dr.hint(self.max_depth == 0, mode="scalar"):
             return mi.Spectrum(0.0), mi.Bool(False), []
 
-        shapes = common.iso_shapes(scene)
+        shapes = iso_shapes(scene)
         bsdf_ctx = mi.BSDFContext()
         max_depth = self.max_depth
         rr_depth = self.rr_depth
