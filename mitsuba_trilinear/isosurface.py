@@ -14,11 +14,11 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import accel, kernel
+from . import accel, kernel, solvers
 from .volume import Volume, as_volume, validate_iso
 
-#: Intersection methods selectable with ``method=``.
-METHODS = ("interval",)
+#: Intersection methods selectable with ``method=`` and their default options.
+METHODS = {name: dict(defaults) for name, (_, defaults) in solvers.METHODS.items()}
 NORMALS = ("analytic", "smooth")
 
 
@@ -49,31 +49,6 @@ class Hits:
     def hit(self) -> np.ndarray:
         """(N,) bool: which rays hit."""
         return np.isfinite(self.t)
-
-
-def _check_options(method: str, options: dict) -> dict:
-    if method not in METHODS:
-        raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
-    known = {"depth", "tol", "normals"}
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise TypeError(
-            f"unknown option(s) {', '.join(unknown)} for method {method!r}; expected {', '.join(sorted(known))}"
-        )
-    depth = options.get("depth", kernel.DEFAULT_DEPTH)
-    if isinstance(depth, bool) or int(depth) != depth or not 1 <= int(depth) <= kernel.MAX_DEPTH:
-        raise ValueError(f"depth: expected an integer in [1, {kernel.MAX_DEPTH}], got {depth!r}")
-    tol = options.get("tol", 0.0)
-    try:
-        tol = float(tol)
-    except (TypeError, ValueError):
-        raise ValueError(f"tol: expected a number of cells >= 0, got {tol!r}") from None
-    if not (np.isfinite(tol) and tol >= 0):
-        raise ValueError(f"tol: expected a finite number of cells >= 0, got {tol!r}")
-    normals = options.get("normals", "analytic")
-    if normals not in NORMALS:
-        raise ValueError(f"normals: expected one of {', '.join(NORMALS)}, got {normals!r}")
-    return {"depth": int(depth), "tol": tol, "normals": normals}
 
 
 def _rays(name: str, array) -> np.ndarray:
@@ -113,12 +88,14 @@ class Isosurface:
     offset : (ox, oy, oz)
         World position of sample ``[0, 0, 0]``.
     method : str
-        Intersection method; ``"interval"`` (interval bisection on t).
-    depth : int, optional
-        Maximum bisection depth per cell segment (default 14).
-    tol : float, optional
-        Stop bisecting below this sub-segment length in cells (default 0:
-        depth only).
+        Per-cell root finder (see :mod:`mitsuba_trilinear.solvers`):
+        ``"interval"`` (ours, default; options ``depth`` = maximum bisection
+        depth per cell segment, default 14, and ``tol`` = stop below this
+        sub-segment length in cells, default 0), ``"marmitt"`` and
+        ``"neubauer"`` (option ``iterations`` of linear interpolation, default
+        3), ``"analytic"`` (closed-form cubic roots), ``"march"`` (options
+        ``step`` in cells, default 0.5, and ``refine`` bisection iterations,
+        default 10). Only ``interval`` guarantees the first crossing.
     normals : {"analytic", "smooth"}, optional
         Gradient of the interpolant itself, or trilinear interpolation of
         per-sample central differences.
@@ -138,16 +115,25 @@ class Isosurface:
         ):
             raise ValueError("spacing/offset: a Volume carries its own; do not pass them as well")
         self.volume = as_volume(values, spacing, offset)
+        normals = options.pop("normals", "analytic")
+        if normals not in NORMALS:
+            raise ValueError(f"normals: expected one of {', '.join(NORMALS)}, got {normals!r}")
         self.method = method
-        self.options = _check_options(method, options)
-        self._cell_min, self._cell_max = accel.cell_ranges(self.volume.values)
+        self.solver = solvers.make_solver(method, **options)
+        self.options = {**self.solver.options, "normals": normals}
+        # The kernel works on float32 samples centred on the data's mid-range:
+        # differences stay resolved even for values like 1e6 +- 1e-2, and a new
+        # iso value does not touch the samples.
+        values = self.volume.values
+        finite = values[np.isfinite(values)]
+        self._centre = float(0.5 * (finite.min() + finite.max())) if finite.size else 0.0
+        centred = (values - values.dtype.type(self._centre)).astype(np.float32)
+        self._cell_min, self._cell_max = accel.cell_ranges(centred)
         self._iso = validate_iso(iso)
         gradients = None
         if self.options["normals"] == "smooth":
-            gradients = accel.vertex_gradients(self.volume.values)
-        self.grid = kernel.make_grid(
-            self.volume.values, self._occupancy(self._iso), self._iso, gradients
-        )
+            gradients = accel.vertex_gradients(values)
+        self.grid = kernel.make_grid(centred, self._occupancy(self._iso), self._kernel_iso(self._iso), gradients)
 
     # -- iso value ---------------------------------------------------------
     @property
@@ -159,10 +145,16 @@ class Isosurface:
         iso = validate_iso(iso)
         self._iso = iso
         self.grid.bits = mi.UInt32(self._occupancy(iso))
-        self.grid.iso = dr.opaque(mi.Float, iso, 1)
+        self.grid.iso = dr.opaque(mi.Float, self._kernel_iso(iso), 1)
+
+    def _kernel_iso(self, iso: float) -> float:
+        """The iso value in the samples' precision, centred by the same arithmetic as
+        the samples (so a sample equal to the iso value stays equal), as float32."""
+        dtype = self.volume.values.dtype.type
+        return float(np.float32(dtype(iso) - dtype(self._centre)))
 
     def _occupancy(self, iso: float) -> np.ndarray:
-        return accel.occupancy_bits(self._cell_min, self._cell_max, iso)
+        return accel.occupancy_bits(self._cell_min, self._cell_max, self._kernel_iso(iso))
 
     @property
     def memory_bytes(self) -> int:
@@ -176,8 +168,7 @@ class Isosurface:
     def intersect_grid(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True) -> kernel.GridHit:
         """Kernel call on grid-space rays (see :func:`kernel.intersect_grid`)."""
         return kernel.intersect_grid(
-            self.grid, o, d, mi.Float(tmin), mi.Float(tmax), mi.Bool(active),
-            depth=self.options["depth"], tol=self.options["tol"],
+            self.grid, o, d, mi.Float(tmin), mi.Float(tmax), mi.Bool(active), self.solver
         )
 
     def grid_gradient(self, hit: kernel.GridHit, active=True) -> mi.Vector3f:

@@ -15,13 +15,12 @@ Method (per ray, one flat symbolic loop):
 2. Walk the cells with a 3-D DDA. A cell whose occupancy bit is off (its
    corners do not bracket the iso value) is skipped.
 3. In an occupied cell the field along the ray is a cubic in the segment
-   parameter ``s`` in ``[0, 1]``. Its Bernstein coefficients are blossom
-   values of the (multi-affine) trilinear interpolant at the segment's end
-   points, and they bound the cubic on the segment (convex hull property).
-   A stack-free depth-first bisection over dyadic sub-segments ``(depth,
-   index)`` keeps the leftmost sub-segment whose bound contains zero, drops
-   the others, and at the leaf depth accepts a sign change between the leaf's
-   end values, refined by one secant step.
+   parameter ``s`` in ``[0, 1]``; a solver (:mod:`mitsuba_trilinear.solvers`)
+   searches it, one step per loop iteration. The default, interval
+   bisection, bounds the cubic by its Bernstein coefficients (blossom values
+   of the multi-affine interpolant at the segment's end points), keeps the
+   leftmost sub-segment whose bound contains zero, and accepts a sign change
+   at the leaf depth, refined by a secant step.
 
 Watertightness: a cell's exit point is snapped onto the face it leaves through
 and becomes the next cell's entry point bit for bit; trilinear evaluation is
@@ -39,10 +38,9 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-#: Default bisection depth: leaves of 2^-14 of a cell segment, refined by a
-#: secant step, reach float32 resolution of t.
-DEFAULT_DEPTH = 14
-MAX_DEPTH = 22  # dyadic indices must stay exact in float32
+from .solvers import DEFAULT_DEPTH, MAX_DEPTH, IntervalSolver, Segment, Solver, bernstein_coefficients, lerp
+
+__all__ = ["DEFAULT_DEPTH", "MAX_DEPTH", "GridData", "GridHit", "intersect_grid"]
 
 
 class GridHit:
@@ -80,11 +78,6 @@ class GridData:
     gradients: mi.Float | None = None
 
 
-def _lerp(a, b, t):
-    # Exact at t = 0 and t = 1, which the face snapping relies on.
-    return dr.fma(b, t, dr.fma(-a, t, a))
-
-
 def _gather_corners(grid: GridData, cell: mi.Vector3i, active) -> list:
     """The 8 corner samples minus iso, ordered by bits (x | y << 1 | z << 2)."""
     nx, ny, _ = grid.res
@@ -97,47 +90,16 @@ def _gather_corners(grid: GridData, cell: mi.Vector3i, active) -> list:
     return corners
 
 
-def _blossom_box(c: list, a: mi.Vector3f, b: mi.Vector3f) -> dict:
-    """Trilinear values at the 8 mixed points ``(a|b).x, (a|b).y, (a|b).z``.
-
-    Key ``(X, Y, Z)`` with 0 = coordinate from ``a``, 1 = from ``b``. The
-    evaluation order (x, y, z) is that of a plain trilinear lookup, so
-    ``[0,0,0]`` and ``[1,1,1]`` are bit-identical to evaluating at ``a``/``b``.
-    """
-    ex = {}
-    for X, u in ((0, a.x), (1, b.x)):
-        for y in (0, 1):
-            for z in (0, 1):
-                ex[X, y, z] = _lerp(c[(y << 1) | (z << 2)], c[1 | (y << 1) | (z << 2)], u)
-    exy = {}
-    for X in (0, 1):
-        for Y, v in ((0, a.y), (1, b.y)):
-            for z in (0, 1):
-                exy[X, Y, z] = _lerp(ex[X, 0, z], ex[X, 1, z], v)
-    out = {}
-    for X in (0, 1):
-        for Y in (0, 1):
-            for Z, w in ((0, a.z), (1, b.z)):
-                out[X, Y, Z] = _lerp(exy[X, Y, 0], exy[X, Y, 1], w)
-    return out
+def _cell_of(grid: GridData, p: mi.Point3f) -> mi.Vector3i:
+    nx, ny, nz = grid.res
+    return dr.clip(mi.Vector3i(dr.floor(p)), 0, mi.Vector3i(nx - 2, ny - 2, nz - 2))
 
 
-def bernstein_coefficients(c: list, a: mi.Vector3f, b: mi.Vector3f):
-    """Bernstein coefficients of the cubic ``f(lerp(a, b, s))``, s in [0, 1].
-
-    They are the blossom values of the multi-affine interpolant: ``b0 =
-    f(a)``, ``b3 = f(b)``, and ``b1``/``b2`` average the three points that take
-    one/two coordinates from ``b``.
-    """
-    m = _blossom_box(c, a, b)
-    b1 = (m[1, 0, 0] + m[0, 1, 0] + m[0, 0, 1]) * (1.0 / 3.0)
-    b2 = (m[0, 1, 1] + m[1, 0, 1] + m[1, 1, 0]) * (1.0 / 3.0)
-    return m[0, 0, 0], b1, b2, m[1, 1, 1]
-
-
-def _pow2_neg(d: mi.UInt32) -> mi.Float:
-    """Exactly 2^-d for 0 <= d < 127, built from the float's exponent bits."""
-    return dr.reinterpret_array(mi.Float, (mi.UInt32(127) - d) << 23)
+def field_at(grid: GridData, p: mi.Point3f, active) -> mi.Float:
+    """Trilinear interpolant minus iso at grid-space points ``p`` (clamped to the box)."""
+    cell = _cell_of(grid, p)
+    u = dr.clip(p - mi.Vector3f(cell), 0.0, 1.0)
+    return bernstein_coefficients(_gather_corners(grid, cell, active), u, u)[0]
 
 
 def clip_to_box(res, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float, tmax: mi.Float):
@@ -167,8 +129,7 @@ def intersect_grid(
     tmin: mi.Float,
     tmax: mi.Float,
     active: mi.Bool,
-    depth: int = DEFAULT_DEPTH,
-    tol: float = 0.0,
+    solver: Solver | None = None,
 ) -> GridHit:
     """First crossing of the iso value along ``o + t d`` (grid space), ``t`` in ``[tmin, tmax]``.
 
@@ -178,10 +139,11 @@ def intersect_grid(
     o, d : ray origin and direction in grid space (``d`` need not be unit length).
     tmin, tmax : accepted ray-parameter range.
     active : lanes to trace.
-    depth : maximum bisection depth per cell segment (1 .. 22).
-    tol : if > 0, stop bisecting once a sub-segment is shorter than ``tol``
-        cells (never deeper than ``depth``).
+    solver : per-cell root finder (:mod:`mitsuba_trilinear.solvers`);
+        default interval bisection at depth 14.
     """
+    if solver is None:
+        solver = IntervalSolver()
     nx, ny, nz = grid.res
     cell_max = mi.Vector3i(nx - 2, ny - 2, nz - 2)
 
@@ -191,6 +153,7 @@ def intersect_grid(
     t_enter = dr.select(active, t_enter, 0.0)
     t_span = dr.select(active, t_exit - t_enter, 0.0)
     p0 = dr.select(active, dr.fma(d, t_enter, o), 0.0)
+    speed = dr.norm(d)
 
     positive = d > 0
     inv_d = dr.rcp(d)  # unused on axes with d == 0 (their boundary is at +inf)
@@ -199,7 +162,10 @@ def intersect_grid(
     exit_face = dr.select(positive, mi.Vector3f(1.0), mi.Vector3f(0.0))
     entry_face = dr.select(positive, mi.Vector3f(0.0), mi.Vector3f(1.0))
 
-    cell = dr.clip(mi.Vector3i(dr.floor(p0)), 0, cell_max)
+    def field(t):  # for solvers that sample the volume along the ray
+        return field_at(grid, dr.fma(d, t, p0), active)
+
+    cell = _cell_of(grid, p0)
     u_in = dr.clip(p0 - mi.Vector3f(cell), 0.0, 1.0)
     t_in = mi.Float(0.0)
 
@@ -208,14 +174,13 @@ def intersect_grid(
     t_out = mi.Float(0.0)
     c0, c1, c2, c3 = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
     c4, c5, c6, c7 = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
-    level = mi.UInt32(0)  # bisection node: depth ...
-    index = mi.UInt32(0)  # ... and position 0 <= index < 2^level
-    leaf = mi.UInt32(depth)
+    b0, b1, b2, b3 = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
+    state = solver.initial_state()
     entering = mi.Bool(True)  # set up the current cell before searching it
+    searched_last = mi.Bool(False)  # was the previous cell along the ray searched?
     found = mi.Bool(False)
     hit_t = mi.Float(dr.inf)
-    hit_cell = mi.UInt32(0)
-    hit_local = mi.Vector3f(0.0)
+    hit_s = mi.Float(0.0)
 
     while active:
         # -- Stage 2: set up the cell (segment, occupancy, corners) --------
@@ -238,48 +203,17 @@ def intersect_grid(
             corners = _gather_corners(grid, cell, active & occupied)
             c0, c1, c2, c3 = corners[0], corners[1], corners[2], corners[3]
             c4, c5, c6, c7 = corners[4], corners[5], corners[6], corners[7]
-            level = mi.UInt32(0)
-            index = mi.UInt32(0)
-            if dr.hint(tol > 0, mode="scalar"):
-                length = dr.norm(u_out - u_in)
-                need = dr.ceil(dr.log2(dr.maximum(length, 1e-30) / tol))
-                leaf = mi.UInt32(dr.clip(need, 0.0, float(depth)))
+            b0, b1, b2, b3 = bernstein_coefficients(corners, u_in, u_out)
+            seg = Segment(corners, u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
+            state = solver.begin(seg, state, ~searched_last)
+            searched_last = mi.Bool(occupied)
             entering = ~occupied  # an empty cell goes straight to the step below
 
-        # -- Stage 3: one bisection step on node (level, index) ------------
+        # -- Stage 3: one solver step in the current cell -------------------
         advance = mi.Bool(entering)
         if ~entering:
-            scale = _pow2_neg(level)
-            s_a = mi.Float(index) * scale
-            s_b = mi.Float(index + 1) * scale
-            p_a = _lerp(u_in, u_out, s_a)
-            p_b = _lerp(u_in, u_out, s_b)
-            b0, b1, b2, b3 = bernstein_coefficients([c0, c1, c2, c3, c4, c5, c6, c7], p_a, p_b)
-            lo = dr.minimum(dr.minimum(b0, b1), dr.minimum(b2, b3))
-            hi = dr.maximum(dr.maximum(b0, b1), dr.maximum(b2, b3))
-            may_cross = (lo <= 0) & (hi >= 0)
-            at_leaf = level >= leaf
-            crossing = may_cross & at_leaf & ((b0 <= 0) & (b3 >= 0) | (b0 >= 0) & (b3 <= 0))
-            descend = may_cross & ~at_leaf
-            if crossing:
-                # Secant step inside the leaf; b0 != b3 unless both are 0.
-                denom = b0 - b3
-                frac = dr.select(denom != 0, b0 / denom, 0.0)
-                s_hit = dr.fma(s_b - s_a, dr.clip(frac, 0.0, 1.0), s_a)
-                hit_t = t_enter + dr.fma(t_out - t_in, s_hit, t_in)
-                hit_local = _lerp(u_in, u_out, s_hit)
-                hit_cell = mi.UInt32((cell.z * (ny - 1) + cell.y) * (nx - 1) + cell.x)
-                found = mi.Bool(True)
-            elif descend:
-                level += 1
-                index = index << 1
-            else:
-                # Next node in depth-first order: climb past right children.
-                nxt = index + 1
-                up = dr.tzcnt(nxt)
-                advance = up >= level  # every node of this cell is done
-                level = dr.select(advance, 0, level - up)
-                index = dr.select(advance, 0, nxt >> up)
+            seg = Segment([c0, c1, c2, c3, c4, c5, c6, c7], u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
+            state, found, hit_s, hit_t, advance = solver.step(seg, state)
 
         # -- Stage 4: step the DDA to the neighbouring cell ----------------
         active &= ~found
@@ -303,9 +237,17 @@ def intersect_grid(
             active &= ~done & ~outside
             entering = mi.Bool(True)
 
+    # -- Stage 5: the hit in cell terms --------------------------------------
+    # Hits inside the current segment come from its exact end points; a march
+    # hit may lie in an earlier cell and is located from the ray instead.
+    in_segment = hit_s >= 0
+    p_hit = dr.fma(d, hit_t, p0)
+    hit_cell = dr.select(in_segment, cell, _cell_of(grid, p_hit))
+    hit_local = dr.select(in_segment, lerp(u_in, u_out, hit_s), dr.clip(p_hit - mi.Vector3f(hit_cell), 0.0, 1.0))
+    flat = mi.UInt32((hit_cell.z * (ny - 1) + hit_cell.y) * (nx - 1) + hit_cell.x)
     return GridHit(
-        dr.select(found, hit_t, dr.inf),
-        dr.select(found, hit_cell, 0),
+        dr.select(found, t_enter + hit_t, dr.inf),
+        dr.select(found, flat, 0),
         dr.select(found, hit_local, 0.0),
     )
 
@@ -324,7 +266,7 @@ def analytic_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
     u, v, w = hit.local.x, hit.local.y, hit.local.z
 
     def bilerp(c00, c10, c01, c11, s, r):
-        return _lerp(_lerp(c00, c10, s), _lerp(c01, c11, s), r)
+        return lerp(lerp(c00, c10, s), lerp(c01, c11, s), r)
 
     # Differences along one axis, interpolated over the other two.
     gx = bilerp(c[1] - c[0], c[3] - c[2], c[5] - c[4], c[7] - c[6], v, w)
@@ -354,8 +296,8 @@ def smooth_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
                 dr.gather(mi.Float, grid.gradients, index + 2, active),
             )
         )
-    ex = [_lerp(g[2 * e], g[2 * e + 1], u) for e in range(4)]
-    grad = _lerp(_lerp(ex[0], ex[1], v), _lerp(ex[2], ex[3], v), w)
+    ex = [lerp(g[2 * e], g[2 * e + 1], u) for e in range(4)]
+    grad = lerp(lerp(ex[0], ex[1], v), lerp(ex[2], ex[3], v), w)
     fallback = ~dr.all(dr.isfinite(grad)) | (dr.squared_norm(grad) == 0)
     return dr.select(fallback, analytic_gradient(grid, hit, active), grad)
 

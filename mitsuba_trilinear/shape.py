@@ -16,7 +16,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import kernel
-from .isosurface import NORMALS, Isosurface
+from .isosurface import METHODS, NORMALS, Isosurface
 from .volume import Volume, validate_iso
 
 #: What :meth:`TrilinearShape.intersect_preliminary` returns.
@@ -80,11 +80,17 @@ class TrilinearShape(mi.Mesh):
            above ``iso`` are inside, e.g. CT densities; default) or
            ``below`` (e.g. signed distances).
        * - method
-         - |string| Intersection method (``interval``).
-       * - depth
-         - |int| Maximum bisection depth per cell (default 14).
-       * - tol
-         - |float| Optional stopping length in cells (default 0: depth only).
+         - |string| Per-cell root finder: ``interval`` (default), ``marmitt``,
+           ``neubauer``, ``analytic`` or ``march`` (see
+           :mod:`mitsuba_trilinear.solvers`; only ``interval`` guarantees the
+           first crossing).
+       * - depth, tol
+         - |int|, |float| ``interval``: maximum bisection depth per cell
+           (default 14), optional stopping length in cells (default 0).
+       * - iterations
+         - |int| ``marmitt`` / ``neubauer``: linear-interpolation steps (3).
+       * - step, refine
+         - |float|, |int| ``march``: step in cells (0.5), bisection steps (10).
        * - (nested bsdf)
          - |bsdf| Material of the surface.
 
@@ -108,10 +114,9 @@ class TrilinearShape(mi.Mesh):
         if normals not in NORMALS:
             raise _param_error(shape_id, f"'normals' must be one of {', '.join(NORMALS)}, got {normals!r}")
         options = {"normals": normals}
-        if "depth" in props:
-            options["depth"] = props["depth"]
-        if "tol" in props:
-            options["tol"] = props["tol"]
+        for name in sorted({opt for defaults in METHODS.values() for opt in defaults}):
+            if name in props:
+                options[name] = props[name]
         to_world = props.get("to_world", mi.ScalarTransform4f())
         method = str(props.get("method", "interval"))
 

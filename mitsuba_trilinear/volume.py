@@ -30,7 +30,10 @@ def _as_triple(value, name: str, positive: bool) -> tuple[float, float, float]:
 
 
 def validate_values(values, source: str = "values") -> np.ndarray:
-    """Return ``values`` as a C-contiguous float32 ``[z, y, x]`` array, or raise.
+    """Return ``values`` as a C-contiguous ``[z, y, x]`` float array, or raise.
+
+    float64 and 32/64-bit integer input stays float64, everything else becomes
+    float32.
 
     ``source`` names the parameter or file in error messages.
     """
@@ -52,7 +55,10 @@ def validate_values(values, source: str = "values") -> np.ndarray:
         raise ValueError(
             f"{source}: every axis needs at least 2 samples to form a cell, got shape {arr.shape} [z, y, x]"
         )
-    return np.ascontiguousarray(arr, dtype=np.float32)
+    # float64 and wide integers keep float64, so that data with a large offset
+    # (values ~1e6 varying by 1e-2) survives until the kernel centres it.
+    wide = arr.dtype == np.float64 or (np.issubdtype(arr.dtype, np.integer) and arr.dtype.itemsize >= 4)
+    return np.ascontiguousarray(arr, dtype=np.float64 if wide else np.float32)
 
 
 def validate_iso(iso, name: str = "iso") -> float:
@@ -73,7 +79,8 @@ class Volume:
     Parameters
     ----------
     values : array_like, shape (nz, ny, nx)
-        Samples, indexed ``[z, y, x]``; at least 2 per axis. Stored as float32.
+        Samples, indexed ``[z, y, x]``; at least 2 per axis. Stored as float64
+        when given as float64 or 32/64-bit integers, else as float32.
     spacing : float or (sx, sy, sz)
         Distance between neighbouring samples along x, y, z (world units).
     offset : (ox, oy, oz)

@@ -29,7 +29,7 @@ from mitsuba_trilinear import data
 from mitsuba_trilinear.integrators import common
 from mitsuba_trilinear.integrators.iso_aov import AOV_TYPES, parse_aovs
 from mitsuba_trilinear.shape import iso_shapes
-from reference import reference_crossings
+from mitsuba_trilinear.reference import reference_crossings
 
 T = mi.ScalarTransform4f
 

@@ -67,16 +67,24 @@ def test_bad_iso(iso):
 
 def test_bad_options():
     values = np.zeros((3, 3, 3))
-    with pytest.raises(ValueError, match="method: expected one of interval, got 'newton'"):
+    with pytest.raises(ValueError, match="method: expected one of interval, marmitt, neubauer, analytic, march, got 'newton'"):
         mt.Isosurface(values, 0, method="newton")
-    with pytest.raises(TypeError, match="unknown option\\(s\\) stepsize"):
+    with pytest.raises(TypeError, match="unknown option\\(s\\) stepsize for method 'interval'; expected: depth, tol"):
         mt.Isosurface(values, 0, stepsize=1)
+    with pytest.raises(TypeError, match="unknown option\\(s\\) depth for method 'analytic'; expected: none"):
+        mt.Isosurface(values, 0, method="analytic", depth=3)
     with pytest.raises(ValueError, match="depth: expected an integer in \\[1, 22\\], got 0"):
         mt.Isosurface(values, 0, depth=0)
-    with pytest.raises(ValueError, match="tol: expected a finite number"):
+    with pytest.raises(ValueError, match="tol: expected a finite number of cells >= 0"):
         mt.Isosurface(values, 0, tol=-1)
+    with pytest.raises(ValueError, match="step: expected a finite number of cells > 0, got 0"):
+        mt.Isosurface(values, 0, method="march", step=0)
+    with pytest.raises(ValueError, match="iterations: expected an integer in \\[0, 64\\], got 1.5"):
+        mt.Isosurface(values, 0, method="neubauer", iterations=1.5)
     with pytest.raises(ValueError, match="normals: expected one of analytic, smooth"):
         mt.Isosurface(values, 0, normals="flat")
+    surf = mt.Isosurface(values, 0, method="march", step=0.25)
+    assert surf.options == {"step": 0.25, "refine": 10, "normals": "analytic"}
 
 
 def test_bad_rays():

@@ -1,7 +1,9 @@
 """Independent float64 reference for ray / trilinear-isosurface intersection.
 
-Pure numpy, no drjit, nothing shared with :mod:`mitsuba_trilinear`. It is meant
-to be slow-but-sure: every crossing of every ray is found.
+Pure numpy, no drjit, no code shared with the kernel or the rest of
+:mod:`mitsuba_trilinear` (it lives in the package so that the benchmark in
+:mod:`mitsuba_trilinear.bench` can use it). It is meant to be slow-but-sure:
+every crossing of every ray is found.
 
 Conventions
 -----------
@@ -34,7 +36,9 @@ at a boundary, or within rounding of it, is counted exactly once.
 Besides the crossings the reference reports the local extrema of ``f`` along
 each ray — interior critical points of the cubics and "kinks" at piece
 boundaries where the directional derivative changes sign — so that tests can
-recognise rays that pass within floating-point noise of tangency.
+recognise rays that pass within floating-point noise of tangency;
+:func:`near_tangent` is that test (the one definition of "float32 noise of
+tangency" used by the accuracy tests and the benchmark).
 """
 
 from __future__ import annotations
@@ -50,6 +54,13 @@ __all__ = [
     "trilinear",
     "trilinear_gradient",
     "cell_of_points",
+    "near_tangent",
+    "Tangency",
+    "field_stats",
+    "f32",
+    "iso32",
+    "ulp32",
+    "EPS32",
 ]
 
 _BISECTIONS = 60
@@ -475,3 +486,92 @@ def _chunk(v, nvec, O, D, TMIN, TMAX):
 
     return (t_enter, t_exit, f_enter, f_exit, t_bad, cross_ray, cross_t, cross_slope, cross_cell,
             ext_ray[order], ext_t[order], ext_f[order])
+
+
+# ---------------------------------------------------------------------------
+# float32 noise of tangency
+# ---------------------------------------------------------------------------
+
+#: Unit roundoff of float32.
+EPS32 = 2.0**-24
+
+
+def f32(a) -> np.ndarray:
+    """Round to float32 (what a float32 kernel sees) and return as float64."""
+    return np.asarray(a, dtype=np.float64).astype(np.float32).astype(np.float64)
+
+
+def iso32(iso) -> float:
+    """The iso value as a float32 kernel sees it."""
+    return float(np.float32(iso))
+
+
+def ulp32(x) -> np.ndarray:
+    """Spacing of float32 numbers at |x| (0 where x is not finite), as float64."""
+    x = np.abs(np.asarray(x, dtype=np.float64))
+    x = np.where(np.isfinite(x), x, 0.0)
+    return np.spacing(x.astype(np.float32)).astype(np.float64)
+
+
+@np.errstate(invalid="ignore")
+def field_stats(values, iso):
+    """``(range, vmax, G)``: value range of the finite samples, ``max(|f|, |iso|)``, and
+    an upper bound of ``|grad f|`` in cell units (largest sample differences per axis)."""
+    v = np.asarray(values, dtype=np.float64)
+    fin = v[np.isfinite(v)]
+    vrange = float(fin.max() - fin.min()) if fin.size else 1.0
+    vmax = float(max(np.abs(fin).max() if fin.size else 0.0, abs(iso)))
+    comps = []
+    for axis in range(3):
+        diff = np.abs(np.diff(v, axis=axis))
+        diff = diff[np.isfinite(diff)]
+        comps.append(diff.max() if diff.size else 0.0)
+    G = float(np.sqrt(np.sum(np.square(comps))))
+    return max(vrange, 1e-30), vmax, G
+
+
+@dataclass
+class Tangency:
+    """Result of :func:`near_tangent` (all arrays per ray)."""
+
+    excluded: np.ndarray  # bool: within float32 noise of tangency (either answer is right)
+    tau: np.ndarray  # the |f - iso| threshold used
+    noise_f: np.ndarray  # float32 noise of f itself (for root-resolution tolerances)
+    min_ext: np.ndarray  # min |f - iso| over local extrema before the second crossing
+
+
+def near_tangent(ref: Reference, values, iso) -> Tangency:
+    """Rays that come within float32 noise of touching the surface.
+
+    ``ref`` must have been computed from what the float32 kernel is given:
+    float32-rounded rays and bounds, float32 samples and ``iso32(iso)``. With
+
+    * ``range`` = max - min of the finite samples,
+    * ``G`` = an upper bound of ``|grad f|`` in cell units,
+    * ``pos`` = ``2^-24 |o_grid|`` (one rounding of the world->grid origin; dropped
+      where that conversion is exact in float32) ``+ 4 * 2^-24 * max(n)`` (a few
+      ulps of grid-sized coordinates after re-basing at the box entry),
+    * ``tau`` = ``1e-5 * range + G * pos + 2 * 2^-24 * max(|f|, |iso|)``,
+
+    a ray is excluded when a local extremum of ``f - iso`` along it (interior
+    critical point of a cell's cubic, or a kink at a face) has ``|f - iso| <
+    tau`` before its second crossing, when ``|f - iso| < tau`` at an end of the
+    clipped range, or when the first crossing lies within 4 float32 ulps of
+    ``t`` of those ends.
+    """
+    vrange, vmax, G = field_stats(values, iso)
+    og = ref.origins_grid
+    conversion_exact = np.all(f32(og) == og, axis=1)
+    pos = np.where(conversion_exact, 0.0, EPS32 * np.linalg.norm(og, axis=1)) + 4 * EPS32 * max(ref.shape)
+    tau = 1e-5 * vrange + G * pos + 2 * EPS32 * vmax
+    noise_f = 8 * EPS32 * vmax + G * pos
+
+    t_ref = ref.t_first
+    hr = np.isfinite(t_ref)
+    min_ext = ref.min_extremum(np.minimum(ref.t_nth(1), ref.t_exit))
+    with np.errstate(invalid="ignore"):
+        near_end = (np.abs(ref.f_enter) < tau) | ((np.abs(ref.f_exit) < tau) & (ref.n_crossings <= 1))
+        near_end |= hr & (
+            (t_ref - ref.t_enter <= 4 * ulp32(ref.t_enter)) | (ref.t_exit - t_ref <= 4 * ulp32(ref.t_exit))
+        )
+    return Tangency(excluded=(min_ext < tau) | near_end, tau=tau, noise_f=noise_f, min_ext=min_ext)
