@@ -203,7 +203,8 @@ def intersect_grid(
             corners = _gather_corners(grid, cell, active & occupied)
             c0, c1, c2, c3 = corners[0], corners[1], corners[2], corners[3]
             c4, c5, c6, c7 = corners[4], corners[5], corners[6], corners[7]
-            b0, b1, b2, b3 = bernstein_coefficients(corners, u_in, u_out)
+            if dr.hint(solver.uses_bernstein, mode="scalar"):
+                b0, b1, b2, b3 = bernstein_coefficients(corners, u_in, u_out)
             seg = Segment(corners, u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
             state = solver.begin(seg, state, ~searched_last)
             searched_last = mi.Bool(occupied)

@@ -151,6 +151,8 @@ class Solver:
 
     name = ""
     options: dict = {}
+    #: Does the solver read ``Segment.bern``? (The traversal skips computing it if not.)
+    uses_bernstein = True
 
     def initial_state(self):
         return _NoState(mi.Bool(False))
@@ -174,6 +176,7 @@ class IntervalSolver(Solver):
     """
 
     name = "interval"
+    uses_bernstein = False  # each node computes its own coefficients
 
     class State:
         DRJIT_STRUCT = {"level": mi.UInt32, "index": mi.UInt32, "leaf": mi.UInt32}
