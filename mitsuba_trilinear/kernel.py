@@ -205,8 +205,9 @@ def intersect_grid(
             c4, c5, c6, c7 = corners[4], corners[5], corners[6], corners[7]
             if dr.hint(solver.uses_bernstein, mode="scalar"):
                 b0, b1, b2, b3 = bernstein_coefficients(corners, u_in, u_out)
-            seg = Segment(corners, u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
-            state = solver.begin(seg, state, ~searched_last)
+            if occupied:
+                seg = Segment(corners, u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
+                state = solver.begin(seg, state, ~searched_last)
             searched_last = mi.Bool(occupied)
             entering = ~occupied  # an empty cell goes straight to the step below
 
