@@ -135,6 +135,10 @@ class TrilinearShape(mi.Mesh):
         self._to_world = mi.ScalarTransform4f(np.array(to_world.matrix, dtype=np.float32))
         self._grid_to_world = mi.Transform4f(self._to_world @ grid_to_object)
         self._world_to_grid = mi.Transform4f((self._to_world @ grid_to_object).inverse())
+        # Rays are moved to the grid's corner before the linear map: for a volume
+        # far from the world origin, subtracting nearby points is exact, whereas
+        # the full matrix product would round the large translation (~ulp(1e5)).
+        self._grid_corner = mi.Point3f(self._to_world @ mi.ScalarPoint3f(0, 0, 0))
 
         corners = [self._to_world @ mi.ScalarPoint3f(x, y, z) for z in (0, 1) for y in (0, 1) for x in (0, 1)]
         params = mi.traverse(self)
@@ -158,7 +162,7 @@ class TrilinearShape(mi.Mesh):
     # -- intersection (called by the package's integrators) ----------------
     def intersect_preliminary(self, ray: mi.Ray3f, active: mi.Bool = True) -> PreliminaryHit:
         """First crossing with ``0 <= t <= ray.maxt`` (``t`` in units of ``ray.d``; inf on a miss)."""
-        o = self._world_to_grid @ ray.o
+        o = mi.Point3f(self._world_to_grid @ mi.Vector3f(ray.o - self._grid_corner))
         d = self._world_to_grid @ ray.d
         return self.isosurface.intersect_grid(o, d, 0.0, ray.maxt, active)
 
@@ -179,7 +183,7 @@ class TrilinearShape(mi.Mesh):
 
         si = dr.zeros(mi.SurfaceInteraction3f)
         si.t = dr.select(valid, hit.t, dr.inf)
-        si.p = self._grid_to_world @ p_grid
+        si.p = self._grid_to_world @ mi.Vector3f(p_grid) + self._grid_corner
         si.n = n
         si.sh_frame = mi.Frame3f(n)
         si.dp_du = si.sh_frame.s
