@@ -7,6 +7,12 @@
 ``mitsuba-trilinear demo --out DIR [--spp N] [--res N]``
     Render the paper's blob scenes (built in, no data files) into DIR.
 
+``mitsuba-trilinear bench [--quick] --out DIR [--volumes A,B] [--methods M,M:opt=v] [--families F,G]``
+    Speed against accuracy of the intersection methods and the sdfgrid /
+    marching-cubes baselines: results.json, results.md,
+    accuracy_vs_speed.png and failures.png in DIR (needs the ``bench``
+    extra).
+
 Every failure prints one line ``mitsuba-trilinear: error: ...`` to stderr and
 exits with status 1, leaving no output file; ``--debug`` shows the traceback.
 Notices (e.g. an integrator replaced by its isosurface-aware version) are
@@ -90,7 +96,37 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--res", type=_positive_int, metavar="N", help="image width and height (default 384)")
     demo.add_argument("--variant", metavar="V", help="Mitsuba variant")
     demo.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+
+    bench = sub.add_parser("bench", help="speed against accuracy of the methods and baselines")
+    bench.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    bench.add_argument("--quick", action="store_true", help="a smaller suite (a few minutes)")
+    bench.add_argument("--volumes", type=_names, metavar="A,B", help="volumes to run (default: the suite)")
+    bench.add_argument("--methods", type=_names, metavar="M,M:opt=v",
+                       help="methods (each with its parameter sweep) or method:option=value configurations")
+    bench.add_argument("--baselines", type=_names, metavar="B,C", help="baselines (sdfgrid, mesh, mesh_lorensen; 'none')")
+    bench.add_argument("--families", type=_names, metavar="F,G", help="ray families (default: all)")
+    bench.add_argument("--rays", type=_positive_int, metavar="N", help="rays per family (camera: --camera-rays)")
+    bench.add_argument("--camera-rays", type=_positive_int, metavar="N", help="camera rays per volume")
+    bench.add_argument("--rounds", type=_positive_int, metavar="N", help="timed rounds per method")
+    bench.add_argument("--seed", type=int, default=0, help="ray seed (default 0)")
+    bench.add_argument("--variant", metavar="V", help="Mitsuba variant")
+    bench.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     return parser
+
+
+def _names(text: str) -> list[str]:
+    # commas separate entries, except inside one method's option list ("march:step=2,refine=4")
+    names: list[str] = []
+    for item in (part.strip() for part in text.split(",")):
+        if not item:
+            continue
+        if "=" in item and ":" not in item and names and ":" in names[-1]:
+            names[-1] += "," + item
+        else:
+            names.append(item)
+    if not names:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
+    return names
 
 
 def _one_line(exc: BaseException) -> str:
@@ -203,6 +239,35 @@ def _demo(args) -> int:
     return 0
 
 
+def _bench(args) -> int:
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"{out}: exists and is not a directory")
+    _select_variant(args.variant)
+    from .bench import run as bench_run
+
+    baselines = args.baselines
+    if baselines is not None and [b.lower() for b in baselines] == ["none"]:
+        baselines = []
+    try:
+        results = bench_run.run(
+            out, quick=args.quick, volumes_=args.volumes, methods=args.methods, families=args.families,
+            baselines=baselines, n_rays=args.rays, n_camera=args.camera_rays, rounds=args.rounds,
+            seed=args.seed,
+        )
+    except bench_run.BenchError as exc:
+        raise CliError(str(exc)) from None
+    for note in results["notes"]:
+        _say("note", note)
+    elapsed = results["settings"]["elapsed_s"]
+    print(f"wrote results.json, results.md, accuracy_vs_speed.png and failures.png into {out} "
+          f"({len(results['results'])} records, {elapsed:.0f} s)")
+    return 0
+
+
+_COMMANDS = {"render": _render, "demo": _demo, "bench": _bench}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
@@ -211,9 +276,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
         debug = debug or args.debug
         if args.command is None:
-            raise CliError(f"missing command: render or demo (see '{PROG} --help')")
+            raise CliError(f"missing command: render, demo or bench (see '{PROG} --help')")
         with _notices():
-            return _render(args) if args.command == "render" else _demo(args)
+            return _COMMANDS[args.command](args)
     except KeyboardInterrupt:
         _say("error", "interrupted")
         return 1

@@ -149,7 +149,8 @@ def intersect_grid(
 
     # -- Stage 1: clip to the box, re-base at the entry point -------------
     t_enter, t_exit = clip_to_box(grid.res, o, d, tmin, tmax)
-    active = mi.Bool(active) & (t_enter <= t_exit)
+    # Strict: a ray that only touches the box (at an edge or corner) has no segment.
+    active = mi.Bool(active) & (t_enter < t_exit)
     t_enter = dr.select(active, t_enter, 0.0)
     t_span = dr.select(active, t_exit - t_enter, 0.0)
     p0 = dr.select(active, dr.fma(d, t_enter, o), 0.0)
@@ -166,7 +167,10 @@ def intersect_grid(
         return field_at(grid, dr.fma(d, t, p0), active)
 
     cell = _cell_of(grid, p0)
-    u_in = dr.clip(p0 - mi.Vector3f(cell), 0.0, 1.0)
+    # Not clamped: rounding can leave p0 a hair outside its cell, and moving it
+    # onto the face would shift the ray sideways (by up to |d| ulp(t_enter) for
+    # far origins), enough to step over a shallow pair of crossings.
+    u_in = p0 - mi.Vector3f(cell)
     t_in = mi.Float(0.0)
 
     # -- Loop state ---------------------------------------------------------
@@ -186,6 +190,10 @@ def intersect_grid(
         # -- Stage 2: set up the cell (segment, occupancy, corners) --------
         if entering:
             t_next = dr.select(d == 0, dr.inf, (mi.Vector3f(cell + ahead) - p0) * inv_d)
+            # A box face is never left before t_span, which the slab test took
+            # from the exact origin: at grazing angles p0's rounding would move it.
+            outward = dr.select(positive, cell == cell_max, cell == 0)
+            t_next = dr.select(outward, dr.maximum(t_next, t_span), t_next)
             t_out = dr.minimum(dr.minimum(dr.minimum(t_next.x, t_next.y), t_next.z), t_span)
             # Exit point, snapped exactly onto the face the ray leaves through.
             u_out = dr.clip(dr.fma(d, t_out, p0) - mi.Vector3f(cell), 0.0, 1.0)
@@ -245,7 +253,7 @@ def intersect_grid(
     in_segment = hit_s >= 0
     p_hit = dr.fma(d, hit_t, p0)
     hit_cell = dr.select(in_segment, cell, _cell_of(grid, p_hit))
-    hit_local = dr.select(in_segment, lerp(u_in, u_out, hit_s), dr.clip(p_hit - mi.Vector3f(hit_cell), 0.0, 1.0))
+    hit_local = dr.clip(dr.select(in_segment, lerp(u_in, u_out, hit_s), p_hit - mi.Vector3f(hit_cell)), 0.0, 1.0)
     flat = mi.UInt32((hit_cell.z * (ny - 1) + hit_cell.y) * (nx - 1) + hit_cell.x)
     return GridHit(
         dr.select(found, t_enter + hit_t, dr.inf),

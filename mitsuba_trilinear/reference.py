@@ -540,6 +540,49 @@ class Tangency:
     min_ext: np.ndarray  # min |f - iso| over local extrema before the second crossing
 
 
+def _end_slack(ref: Reference, t_end, pos, entering: bool) -> np.ndarray:
+    """How far (cells, along the ray) float32 can move the clipped range's end at ``t_end``.
+
+    Two ulps of ``t`` along the direction, plus the origin's rounding ``pos``
+    (world -> grid, zero where exact) across the face the ray passes there,
+    stretched by 1 / sin of the grazing angle between ray and face (a ray
+    nearly parallel to a box face enters or leaves it at a poorly determined
+    ``t``).
+    """
+    d = ref.directions_grid
+    speed = np.linalg.norm(d, axis=1)
+    hi = np.array(ref.shape[::-1], dtype=np.float64) - 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_lo = (0.0 - ref.origins_grid) / d
+        t_hi = (hi - ref.origins_grid) / d
+        side = np.minimum(t_lo, t_hi) if entering else np.maximum(t_lo, t_hi)
+        side = np.where(d == 0, -np.inf if entering else np.inf, side)
+        axis = np.argmax(side, axis=1) if entering else np.argmin(side, axis=1)
+        rows = np.arange(len(d))
+        sine = np.abs(d[rows, axis]) / speed
+        across = np.where(sine > 0, pos / sine, np.inf)
+        # Only where the end is a box face, not tmin / tmax.
+        at_face = np.isclose(side[rows, axis], t_end, rtol=1e-12, atol=0.0)
+        across = np.where(at_face, across, 0.0)
+    slack = 2 * ulp32(t_end) * speed + across
+    return np.where(np.isfinite(t_end), slack, 0.0)
+
+
+def _end_slope(ref: Reference, values, t_end) -> np.ndarray:
+    """``|df/ds|`` (s: arc length in cells) where the clipped range ends, 0 where it is empty."""
+    ok = np.isfinite(t_end)
+    out = np.zeros(ref.n_rays)
+    if ok.any():
+        nz, ny, nx = ref.shape
+        d = ref.directions_grid[ok]
+        g = np.clip(ref.origins_grid[ok] + t_end[ok, None] * d, 0.0, [nx - 1, ny - 1, nz - 1])
+        with np.errstate(invalid="ignore"):
+            grad = trilinear_gradient(values, g, cell_of_points(ref.shape, g))
+            slope = np.abs(np.sum(grad * d, axis=1)) / np.linalg.norm(d, axis=1)
+        out[ok] = np.where(np.isfinite(slope), slope, 0.0)
+    return out
+
+
 def near_tangent(ref: Reference, values, iso) -> Tangency:
     """Rays that come within float32 noise of touching the surface.
 
@@ -555,22 +598,26 @@ def near_tangent(ref: Reference, values, iso) -> Tangency:
 
     a ray is excluded when a local extremum of ``f - iso`` along it (interior
     critical point of a cell's cubic, or a kink at a face) has ``|f - iso| <
-    tau`` before its second crossing, when ``|f - iso| < tau`` at an end of the
-    clipped range, or when the first crossing lies within 4 float32 ulps of
-    ``t`` of those ends.
+    tau`` before its second crossing, when ``|f - iso| < tau + |df/ds| *
+    slack`` at an end of the clipped range (``slack``: how far float32 can move
+    that end along the ray, see :func:`_end_slack`), or when the first crossing lies
+    within 4 float32 ulps of ``t`` of those ends.
     """
     vrange, vmax, G = field_stats(values, iso)
     og = ref.origins_grid
     conversion_exact = np.all(f32(og) == og, axis=1)
-    pos = np.where(conversion_exact, 0.0, EPS32 * np.linalg.norm(og, axis=1)) + 4 * EPS32 * max(ref.shape)
+    moved = np.where(conversion_exact, 0.0, EPS32 * np.linalg.norm(og, axis=1))  # origin rounding
+    pos = moved + 4 * EPS32 * max(ref.shape)
     tau = 1e-5 * vrange + G * pos + 2 * EPS32 * vmax
     noise_f = 8 * EPS32 * vmax + G * pos
+    tau_enter = tau + _end_slope(ref, values, ref.t_enter) * _end_slack(ref, ref.t_enter, moved, entering=True)
+    tau_exit = tau + _end_slope(ref, values, ref.t_exit) * _end_slack(ref, ref.t_exit, moved, entering=False)
 
     t_ref = ref.t_first
     hr = np.isfinite(t_ref)
     min_ext = ref.min_extremum(np.minimum(ref.t_nth(1), ref.t_exit))
     with np.errstate(invalid="ignore"):
-        near_end = (np.abs(ref.f_enter) < tau) | ((np.abs(ref.f_exit) < tau) & (ref.n_crossings <= 1))
+        near_end = (np.abs(ref.f_enter) < tau_enter) | ((np.abs(ref.f_exit) < tau_exit) & (ref.n_crossings <= 1))
         near_end |= hr & (
             (t_ref - ref.t_enter <= 4 * ulp32(ref.t_enter)) | (ref.t_exit - t_ref <= 4 * ulp32(ref.t_exit))
         )

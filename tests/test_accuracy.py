@@ -48,30 +48,23 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from mitsuba_trilinear.reference import reference_crossings, trilinear, trilinear_gradient
+from mitsuba_trilinear.reference import (
+    EPS32,
+    f32,
+    field_stats,
+    iso32,
+    near_tangent,
+    reference_crossings,
+    trilinear,
+    trilinear_gradient,
+    ulp32,
+)
 
-EPS32 = 2.0**-24
 
 
 # ---------------------------------------------------------------------------
 # helpers
 # ---------------------------------------------------------------------------
-
-
-def f32(a) -> np.ndarray:
-    """Round to float32 (what the kernel sees) and return as float64."""
-    return np.asarray(a, dtype=np.float64).astype(np.float32).astype(np.float64)
-
-
-def iso32(iso) -> float:
-    """The iso value as the float32 kernel sees it."""
-    return float(np.float32(iso))
-
-
-def ulp32(x) -> np.ndarray:
-    x = np.abs(np.asarray(x, dtype=np.float64))
-    x = np.where(np.isfinite(x), x, 0.0)
-    return np.spacing(x.astype(np.float32)).astype(np.float64)
 
 
 def unit(v) -> np.ndarray:
@@ -124,19 +117,6 @@ def random_rays(lo, hi, rng, n, inside_fraction=0.3, spread=1.5):
     return f32(o), f32(unit(d))
 
 
-@np.errstate(invalid="ignore")
-def field_stats(values, iso):
-    v = np.asarray(values, dtype=np.float64)
-    fin = v[np.isfinite(v)]
-    vrange = float(fin.max() - fin.min()) if fin.size else 1.0
-    vmax = float(max(np.abs(fin).max() if fin.size else 0.0, abs(iso)))
-    comps = []
-    for axis in range(3):
-        diff = np.abs(np.diff(v, axis=axis))
-        diff = diff[np.isfinite(diff)]
-        comps.append(diff.max() if diff.size else 0.0)
-    G = float(np.sqrt(np.sum(np.square(comps))))
-    return max(vrange, 1e-30), vmax, G
 
 
 @dataclass
@@ -227,21 +207,9 @@ def compare(name, hits, ref, values, iso, o, d, tmin=0.0, tmax=np.inf) -> Compar
     hr, hk = np.isfinite(t_ref), np.isfinite(t_ker)
     speed = np.linalg.norm(ref.directions_grid, axis=1)
 
-    vrange, vmax, G = field_stats(values, iso)
-    og = ref.origins_grid
-    conversion_exact = np.all(f32(og) == og, axis=1)  # e.g. unit or power-of-two spacing
-    pos = np.where(conversion_exact, 0.0, EPS32 * np.linalg.norm(og, axis=1)) + 4 * EPS32 * max(ref.shape)
-    tau = 1e-5 * vrange + G * pos + 2 * EPS32 * vmax
-    noise_f = 8 * EPS32 * vmax + G * pos
-
-    t_lim = np.minimum(ref.t_nth(1), ref.t_exit)
-    min_ext = ref.min_extremum(t_lim)
-    with np.errstate(invalid="ignore"):
-        near_end = (np.abs(ref.f_enter) < tau) | ((np.abs(ref.f_exit) < tau) & (ref.n_crossings <= 1))
-        # first crossing within the float32 resolution of t of the clip ends (box entry/exit,
-        # tmin/tmax): for far origins 4 ulps of t are ~1e-3 cells or more
-        near_end |= hr & ((t_ref - ref.t_enter <= 4 * ulp32(ref.t_enter)) | (ref.t_exit - t_ref <= 4 * ulp32(ref.t_exit)))
-    excluded = (min_ext < tau) | near_end
+    # The one definition of "within float32 noise of tangency" (shared with the bench).
+    tangency = near_tangent(ref, values, iso)
+    excluded, min_ext, tau, noise_f = tangency.excluded, tangency.min_ext, tangency.tau, tangency.noise_f
 
     both = hr & hk
     dt = np.full(n, np.nan)
