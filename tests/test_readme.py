@@ -31,3 +31,11 @@ def test_readme_commands_match_ci():
     assert "apt-get install -y libllvm19" in text and "apt-get install -y -qq libllvm19" in ci
     assert 'python -m pip install ".[test]" && python -m pytest -q' in text
     assert 'python -m pip install -q ".[test]"' in ci and "python -m pytest -q" in ci
+
+
+def test_readme_bench_table_is_the_generated_one():
+    """The README's method table is copied from the committed bench output, not typed."""
+    results = (README.parent / "docs" / "bench" / "results.md").read_text()
+    start = results.index("## Default parameters and baselines")
+    table = results[start:].split("\n\n")[1]
+    assert table.count("\n") >= 5 and table in README.read_text()
