@@ -400,8 +400,8 @@ def test_sdfgrid_far_from_the_origin(mt, blobs17):
     ~ulp(1e5) ~ 8e-3 world units, 0.06 cells: hits are missed, invented and off by cells.
 
     ``Isosurface.intersect`` maps world to grid coordinates in float64 before it goes to
-    float32, so ``interval`` is unaffected on this path. (The ``trilinear`` *shape* transforms
-    rays in float32, like ``sdfgrid``, and degrades the same way: see docs/stability.md.)"""
+    float32, so ``interval`` is unaffected on this path (the ``trilinear`` *shape*, which
+    gets float32 rays, is checked in the next test)."""
     v = blobs17.values
     iso = 0.6
     far = 1e5
