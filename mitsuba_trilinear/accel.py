@@ -32,13 +32,11 @@ def cell_ranges(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def occupancy_bits(cell_min: np.ndarray, cell_max: np.ndarray, iso: float) -> np.ndarray:
     """Pack "cell brackets ``iso``" into uint32 words: cell ``c`` is bit ``c & 31`` of word ``c >> 5``.
 
-    ``c`` is the flat cell index ``(k*(ny-1) + j)*(nx-1) + i``.
+    ``c`` is the flat cell index ``(k*(ny-1) + j)*(nx-1) + i``; the same packing
+    serves bricks (flat brick index) with their ranges from :func:`brick_ranges`.
     """
     iso32 = np.float32(iso)
-    occupied = ((cell_min <= iso32) & (iso32 <= cell_max)).ravel()
-    packed = np.packbits(occupied, bitorder="little")
-    packed = np.pad(packed, (0, (-packed.size) % 4))
-    return packed.view("<u4").astype(np.uint32)
+    return pack_bits((cell_min <= iso32) & (iso32 <= cell_max))
 
 
 def vertex_gradients(values: np.ndarray) -> np.ndarray:
@@ -50,3 +48,26 @@ def vertex_gradients(values: np.ndarray) -> np.ndarray:
     v = np.where(np.isfinite(values), values, np.nan).astype(np.float64)
     gz, gy, gx = np.gradient(v)
     return np.stack([gx, gy, gz], axis=-1).astype(np.float32)
+
+
+def brick_ranges(cell_min: np.ndarray, cell_max: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-brick ``(min, max)`` over blocks of ``size^3`` cells (macrocells), shape
+    ``ceil((n-1) / size)`` per axis ``[z, y, x]``.
+
+    NaN cells (touching non-finite samples) are ignored here (``fmin``/``fmax``):
+    they are inactive on their own, and must not switch off their brick's
+    other cells. A brick of only NaN cells gets NaN bounds and stays off.
+    """
+    lo, hi = cell_min, cell_max
+    for axis in range(3):
+        starts = np.arange(0, lo.shape[axis], size)
+        lo = np.fmin.reduceat(lo, starts, axis=axis)
+        hi = np.fmax.reduceat(hi, starts, axis=axis)
+    return lo, hi
+
+
+def pack_bits(flags: np.ndarray) -> np.ndarray:
+    """Pack booleans (flattened C order) into uint32 words, bit ``c & 31`` of word ``c >> 5``."""
+    packed = np.packbits(np.ascontiguousarray(flags).ravel(), bitorder="little")
+    packed = np.pad(packed, (0, (-packed.size) % 4))
+    return packed.view("<u4").astype(np.uint32)

@@ -17,6 +17,9 @@ import numpy as np
 from . import accel, kernel, solvers
 from .volume import Volume, as_volume, validate_iso
 
+#: Macrocell (brick) side in cells for empty-space skipping.
+DEFAULT_MACROCELL = 8
+
 #: Intersection methods selectable with ``method=`` and their default options.
 METHODS = {name: dict(defaults) for name, (_, defaults) in solvers.METHODS.items()}
 NORMALS = ("analytic", "smooth")
@@ -99,6 +102,9 @@ class Isosurface:
     normals : {"analytic", "smooth"}, optional
         Gradient of the interpolant itself, or trilinear interpolation of
         per-sample central differences.
+    macrocell : int, optional
+        Side of the bricks of cells (default 8) whose value range lets a ray
+        cross empty space in one step; 0 walks every cell.
     """
 
     def __init__(
@@ -118,9 +124,12 @@ class Isosurface:
         normals = options.pop("normals", "analytic")
         if normals not in NORMALS:
             raise ValueError(f"normals: expected one of {', '.join(NORMALS)}, got {normals!r}")
+        macrocell = options.pop("macrocell", DEFAULT_MACROCELL)
+        if isinstance(macrocell, bool) or not isinstance(macrocell, (int, np.integer)) or macrocell < 0:
+            raise ValueError(f"macrocell: expected an integer >= 0 (cells per brick side, 0: none), got {macrocell!r}")
         self.method = method
         self.solver = solvers.make_solver(method, **options)
-        self.options = {**self.solver.options, "normals": normals}
+        self.options = {**self.solver.options, "normals": normals, "macrocell": int(macrocell)}
         # The kernel works on float32 samples centred on the data's mid-range:
         # differences stay resolved even for values like 1e6 +- 1e-2, and a new
         # iso value does not touch the samples.
@@ -129,11 +138,18 @@ class Isosurface:
         self._centre = float(0.5 * (finite.min() + finite.max())) if finite.size else 0.0
         centred = (values - values.dtype.type(self._centre)).astype(np.float32)
         self._cell_min, self._cell_max = accel.cell_ranges(centred)
+        brick = self.options["macrocell"]
+        self._brick_min = self._brick_max = None
+        if brick:
+            self._brick_min, self._brick_max = accel.brick_ranges(self._cell_min, self._cell_max, brick)
         self._iso = validate_iso(iso)
         gradients = None
         if self.options["normals"] == "smooth":
             gradients = accel.vertex_gradients(values)
-        self.grid = kernel.make_grid(centred, self._occupancy(self._iso), self._kernel_iso(self._iso), gradients)
+        bits, brick_bits = self._occupancy(self._iso)
+        self.grid = kernel.make_grid(
+            centred, bits, self._kernel_iso(self._iso), gradients, brick=brick, brick_bits=brick_bits
+        )
 
     # -- iso value ---------------------------------------------------------
     @property
@@ -144,7 +160,10 @@ class Isosurface:
         """Change the iso value; only the occupancy bits are recomputed."""
         iso = validate_iso(iso)
         self._iso = iso
-        self.grid.bits = mi.UInt32(self._occupancy(iso))
+        bits, brick_bits = self._occupancy(iso)
+        self.grid.bits = mi.UInt32(bits)
+        if brick_bits is not None:
+            self.grid.brick_bits = mi.UInt32(brick_bits)
         self.grid.iso = dr.opaque(mi.Float, self._kernel_iso(iso), 1)
 
     def _kernel_iso(self, iso: float) -> float:
@@ -153,13 +172,20 @@ class Isosurface:
         dtype = self.volume.values.dtype.type
         return float(np.float32(dtype(iso) - dtype(self._centre)))
 
-    def _occupancy(self, iso: float) -> np.ndarray:
-        return accel.occupancy_bits(self._cell_min, self._cell_max, self._kernel_iso(iso))
+    def _occupancy(self, iso: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """Cell bits and macrocell bits (None without macrocells) for ``iso``."""
+        k = self._kernel_iso(iso)
+        bricks = None
+        if self._brick_min is not None:
+            bricks = accel.occupancy_bits(self._brick_min, self._brick_max, k)
+        return accel.occupancy_bits(self._cell_min, self._cell_max, k), bricks
 
     @property
     def memory_bytes(self) -> int:
         """Bytes held beyond the samples themselves (bounds, bits, gradients)."""
         extra = self._cell_min.nbytes + self._cell_max.nbytes + 4 * dr.width(self.grid.bits)
+        if self._brick_min is not None:
+            extra += self._brick_min.nbytes + self._brick_max.nbytes + 4 * dr.width(self.grid.brick_bits)
         if self.grid.gradients is not None:
             extra += 4 * dr.width(self.grid.gradients)
         return extra

@@ -12,8 +12,9 @@ Method (per ray, one flat symbolic loop):
 
 1. Clip the ray to the grid box and ``[tmin, tmax]``; re-base it at the entry
    point so that cell-local coordinates stay small and exact.
-2. Walk the cells with a 3-D DDA. A cell whose occupancy bit is off (its
-   corners do not bracket the iso value) is skipped.
+2. Walk the cells with a 3-D DDA. A macrocell (brick of cells) whose
+   samples do not bracket the iso value is crossed in one step; inside
+   occupied bricks, a cell whose occupancy bit is off is skipped.
 3. In an occupied cell the field along the ray is a cubic in the segment
    parameter ``s`` in ``[0, 1]``; a solver (:mod:`mitsuba_trilinear.solvers`)
    searches it, one step per loop iteration. The default, interval
@@ -76,6 +77,13 @@ class GridData:
     bits: mi.UInt32
     iso: mi.Float
     gradients: mi.Float | None = None
+    brick: int = 0  # macrocell size in cells (0: none)
+    brick_bits: mi.UInt32 | None = None  # one bit per macrocell, same packing as ``bits``
+
+    @property
+    def brick_res(self) -> tuple[int, int, int]:
+        """Macrocells per axis (x, y, z)."""
+        return tuple(-(-(n - 1) // self.brick) for n in self.res)
 
 
 def _gather_corners(grid: GridData, cell: mi.Vector3i, active) -> list:
@@ -93,6 +101,15 @@ def _gather_corners(grid: GridData, cell: mi.Vector3i, active) -> list:
 def _cell_of(grid: GridData, p: mi.Point3f) -> mi.Vector3i:
     nx, ny, nz = grid.res
     return dr.clip(mi.Vector3i(dr.floor(p)), 0, mi.Vector3i(nx - 2, ny - 2, nz - 2))
+
+
+def _empty_brick(grid: GridData, cell: mi.Vector3i, active) -> mi.Bool:
+    """Is the macrocell holding ``cell`` free of the iso value?"""
+    nbx, nby, _ = grid.brick_res
+    b = cell // grid.brick
+    flat = mi.UInt32((b.z * nby + b.y) * nbx + b.x)
+    word = dr.gather(mi.UInt32, grid.brick_bits, flat >> 5, active)
+    return ((word >> (flat & 31)) & 1) == 0
 
 
 def field_at(grid: GridData, p: mi.Point3f, active) -> mi.Float:
@@ -187,8 +204,44 @@ def intersect_grid(
     hit_s = mi.Float(0.0)
 
     while active:
-        # -- Stage 2: set up the cell (segment, occupancy, corners) --------
-        if entering:
+        # -- Stage 2a: leave an empty macrocell in one step -----------------
+        jumped = mi.Bool(False)
+        if dr.hint(grid.brick > 0, mode="scalar"):
+            if entering:
+                jumped = _empty_brick(grid, cell, active)
+                if jumped:
+                    size = grid.brick
+                    lo_b = (cell // size) * size
+                    hi_b = dr.minimum(lo_b + size, cell_max + 1)
+                    t_face = dr.select(d == 0, dr.inf, (mi.Vector3f(dr.select(positive, hi_b, lo_b)) - p0) * inv_d)
+                    outward_b = dr.select(positive, hi_b == cell_max + 1, lo_b == 0)
+                    t_face = dr.select(outward_b, dr.maximum(t_face, t_span), t_face)
+                    t_jump = dr.maximum(dr.minimum(dr.minimum(t_face.x, t_face.y), t_face.z), t_in)
+                    go_x = (t_face.x <= t_face.y) & (t_face.x <= t_face.z)
+                    go_y = ~go_x & (t_face.y <= t_face.z)
+                    go_z = ~go_x & ~go_y
+                    # The cell beyond the face the ray leaves through; on the other
+                    # axes, the cell of the exit point (kept inside the brick).
+                    p_jump = dr.fma(d, t_jump, p0)
+                    inside_b = dr.clip(mi.Vector3i(dr.floor(p_jump)), lo_b, hi_b - 1)
+                    beyond = dr.select(positive, hi_b, lo_b - 1)
+                    cell = mi.Vector3i(
+                        dr.select(go_x, beyond.x, inside_b.x),
+                        dr.select(go_y, beyond.y, inside_b.y),
+                        dr.select(go_z, beyond.z, inside_b.z),
+                    )
+                    u_jump = dr.clip(p_jump - mi.Vector3f(cell), 0.0, 1.0)
+                    u_in = mi.Vector3f(
+                        dr.select(go_x, entry_face.x, u_jump.x),
+                        dr.select(go_y, entry_face.y, u_jump.y),
+                        dr.select(go_z, entry_face.z, u_jump.z),
+                    )
+                    t_in = mi.Float(t_jump)
+                    searched_last = mi.Bool(False)
+                    active &= (t_jump < t_span) & ~dr.any((cell < 0) | (cell > cell_max))
+
+        # -- Stage 2b: set up the cell (segment, occupancy, corners) -------
+        if entering & ~jumped:
             t_next = dr.select(d == 0, dr.inf, (mi.Vector3f(cell + ahead) - p0) * inv_d)
             # A box face is never left before t_span, which the slab test took
             # from the exact origin: at grazing angles p0's rounding would move it.
@@ -220,7 +273,7 @@ def intersect_grid(
             entering = ~occupied  # an empty cell goes straight to the step below
 
         # -- Stage 3: one solver step in the current cell -------------------
-        advance = mi.Bool(entering)
+        advance = entering & ~jumped
         if ~entering:
             seg = Segment([c0, c1, c2, c3, c4, c5, c6, c7], u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
             state, found, hit_s, hit_t, advance = solver.step(seg, state)
@@ -312,7 +365,14 @@ def smooth_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
     return dr.select(fallback, analytic_gradient(grid, hit, active), grad)
 
 
-def make_grid(values: np.ndarray, bits: np.ndarray, iso: float, gradients: np.ndarray | None = None) -> GridData:
+def make_grid(
+    values: np.ndarray,
+    bits: np.ndarray,
+    iso: float,
+    gradients: np.ndarray | None = None,
+    brick: int = 0,
+    brick_bits: np.ndarray | None = None,
+) -> GridData:
     """Upload numpy data (``values`` ``[z, y, x]`` float32) into a :class:`GridData`."""
     nz, ny, nx = values.shape
     return GridData(
@@ -321,4 +381,6 @@ def make_grid(values: np.ndarray, bits: np.ndarray, iso: float, gradients: np.nd
         bits=mi.UInt32(bits),
         iso=dr.opaque(mi.Float, iso, 1),
         gradients=None if gradients is None else mi.Float(gradients.ravel()),
+        brick=brick,
+        brick_bits=None if brick_bits is None else mi.UInt32(brick_bits),
     )

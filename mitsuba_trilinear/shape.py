@@ -91,6 +91,8 @@ class TrilinearShape(mi.Mesh):
          - |int| ``marmitt`` / ``neubauer``: linear-interpolation steps (3).
        * - step, refine
          - |float|, |int| ``march``: step in cells (0.5), bisection steps (10).
+       * - macrocell
+         - |int| Brick side in cells for empty-space skipping (8; 0: none).
        * - (nested bsdf)
          - |bsdf| Material of the surface.
 
@@ -114,7 +116,7 @@ class TrilinearShape(mi.Mesh):
         if normals not in NORMALS:
             raise _param_error(shape_id, f"'normals' must be one of {', '.join(NORMALS)}, got {normals!r}")
         options = {"normals": normals}
-        for name in sorted({opt for defaults in METHODS.values() for opt in defaults}):
+        for name in sorted({opt for defaults in METHODS.values() for opt in defaults} | {"macrocell"}):
             if name in props:
                 options[name] = props[name]
         to_world = props.get("to_world", mi.ScalarTransform4f())

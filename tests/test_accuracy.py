@@ -1125,3 +1125,26 @@ def test_non_finite_samples(mt, volumes, rng, bad_value):
         # rays that do meet bad cells before their clean hit were compared with the reference above
         through = np.isfinite(ref.t_bad) & ~before & ~cmp.excluded
         assert through.sum() > 200
+
+
+@pytest.mark.parametrize("macrocell", [0, 3, 8])
+def test_macrocells_keep_accuracy(mt, volumes, rng, macrocell):
+    """Empty-space skipping by bricks: 40 cells per axis are not a multiple of the
+    brick size, blobs leave most bricks empty, origins start inside empty bricks,
+    and axis-aligned rays run along brick faces (grid planes at multiples of 8)."""
+    vol = volumes("blobs", arrangement="tetrahedron", n=41)
+    lo, hi = world_box(vol.values.shape, vol.spacing, vol.offset)
+    o, d = random_rays(lo, hi, rng, 12000, inside_fraction=0.4)
+    og = rng.integers(0, 41, size=(3000, 3)).astype(np.float64)
+    og[:, 1] = 8 * rng.integers(0, 6, 3000)  # on brick faces
+    og[:, 0] = -3.0
+    o_axis = f32(og * np.asarray(vol.spacing) + np.asarray(vol.offset))
+    d_axis = np.tile([1.0, 0.0, 0.0], (3000, 1))
+    o, d = np.concatenate([o, o_axis]), np.concatenate([d, d_axis])
+    _, (cmp,) = run_case(mt, f"macrocell={macrocell}", vol.values, 0.25, o, d, vol.spacing, vol.offset,
+                      options={"macrocell": macrocell})
+    plain = mt.Isosurface(vol, 0.25, macrocell=0).intersect(o, d)
+    hits = cmp.extra["hits"]
+    assert np.array_equal(np.isfinite(hits.t), np.isfinite(plain.t))
+    both = np.isfinite(plain.t)
+    assert np.max(np.abs(hits.t[both] - plain.t[both]) / np.asarray(vol.spacing).min()) < 1e-4

@@ -83,8 +83,10 @@ def test_bad_options():
         mt.Isosurface(values, 0, method="neubauer", iterations=1.5)
     with pytest.raises(ValueError, match="normals: expected one of analytic, smooth"):
         mt.Isosurface(values, 0, normals="flat")
+    with pytest.raises(ValueError, match="macrocell: expected an integer >= 0"):
+        mt.Isosurface(values, 0, macrocell=-1)
     surf = mt.Isosurface(values, 0, method="march", step=0.25)
-    assert surf.options == {"step": 0.25, "refine": 10, "normals": "analytic"}
+    assert surf.options == {"step": 0.25, "refine": 10, "normals": "analytic", "macrocell": 8}
 
 
 def test_bad_rays():
