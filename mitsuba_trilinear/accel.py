@@ -1,42 +1,158 @@
-"""Acceleration data: which cells can hold the isosurface.
+"""Acceleration data: which bricks and cells can hold the isosurface.
 
 A cell can contain a crossing of the iso value only if ``min(corners) <= iso
 <= max(corners)`` (the trilinear interpolant is a convex combination of its 8
-corners). The per-cell minimum and maximum depend on the volume only and are
-computed once; a new iso value then only recomputes one bit per cell.
-Cells touching a non-finite sample get NaN bounds, so their bit is never set.
+corners); the same holds for a brick (macrocell) of ``size^3`` cells and the
+samples it covers. So the structure has two parts:
+
+* once per volume, :func:`brick_ranges`: the value range of every brick
+  (8 bytes per brick, 1 bit per cell at the default brick of 4^3 cells);
+* per iso value, :func:`brick_table` and :func:`occupied_cell_bits`: one
+  32-bit word per brick (empty bricks hold their clearance, occupied ones an
+  index into the cell bits) and one bit per cell of the occupied bricks only.
+
+A new iso value only recomputes the second part; nothing is kept for cells in
+empty bricks. Cells touching a non-finite sample never get their bit.
 """
 
 from __future__ import annotations
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 
+#: Largest clearance stored per empty brick (in bricks; it fits the word's low byte).
+MAX_CLEARANCE = 255
+#: Occupied bricks are numbered in the word's upper 24 bits.
+MAX_OCCUPIED_BRICKS = 1 << 24
 
-def cell_ranges(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-cell ``(min, max)`` of the 8 corner samples, shape ``(nz-1, ny-1, nx-1)``.
 
-    Non-finite samples are replaced by NaN first; ``np.minimum``/``np.maximum``
-    propagate NaN, which then fails every comparison with the iso value.
+def brick_shape(res: tuple[int, int, int], size: int) -> tuple[int, int, int]:
+    """Bricks per axis ``(nbx, nby, nbz)`` for a grid of ``res = (nx, ny, nz)`` samples."""
+    return tuple(-(-(n - 1) // size) for n in res)
+
+
+def brick_ranges(values: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-brick ``(min, max)`` of the samples it covers, shape ``brick_shape`` as ``[z, y, x]``.
+
+    Brick ``b`` holds cells ``b*size .. b*size + size - 1`` on each axis and so
+    the samples ``b*size .. (b+1)*size`` (the last one shared with the next
+    brick). Non-finite samples are ignored (``fmin``/``fmax``): cells touching
+    them are excluded per cell instead. A brick with no finite sample gets
+    NaN bounds and stays empty.
     """
     v = np.where(np.isfinite(values), values, np.nan).astype(np.float32, copy=False)
-    lo = hi = None
-    for dz in (0, 1):
-        for dy in (0, 1):
-            for dx in (0, 1):
-                corner = v[dz : v.shape[0] - 1 + dz, dy : v.shape[1] - 1 + dy, dx : v.shape[2] - 1 + dx]
-                lo = corner.copy() if lo is None else np.minimum(lo, corner)
-                hi = corner.copy() if hi is None else np.maximum(hi, corner)
+    lo = hi = v
+    for axis in range(3):
+        n = v.shape[axis]
+        starts = np.arange(0, n - 1, size)
+        # Blocks [b*size, (b+1)*size), then the shared sample (b+1)*size.
+        lo_b = np.fmin.reduceat(lo, starts, axis=axis)
+        hi_b = np.fmax.reduceat(hi, starts, axis=axis)
+        nxt = np.minimum(starts + size, n - 1)
+        lo = np.fmin(lo_b, np.take(lo, nxt, axis=axis))
+        hi = np.fmax(hi_b, np.take(hi, nxt, axis=axis))
     return lo, hi
 
 
-def occupancy_bits(cell_min: np.ndarray, cell_max: np.ndarray, iso: float) -> np.ndarray:
-    """Pack "cell brackets ``iso``" into uint32 words: cell ``c`` is bit ``c & 31`` of word ``c >> 5``.
-
-    ``c`` is the flat cell index ``(k*(ny-1) + j)*(nx-1) + i``; the same packing
-    serves bricks (flat brick index) with their ranges from :func:`brick_ranges`.
-    """
+def brick_occupancy(brick_min: np.ndarray, brick_max: np.ndarray, iso: float) -> np.ndarray:
+    """Bool per brick: its samples bracket ``iso`` (false for NaN bounds)."""
     iso32 = np.float32(iso)
-    return pack_bits((cell_min <= iso32) & (iso32 <= cell_max))
+    return (brick_min <= iso32) & (iso32 <= brick_max)
+
+
+def brick_clearance(occupied: np.ndarray, cap: int = MAX_CLEARANCE) -> np.ndarray:
+    """Chebyshev distance (in bricks) from every brick to the nearest occupied one, capped.
+
+    0 for occupied bricks. An empty brick at distance ``k`` is the centre of a
+    cube of ``(2k - 1)^3`` empty bricks, which a ray crosses in one step.
+    Computed by repeated 3x3x3 dilation (three 1-D passes each), stopping
+    once nothing new is reached.
+    """
+    dist = np.full(occupied.shape, cap, dtype=np.uint8)
+    reach = np.ascontiguousarray(occupied, dtype=bool)
+    dist[reach] = 0
+    for k in range(1, cap):
+        grown = reach.copy()
+        for axis in range(3):
+            src = grown.copy()
+            lead = [slice(None)] * 3
+            tail = [slice(None)] * 3
+            lead[axis], tail[axis] = slice(1, None), slice(None, -1)
+            grown[tuple(lead)] |= src[tuple(tail)]
+            grown[tuple(tail)] |= src[tuple(lead)]
+        new = grown & ~reach
+        if not new.any():
+            break
+        dist[new] = k
+        reach = grown
+    return dist
+
+
+def brick_table(occupied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One uint32 word per brick (flat ``[z, y, x]`` order) and the occupied bricks' flat indices.
+
+    An occupied brick's word is ``slot << 8`` (its cell bits start at word
+    ``slot * words_per_brick`` of :func:`occupied_cell_bits`); an empty
+    brick's is its clearance (1..255, see :func:`brick_clearance`).
+    """
+    flat = np.flatnonzero(occupied.ravel())
+    if flat.size >= MAX_OCCUPIED_BRICKS:
+        raise ValueError(
+            f"macrocell: {flat.size} occupied bricks exceed the limit of {MAX_OCCUPIED_BRICKS}; "
+            "use larger macrocells"
+        )
+    words = brick_clearance(occupied).astype(np.uint32).ravel()
+    words[flat] = np.arange(flat.size, dtype=np.uint32) << 8
+    return words, flat.astype(np.uint32)
+
+
+def words_per_brick(size: int) -> int:
+    """32-bit words of cell bits per occupied brick (``size^3`` bits, rounded up)."""
+    return -(-(size**3) // 32)
+
+
+def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
+                       occupied_flat: np.ndarray, iso) -> mi.UInt32:
+    """One bit per cell of the occupied bricks, computed on the device.
+
+    Cell ``(lx, ly, lz)`` of the brick in slot ``s`` is bit ``l & 31`` of word
+    ``s * words_per_brick(size) + (l >> 5)``, ``l = (lz*size + ly)*size + lx``.
+    A cell's bit is set when its 8 corners are finite and bracket ``iso``.
+    ``values`` are the kernel's samples (``[z, y, x]`` flattened), ``iso`` the
+    kernel's iso value (a drjit array, so the kernel is reused for new values).
+    """
+    nx, ny, nz = res
+    nbx, nby, _ = brick_shape(res, size)
+    per = size**3
+    wpb = words_per_brick(size)
+    n_occ = int(occupied_flat.size)
+    bits = dr.zeros(mi.UInt32, max(n_occ * wpb, 1))
+    if n_occ == 0:
+        return bits
+    lane = dr.arange(mi.UInt32, n_occ * per)
+    slot = lane // per
+    local = lane - slot * per
+    brick = dr.gather(mi.UInt32, mi.UInt32(occupied_flat), slot)
+    bx = brick % nbx
+    by = (brick // nbx) % nby
+    bz = brick // (nbx * nby)
+    lx = local % size
+    ly = (local // size) % size
+    lz = local // (size * size)
+    cx, cy, cz = bx * size + lx, by * size + ly, bz * size + lz
+    valid = (cx < nx - 1) & (cy < ny - 1) & (cz < nz - 1)
+    base = (cz * ny + cy) * nx + cx
+    below, above, finite = mi.Bool(False), mi.Bool(False), mi.Bool(True)
+    for corner in range(8):
+        dx, dy, dz = corner & 1, (corner >> 1) & 1, corner >> 2
+        c = dr.gather(mi.Float, values, base + (dz * ny + dy) * nx + dx, valid)
+        below |= c <= iso
+        above |= c >= iso
+        finite &= dr.isfinite(c)
+    on = valid & below & above & finite
+    dr.scatter_reduce(dr.ReduceOp.Or, bits, mi.UInt32(1) << (local & 31), slot * wpb + (local >> 5), on)
+    return bits
 
 
 def vertex_gradients(values: np.ndarray) -> np.ndarray:
@@ -48,26 +164,3 @@ def vertex_gradients(values: np.ndarray) -> np.ndarray:
     v = np.where(np.isfinite(values), values, np.nan).astype(np.float64)
     gz, gy, gx = np.gradient(v)
     return np.stack([gx, gy, gz], axis=-1).astype(np.float32)
-
-
-def brick_ranges(cell_min: np.ndarray, cell_max: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-brick ``(min, max)`` over blocks of ``size^3`` cells (macrocells), shape
-    ``ceil((n-1) / size)`` per axis ``[z, y, x]``.
-
-    NaN cells (touching non-finite samples) are ignored here (``fmin``/``fmax``):
-    they are inactive on their own, and must not switch off their brick's
-    other cells. A brick of only NaN cells gets NaN bounds and stays off.
-    """
-    lo, hi = cell_min, cell_max
-    for axis in range(3):
-        starts = np.arange(0, lo.shape[axis], size)
-        lo = np.fmin.reduceat(lo, starts, axis=axis)
-        hi = np.fmax.reduceat(hi, starts, axis=axis)
-    return lo, hi
-
-
-def pack_bits(flags: np.ndarray) -> np.ndarray:
-    """Pack booleans (flattened C order) into uint32 words, bit ``c & 31`` of word ``c >> 5``."""
-    packed = np.packbits(np.ascontiguousarray(flags).ravel(), bitorder="little")
-    packed = np.pad(packed, (0, (-packed.size) % 4))
-    return packed.view("<u4").astype(np.uint32)

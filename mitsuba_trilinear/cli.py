@@ -100,6 +100,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="speed against accuracy of the methods and baselines")
     bench.add_argument("--out", metavar="DIR", required=True, help="output folder")
     bench.add_argument("--quick", action="store_true", help="a smaller suite (a few minutes)")
+    bench.add_argument("--perf", action="store_true",
+                       help="speed only: ours vs sdfgrid vs a marching-cubes mesh, iso changes, a render (perf.json, perf.md)")
+    bench.add_argument("--sizes", type=_sizes, metavar="N,M", help="--perf: blob grid sizes (default 64,128,256,512)")
+    bench.add_argument("--no-render", action="store_true", help="--perf: leave out the render comparison")
+    bench.add_argument("--no-ct", action="store_true", help="--perf: leave out the CT volume")
     bench.add_argument("--volumes", type=_names, metavar="A,B", help="volumes to run (default: the suite)")
     bench.add_argument("--methods", type=_names, metavar="M,M:opt=v",
                        help="methods (each with its parameter sweep) or method:option=value configurations")
@@ -112,6 +117,16 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--variant", metavar="V", help="Mitsuba variant")
     bench.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     return parser
+
+
+def _sizes(text: str) -> list[int]:
+    try:
+        sizes = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not sizes or any(n < 3 for n in sizes):
+        raise argparse.ArgumentTypeError(f"expected grid sizes >= 3, got {text!r}")
+    return sizes
 
 
 def _names(text: str) -> list[str]:
@@ -246,6 +261,11 @@ def _bench(args) -> int:
     _select_variant(args.variant)
     from .bench import run as bench_run
 
+    if args.perf:
+        return _bench_perf(args, out)
+    for flag in ("sizes", "no_render", "no_ct"):
+        if getattr(args, flag):
+            raise CliError(f"--{flag.replace('_', '-')}: only with --perf")
     baselines = args.baselines
     if baselines is not None and [b.lower() for b in baselines] == ["none"]:
         baselines = []
@@ -262,6 +282,25 @@ def _bench(args) -> int:
     elapsed = results["settings"]["elapsed_s"]
     print(f"wrote results.json, results.md, accuracy_vs_speed.png and failures.png into {out} "
           f"({len(results['results'])} records, {elapsed:.0f} s)")
+    return 0
+
+
+def _bench_perf(args, out: Path) -> int:
+    from .bench import perf
+    from .bench.run import BenchError
+
+    for flag in ("volumes", "methods", "baselines", "families", "rays", "camera_rays"):
+        if getattr(args, flag) is not None:
+            raise CliError(f"--{flag.replace('_', '-')}: not used with --perf")
+    try:
+        results = perf.run_perf(out, quick=args.quick, sizes=args.sizes, rounds=args.rounds, ct=not args.no_ct,
+                                render=not args.no_render, seed=args.seed)
+    except BenchError as exc:
+        raise CliError(str(exc)) from None
+    for note in results["notes"]:
+        _say("note", note)
+    print(perf.perf_markdown(results))
+    print(f"wrote perf.json and perf.md into {out} ({results['settings']['elapsed_s']:.0f} s)")
     return 0
 
 

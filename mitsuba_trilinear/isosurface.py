@@ -18,7 +18,7 @@ from . import accel, kernel, solvers
 from .volume import Volume, as_volume, validate_iso
 
 #: Macrocell (brick) side in cells for empty-space skipping.
-DEFAULT_MACROCELL = 8
+DEFAULT_MACROCELL = 4
 
 #: Intersection methods selectable with ``method=`` and their default options.
 METHODS = {name: dict(defaults) for name, (_, defaults) in solvers.METHODS.items()}
@@ -103,8 +103,9 @@ class Isosurface:
         Gradient of the interpolant itself, or trilinear interpolation of
         per-sample central differences.
     macrocell : int, optional
-        Side of the bricks of cells (default 8) whose value range lets a ray
-        cross empty space in one step; 0 walks every cell.
+        Side of the bricks of cells (default 4). Each brick's value range is
+        kept; for an iso value, a ray crosses a cube of empty bricks in one
+        step and tests cells only inside bricks that bracket the iso value.
     """
 
     def __init__(
@@ -125,8 +126,8 @@ class Isosurface:
         if normals not in NORMALS:
             raise ValueError(f"normals: expected one of {', '.join(NORMALS)}, got {normals!r}")
         macrocell = options.pop("macrocell", DEFAULT_MACROCELL)
-        if isinstance(macrocell, bool) or not isinstance(macrocell, (int, np.integer)) or macrocell < 0:
-            raise ValueError(f"macrocell: expected an integer >= 0 (cells per brick side, 0: none), got {macrocell!r}")
+        if isinstance(macrocell, bool) or not isinstance(macrocell, (int, np.integer)) or macrocell < 1:
+            raise ValueError(f"macrocell: expected an integer >= 1 (cells per brick side), got {macrocell!r}")
         self.method = method
         self.solver = solvers.make_solver(method, **options)
         self.options = {**self.solver.options, "normals": normals, "macrocell": int(macrocell)}
@@ -137,19 +138,14 @@ class Isosurface:
         finite = values[np.isfinite(values)]
         self._centre = float(0.5 * (finite.min() + finite.max())) if finite.size else 0.0
         centred = (values - values.dtype.type(self._centre)).astype(np.float32)
-        self._cell_min, self._cell_max = accel.cell_ranges(centred)
         brick = self.options["macrocell"]
-        self._brick_min = self._brick_max = None
-        if brick:
-            self._brick_min, self._brick_max = accel.brick_ranges(self._cell_min, self._cell_max, brick)
+        self._brick_min, self._brick_max = accel.brick_ranges(centred, brick)
         self._iso = validate_iso(iso)
         gradients = None
         if self.options["normals"] == "smooth":
             gradients = accel.vertex_gradients(values)
-        bits, brick_bits = self._occupancy(self._iso)
-        self.grid = kernel.make_grid(
-            centred, bits, self._kernel_iso(self._iso), gradients, brick=brick, brick_bits=brick_bits
-        )
+        self.grid = kernel.make_grid(centred, self._kernel_iso(self._iso), brick, gradients)
+        self._update_acceleration()
 
     # -- iso value ---------------------------------------------------------
     @property
@@ -157,14 +153,10 @@ class Isosurface:
         return self._iso
 
     def set_iso(self, iso: float) -> None:
-        """Change the iso value; only the occupancy bits are recomputed."""
-        iso = validate_iso(iso)
-        self._iso = iso
-        bits, brick_bits = self._occupancy(iso)
-        self.grid.bits = mi.UInt32(bits)
-        if brick_bits is not None:
-            self.grid.brick_bits = mi.UInt32(brick_bits)
-        self.grid.iso = dr.opaque(mi.Float, self._kernel_iso(iso), 1)
+        """Change the iso value; only the per-iso acceleration words are recomputed."""
+        self._iso = validate_iso(iso)
+        self.grid.iso = dr.opaque(mi.Float, self._kernel_iso(self._iso), 1)
+        self._update_acceleration()
 
     def _kernel_iso(self, iso: float) -> float:
         """The iso value in the samples' precision, centred by the same arithmetic as
@@ -172,36 +164,43 @@ class Isosurface:
         dtype = self.volume.values.dtype.type
         return float(np.float32(dtype(iso) - dtype(self._centre)))
 
-    def _occupancy(self, iso: float) -> tuple[np.ndarray, np.ndarray | None]:
-        """Cell bits and macrocell bits (None without macrocells) for ``iso``."""
-        k = self._kernel_iso(iso)
-        bricks = None
-        if self._brick_min is not None:
-            bricks = accel.occupancy_bits(self._brick_min, self._brick_max, k)
-        return accel.occupancy_bits(self._cell_min, self._cell_max, k), bricks
+    def _update_acceleration(self) -> None:
+        """Brick words and occupied-brick cell bits for the current iso value."""
+        occupied = accel.brick_occupancy(self._brick_min, self._brick_max, self._kernel_iso(self._iso))
+        words, flat = accel.brick_table(occupied)
+        self.occupied_bricks = int(flat.size)
+        self.grid.bricks = mi.UInt32(words)
+        self.grid.bits = accel.occupied_cell_bits(self.grid.values, self.grid.res, self.grid.brick, flat,
+                                                  self.grid.iso)
 
     @property
     def memory_bytes(self) -> int:
-        """Bytes held beyond the samples themselves (bounds, bits, gradients)."""
-        extra = self._cell_min.nbytes + self._cell_max.nbytes + 4 * dr.width(self.grid.bits)
-        if self._brick_min is not None:
-            extra += self._brick_min.nbytes + self._brick_max.nbytes + 4 * dr.width(self.grid.brick_bits)
+        """Bytes held beyond the samples themselves: brick ranges, brick words, cell
+        bits of the occupied bricks, and per-sample gradients if smooth normals."""
+        extra = self._brick_min.nbytes + self._brick_max.nbytes
+        extra += 4 * dr.width(self.grid.bricks) + 4 * dr.width(self.grid.bits)
         if self.grid.gradients is not None:
             extra += 4 * dr.width(self.grid.gradients)
         return extra
 
     # -- drjit level (shared with the renderer) ----------------------------
-    def intersect_grid(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True) -> kernel.GridHit:
-        """Kernel call on grid-space rays (see :func:`kernel.intersect_grid`)."""
-        return kernel.intersect_grid(
-            self.grid, o, d, mi.Float(tmin), mi.Float(tmax), mi.Bool(active), self.solver
-        )
+    def intersect_grid(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True,
+                       frozen: bool = False) -> kernel.GridHit:
+        """Kernel call on grid-space rays (see :func:`kernel.intersect_grid`).
+
+        ``frozen=True`` evaluates the hits at once by replaying the kernel that
+        the first such call recorded (``dr.freeze``), without tracing Python
+        again: for standalone launches, not inside a traced computation such as
+        a render.
+        """
+        args = (mi.Point3f(o), mi.Vector3f(d), mi.Float(tmin), mi.Float(tmax), mi.Bool(active))
+        if frozen:
+            return _frozen_hits(self.grid, *args, self.solver)
+        return kernel.intersect_grid(self.grid, *args, self.solver)
 
     def grid_gradient(self, hit: kernel.GridHit, active=True) -> mi.Vector3f:
         """Gradient of the field at ``hit`` in grid units (per the ``normals`` option)."""
-        if self.options["normals"] == "smooth":
-            return kernel.smooth_gradient(self.grid, hit, mi.Bool(active))
-        return kernel.analytic_gradient(self.grid, hit, mi.Bool(active))
+        return _grid_gradient(self.grid, hit, mi.Bool(active), self.options["normals"])
 
     # -- numpy level -------------------------------------------------------
     def intersect(self, origins, directions, tmin=0.0, tmax=np.inf) -> Hits:
@@ -226,13 +225,10 @@ class Isosurface:
         dg = (d / spacing).astype(np.float32)
         o_mi = mi.Point3f(*(mi.Float(og[:, a]) for a in range(3)))
         d_mi = mi.Vector3f(*(mi.Float(dg[:, a]) for a in range(3)))
-        hit = self.intersect_grid(o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)))
-        valid = hit.is_valid()
-        grad = self.grid_gradient(hit, valid)
-        # World gradient: f_world(x) = f_grid((x - offset) / spacing).
-        grad_world = grad / mi.Vector3f(*(float(s) for s in spacing))
-        normal = dr.select(valid, -dr.normalize(grad_world), 0.0)
-        dr.eval(hit, normal)
+        hit, normal = _frozen_hits_and_normals(
+            self.grid, o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)),
+            mi.Vector3f(*(float(1.0 / s) for s in spacing)), self.solver, self.options["normals"],
+        )
 
         t = np.array(hit.t)
         valid_np = np.isfinite(t)
@@ -242,6 +238,31 @@ class Isosurface:
             cell=np.where(valid_np, np.array(hit.cell).astype(np.int64), -1),
             local=np.array(hit.local).T.astype(np.float32),
         )
+
+
+def _grid_gradient(grid, hit, active, normals: str) -> mi.Vector3f:
+    if normals == "smooth":
+        return kernel.smooth_gradient(grid, hit, active)
+    return kernel.analytic_gradient(grid, hit, active)
+
+
+# Standalone launches replay recorded kernels instead of tracing Python again.
+# Module-level functions: a frozen function owned by each Isosurface would form
+# a reference cycle, and the cycle collector could then destroy one while
+# another records. Recordings are keyed by the arguments' layout and by the
+# solver (equal solvers compare equal); ``limit`` bounds how many are kept.
+@dr.freeze(limit=16, warn_after=64)
+def _frozen_hits(grid, o, d, tmin, tmax, active, solver):
+    return kernel.intersect_grid(grid, o, d, tmin, tmax, active, solver)
+
+
+@dr.freeze(limit=16, warn_after=64)
+def _frozen_hits_and_normals(grid, o, d, tmin, tmax, inv_spacing, solver, normals):
+    hit = kernel.intersect_grid(grid, o, d, tmin, tmax, mi.Bool(True), solver)
+    valid = hit.is_valid()
+    # World gradient: f_world(x) = f_grid((x - offset) / spacing).
+    grad_world = _grid_gradient(grid, hit, valid, normals) * inv_spacing
+    return hit, dr.select(valid, -dr.normalize(grad_world), 0.0)
 
 
 def intersect_rays(

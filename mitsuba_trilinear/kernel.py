@@ -8,13 +8,18 @@ shapes; it runs on plain ``mi.Point3f`` / ``mi.Vector3f`` / ``mi.Float``
 arrays, vectorised over rays, so that a future Python ``mi.Shape`` can call it
 from ``ray_intersect_preliminary``.
 
-Method (per ray, one flat symbolic loop):
+Method (per ray; an outer loop, one solver step per iteration, around a
+tight inner walk):
 
 1. Clip the ray to the grid box and ``[tmin, tmax]``; re-base it at the entry
    point so that cell-local coordinates stay small and exact.
-2. Walk the cells with a 3-D DDA. A macrocell (brick of cells) whose
-   samples do not bracket the iso value is crossed in one step; inside
-   occupied bricks, a cell whose occupancy bit is off is skipped.
+2. Walk the cells with a 3-D DDA whose loop carries only the cell, its entry
+   t and entry axis. An empty brick (macrocell) is left through the faces of
+   the cube of empty bricks its clearance guarantees, in one step; inside
+   occupied bricks, a cell whose bit is off is stepped over, and a solver
+   with a cheap per-ray test (``prefilter``) drops cells that cannot hold a
+   crossing without leaving the walk. On LLVM a packet of lanes runs a loop
+   while any lane needs it, so the walk is kept small.
 3. In an occupied cell the field along the ray is a cubic in the segment
    parameter ``s`` in ``[0, 1]``; a solver (:mod:`mitsuba_trilinear.solvers`)
    searches it, one step per loop iteration. The default, interval
@@ -39,7 +44,19 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .solvers import DEFAULT_DEPTH, MAX_DEPTH, IntervalSolver, Segment, Solver, bernstein_coefficients, lerp
+from .accel import words_per_brick
+from .solvers import (
+    DEFAULT_DEPTH,
+    MAX_DEPTH,
+    IntervalSolver,
+    Segment,
+    Solver,
+    bernstein_coefficients,
+    fclip,
+    fmax,
+    fmin,
+    lerp,
+)
 
 __all__ = ["DEFAULT_DEPTH", "MAX_DEPTH", "GridData", "GridHit", "intersect_grid"]
 
@@ -64,25 +81,26 @@ class GridHit:
 
 @dataclass
 class GridData:
-    """Device-side grid: samples, occupancy bits and the iso value.
+    """Device-side grid: samples, acceleration words and the iso value.
 
-    ``values`` holds the samples flattened ``[z, y, x]``; ``bits`` one bit per
-    cell (see :func:`mitsuba_trilinear.accel.occupancy_bits`); ``iso`` is a
-    one-element opaque array, so a new iso value reuses compiled kernels.
-    ``gradients`` (x, y, z interleaved per sample) backs smooth normals.
+    ``values`` holds the samples flattened ``[z, y, x]``. Cells are grouped in
+    bricks of ``brick^3``; ``bricks`` holds one word per brick and ``bits`` one
+    bit per cell of the occupied bricks (see :mod:`mitsuba_trilinear.accel`).
+    ``iso`` is a one-element opaque array, so a new iso value reuses compiled
+    kernels. ``gradients`` (x, y, z interleaved per sample) backs smooth normals.
     """
 
     res: tuple[int, int, int]  # (nx, ny, nz)
     values: mi.Float
-    bits: mi.UInt32
     iso: mi.Float
+    brick: int  # brick side in cells
+    bricks: mi.UInt32  # per brick: clearance (empty) or slot << 8 (occupied)
+    bits: mi.UInt32  # cell bits of the occupied bricks, by slot
     gradients: mi.Float | None = None
-    brick: int = 0  # macrocell size in cells (0: none)
-    brick_bits: mi.UInt32 | None = None  # one bit per macrocell, same packing as ``bits``
 
     @property
     def brick_res(self) -> tuple[int, int, int]:
-        """Macrocells per axis (x, y, z)."""
+        """Bricks per axis (x, y, z)."""
         return tuple(-(-(n - 1) // self.brick) for n in self.res)
 
 
@@ -103,19 +121,26 @@ def _cell_of(grid: GridData, p: mi.Point3f) -> mi.Vector3i:
     return dr.clip(mi.Vector3i(dr.floor(p)), 0, mi.Vector3i(nx - 2, ny - 2, nz - 2))
 
 
-def _empty_brick(grid: GridData, cell: mi.Vector3i, active) -> mi.Bool:
-    """Is the macrocell holding ``cell`` free of the iso value?"""
+def _locate(grid: GridData, cell: mi.Vector3i, active):
+    """The brick holding ``cell``: ``(clearance, occupied)``, where ``clearance``
+    is 0 for a brick that brackets the iso value and otherwise its distance in
+    bricks to the nearest one that does, and ``occupied`` is the cell's bit."""
+    size = grid.brick
     nbx, nby, _ = grid.brick_res
-    b = cell // grid.brick
-    flat = mi.UInt32((b.z * nby + b.y) * nbx + b.x)
-    word = dr.gather(mi.UInt32, grid.brick_bits, flat >> 5, active)
-    return ((word >> (flat & 31)) & 1) == 0
+    b = cell // size
+    word = dr.gather(mi.UInt32, grid.bricks, mi.UInt32((b.z * nby + b.y) * nbx + b.x), active)
+    clearance = word & 255
+    local = cell - b * size
+    flat = mi.UInt32((local.z * size + local.y) * size + local.x)
+    index = (word >> 8) * words_per_brick(size) + (flat >> 5)
+    bit = dr.gather(mi.UInt32, grid.bits, index, active & (clearance == 0))
+    return clearance, (clearance == 0) & (((bit >> (flat & 31)) & 1) == 1)
 
 
 def field_at(grid: GridData, p: mi.Point3f, active) -> mi.Float:
     """Trilinear interpolant minus iso at grid-space points ``p`` (clamped to the box)."""
     cell = _cell_of(grid, p)
-    u = dr.clip(p - mi.Vector3f(cell), 0.0, 1.0)
+    u = fclip(p - mi.Vector3f(cell), 0.0, 1.0)
     return bernstein_coefficients(_gather_corners(grid, cell, active), u, u)[0]
 
 
@@ -131,10 +156,10 @@ def clip_to_box(res, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float, tmax: mi.Flo
     t_hi = (hi - o) * inv_d
     zero = d == 0
     within = (o >= 0) & (o <= hi)
-    t_a = dr.select(zero, dr.select(within, -dr.inf, dr.inf), dr.minimum(t_lo, t_hi))
-    t_b = dr.select(zero, dr.select(within, dr.inf, -dr.inf), dr.maximum(t_lo, t_hi))
-    t_enter = dr.maximum(dr.maximum(dr.maximum(t_a.x, t_a.y), t_a.z), tmin)
-    t_exit = dr.minimum(dr.minimum(dr.minimum(t_b.x, t_b.y), t_b.z), tmax)
+    t_a = dr.select(zero, dr.select(within, -dr.inf, dr.inf), fmin(t_lo, t_hi))
+    t_b = dr.select(zero, dr.select(within, dr.inf, -dr.inf), fmax(t_lo, t_hi))
+    t_enter = fmax(fmax(fmax(t_a.x, t_a.y), t_a.z), tmin)
+    t_exit = fmin(fmin(fmin(t_b.x, t_b.y), t_b.z), tmax)
     return t_enter, t_exit
 
 
@@ -175,7 +200,6 @@ def intersect_grid(
 
     positive = d > 0
     inv_d = dr.rcp(d)  # unused on axes with d == 0 (their boundary is at +inf)
-    step = dr.select(positive, mi.Vector3i(1), dr.select(d < 0, mi.Vector3i(-1), mi.Vector3i(0)))
     ahead = dr.select(positive, mi.Vector3i(1), mi.Vector3i(0))  # next boundary = cell + ahead
     exit_face = dr.select(positive, mi.Vector3f(1.0), mi.Vector3f(0.0))
     entry_face = dr.select(positive, mi.Vector3f(0.0), mi.Vector3f(1.0))
@@ -183,122 +207,125 @@ def intersect_grid(
     def field(t):  # for solvers that sample the volume along the ray
         return field_at(grid, dr.fma(d, t, p0), active)
 
-    cell = _cell_of(grid, p0)
-    # Not clamped: rounding can leave p0 a hair outside its cell, and moving it
-    # onto the face would shift the ray sideways (by up to |d| ulp(t_enter) for
-    # far origins), enough to step over a shallow pair of crossings.
-    u_in = p0 - mi.Vector3f(cell)
-    t_in = mi.Float(0.0)
+    def segment(cell, t_in, axis_in):
+        """The ray's segment in ``cell``: entry and exit points (cell coordinates), exit t."""
+        # Entry point: the previous cell's snapped exit point (same arithmetic,
+        # so the two cells agree bit for bit), or p0 itself in the first cell.
+        # p0 is not clamped: rounding can leave it a hair outside its cell, and
+        # moving it onto the face would shift the ray sideways (by up to |d|
+        # ulp(t_enter) for far origins), enough to step over a shallow pair of
+        # crossings.
+        u_in = fclip(dr.fma(d, t_in, p0) - mi.Vector3f(cell), 0.0, 1.0)
+        u_in = mi.Vector3f(
+            dr.select(axis_in == 0, entry_face.x, u_in.x),
+            dr.select(axis_in == 1, entry_face.y, u_in.y),
+            dr.select(axis_in == 2, entry_face.z, u_in.z),
+        )
+        u_in = dr.select(axis_in == 3, p0 - mi.Vector3f(cell), u_in)
+        t_next = dr.select(d == 0, dr.inf, (mi.Vector3f(cell + ahead) - p0) * inv_d)
+        # A box face is never left before t_span, which the slab test took from
+        # the exact origin: at grazing angles p0's rounding would move it.
+        outward = dr.select(positive, cell == cell_max, cell == 0)
+        t_next = dr.select(outward, fmax(t_next, t_span), t_next)
+        t_out = fmin(fmin(fmin(t_next.x, t_next.y), t_next.z), t_span)
+        # Exit point, snapped exactly onto the face the ray leaves through.
+        u_out = fclip(dr.fma(d, t_out, p0) - mi.Vector3f(cell), 0.0, 1.0)
+        leave_x = (t_next.x <= t_next.y) & (t_next.x <= t_next.z) & (t_next.x <= t_span)
+        leave_y = ~leave_x & (t_next.y <= t_next.z) & (t_next.y <= t_span)
+        leave_z = ~leave_x & ~leave_y & (t_next.z <= t_span)
+        u_out = mi.Vector3f(
+            dr.select(leave_x, exit_face.x, u_out.x),
+            dr.select(leave_y, exit_face.y, u_out.y),
+            dr.select(leave_z, exit_face.z, u_out.z),
+        )
+        return u_in, u_out, t_out
 
-    # -- Loop state ---------------------------------------------------------
-    u_out = mi.Vector3f(u_in)
+    cell = _cell_of(grid, p0)
+    t_in = mi.Float(0.0)
+    # Axis through which the ray entered ``cell`` (3: it starts there, at p0).
+    axis_in = mi.UInt32(3)
+
+    # -- Loop state of the cell being searched ------------------------------
+    u_in, u_out = mi.Vector3f(0.0), mi.Vector3f(0.0)
     t_out = mi.Float(0.0)
     c0, c1, c2, c3 = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
     c4, c5, c6, c7 = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
     b0, b1, b2, b3 = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
     state = solver.initial_state()
-    entering = mi.Bool(True)  # set up the current cell before searching it
-    searched_last = mi.Bool(False)  # was the previous cell along the ray searched?
+    searching = mi.Bool(False)  # the current cell is set up and being searched
+    leaving = mi.Bool(False)  # the current cell was searched: step out of it first
+    searched_last = mi.Bool(False)  # was the cell before the current one searched?
     found = mi.Bool(False)
     hit_t = mi.Float(dr.inf)
     hit_s = mi.Float(0.0)
 
     while active:
-        # -- Stage 2a: leave an empty macrocell in one step -----------------
-        jumped = mi.Bool(False)
-        if dr.hint(grid.brick > 0, mode="scalar"):
-            if entering:
-                jumped = _empty_brick(grid, cell, active)
-                if jumped:
-                    size = grid.brick
-                    lo_b = (cell // size) * size
-                    hi_b = dr.minimum(lo_b + size, cell_max + 1)
-                    t_face = dr.select(d == 0, dr.inf, (mi.Vector3f(dr.select(positive, hi_b, lo_b)) - p0) * inv_d)
-                    outward_b = dr.select(positive, hi_b == cell_max + 1, lo_b == 0)
-                    t_face = dr.select(outward_b, dr.maximum(t_face, t_span), t_face)
-                    t_jump = dr.maximum(dr.minimum(dr.minimum(t_face.x, t_face.y), t_face.z), t_in)
-                    go_x = (t_face.x <= t_face.y) & (t_face.x <= t_face.z)
-                    go_y = ~go_x & (t_face.y <= t_face.z)
-                    go_z = ~go_x & ~go_y
-                    # The cell beyond the face the ray leaves through; on the other
-                    # axes, the cell of the exit point (kept inside the brick).
-                    p_jump = dr.fma(d, t_jump, p0)
-                    inside_b = dr.clip(mi.Vector3i(dr.floor(p_jump)), lo_b, hi_b - 1)
-                    beyond = dr.select(positive, hi_b, lo_b - 1)
-                    cell = mi.Vector3i(
-                        dr.select(go_x, beyond.x, inside_b.x),
-                        dr.select(go_y, beyond.y, inside_b.y),
-                        dr.select(go_z, beyond.z, inside_b.z),
-                    )
-                    u_jump = dr.clip(p_jump - mi.Vector3f(cell), 0.0, 1.0)
-                    u_in = mi.Vector3f(
-                        dr.select(go_x, entry_face.x, u_jump.x),
-                        dr.select(go_y, entry_face.y, u_jump.y),
-                        dr.select(go_z, entry_face.z, u_jump.z),
-                    )
-                    t_in = mi.Float(t_jump)
-                    searched_last = mi.Bool(False)
-                    active &= (t_jump < t_span) & ~dr.any((cell < 0) | (cell > cell_max))
+        # -- Stage 2: walk to the next occupied cell ------------------------
+        # A tight inner loop that carries only (cell, t_in, axis_in): empty
+        # space is crossed a cube of bricks or a cell per step.
+        walking = active & ~searching
+        while walking:
+            clearance, occupied = _locate(grid, cell, walking & ~leaving)
+            occupied &= ~leaving
+            # The box to leave: the cell, or the cube of empty bricks around an
+            # empty brick (clearance k: k - 1 bricks on every side are empty too).
+            size = grid.brick
+            reach = mi.Int32(clearance) - 1
+            jump = ~leaving & (clearance > 0)
+            b_lo = (cell // size - reach) * size
+            lo = dr.select(jump, dr.maximum(b_lo, 0), cell)
+            hi = dr.select(jump, dr.minimum(b_lo + (2 * reach + 1) * size, cell_max + 1), cell + 1)
+            if dr.hint(solver.prefilter, mode="scalar"):
+                # Cheap per-ray test of an occupied cell, without leaving the walk.
+                if occupied:
+                    u_a, u_b, _ = segment(cell, t_in, axis_in)
+                    occupied &= solver.may_hold(_gather_corners(grid, cell, occupied), u_a, u_b)
+            walking &= ~occupied
+            if walking:
+                t_face = dr.select(d == 0, dr.inf, (mi.Vector3f(dr.select(positive, hi, lo)) - p0) * inv_d)
+                outward = dr.select(positive, hi == cell_max + 1, lo == 0)
+                t_face = dr.select(outward, fmax(t_face, t_span), t_face)
+                t_x = fmax(fmin(fmin(t_face.x, t_face.y), t_face.z), t_in)
+                go_x = (t_face.x <= t_face.y) & (t_face.x <= t_face.z)
+                go_y = ~go_x & (t_face.y <= t_face.z)
+                # The cell beyond the face the ray leaves through; on the other
+                # axes, the cell of the exit point (kept inside the box).
+                inside = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, t_x, p0))), lo, hi - 1)
+                beyond = dr.select(positive, hi, lo - 1)
+                cell = mi.Vector3i(
+                    dr.select(go_x, beyond.x, inside.x),
+                    dr.select(go_y, beyond.y, inside.y),
+                    dr.select(~go_x & ~go_y, beyond.z, inside.z),
+                )
+                axis_in = dr.select(go_x, mi.UInt32(0), dr.select(go_y, mi.UInt32(1), mi.UInt32(2)))
+                t_in = mi.Float(t_x)
+                searched_last = mi.Bool(leaving)
+                leaving = mi.Bool(False)
+                gone = (t_x >= t_span) | dr.any((cell < 0) | (cell > cell_max))
+                active &= ~gone
+                walking &= ~gone
 
-        # -- Stage 2b: set up the cell (segment, occupancy, corners) -------
-        if entering & ~jumped:
-            t_next = dr.select(d == 0, dr.inf, (mi.Vector3f(cell + ahead) - p0) * inv_d)
-            # A box face is never left before t_span, which the slab test took
-            # from the exact origin: at grazing angles p0's rounding would move it.
-            outward = dr.select(positive, cell == cell_max, cell == 0)
-            t_next = dr.select(outward, dr.maximum(t_next, t_span), t_next)
-            t_out = dr.minimum(dr.minimum(dr.minimum(t_next.x, t_next.y), t_next.z), t_span)
-            # Exit point, snapped exactly onto the face the ray leaves through.
-            u_out = dr.clip(dr.fma(d, t_out, p0) - mi.Vector3f(cell), 0.0, 1.0)
-            leave_x = (t_next.x <= t_next.y) & (t_next.x <= t_next.z) & (t_next.x <= t_span)
-            leave_y = ~leave_x & (t_next.y <= t_next.z) & (t_next.y <= t_span)
-            leave_z = ~leave_x & ~leave_y & (t_next.z <= t_span)
-            u_out = mi.Vector3f(
-                dr.select(leave_x, exit_face.x, u_out.x),
-                dr.select(leave_y, exit_face.y, u_out.y),
-                dr.select(leave_z, exit_face.z, u_out.z),
-            )
-            flat = mi.UInt32((cell.z * (ny - 1) + cell.y) * (nx - 1) + cell.x)
-            word = dr.gather(mi.UInt32, grid.bits, flat >> 5, active)
-            occupied = ((word >> (flat & 31)) & 1) == 1
-            corners = _gather_corners(grid, cell, active & occupied)
+        # -- Stage 3: set up a newly reached occupied cell ------------------
+        if active & ~searching:
+            u_in, u_out, t_out = segment(cell, t_in, axis_in)
+            corners = _gather_corners(grid, cell, active)
             c0, c1, c2, c3 = corners[0], corners[1], corners[2], corners[3]
             c4, c5, c6, c7 = corners[4], corners[5], corners[6], corners[7]
             if dr.hint(solver.uses_bernstein, mode="scalar"):
                 b0, b1, b2, b3 = bernstein_coefficients(corners, u_in, u_out)
-            if occupied:
-                seg = Segment(corners, u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
-                state = solver.begin(seg, state, ~searched_last)
-            searched_last = mi.Bool(occupied)
-            entering = ~occupied  # an empty cell goes straight to the step below
+            seg = Segment(corners, u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
+            state = solver.begin(seg, state, ~searched_last)
+            searching = mi.Bool(True)
 
-        # -- Stage 3: one solver step in the current cell -------------------
-        advance = entering & ~jumped
-        if ~entering:
+        # -- Stage 4: one solver step in the current cell -------------------
+        if active:
             seg = Segment([c0, c1, c2, c3, c4, c5, c6, c7], u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
-            state, found, hit_s, hit_t, advance = solver.step(seg, state)
-
-        # -- Stage 4: step the DDA to the neighbouring cell ----------------
-        active &= ~found
-        if advance & active:
-            t_next = dr.select(d == 0, dr.inf, (mi.Vector3f(cell + ahead) - p0) * inv_d)
-            go_x = (t_next.x <= t_next.y) & (t_next.x <= t_next.z)
-            go_y = ~go_x & (t_next.y <= t_next.z)
-            go_z = ~go_x & ~go_y
-            done = t_out >= t_span
-            cell = cell + mi.Vector3i(
-                dr.select(go_x, step.x, 0), dr.select(go_y, step.y, 0), dr.select(go_z, step.z, 0)
-            )
-            # The exit point is the new entry point; only the crossed axis flips side.
-            u_in = mi.Vector3f(
-                dr.select(go_x, entry_face.x, u_out.x),
-                dr.select(go_y, entry_face.y, u_out.y),
-                dr.select(go_z, entry_face.z, u_out.z),
-            )
-            t_in = mi.Float(t_out)
-            outside = dr.any((cell < 0) | (cell > cell_max))
-            active &= ~done & ~outside
-            entering = mi.Bool(True)
+            state, found, hit_s, hit_t, exhausted = solver.step(seg, state)
+            active &= ~found
+            leaving = exhausted & active
+            searching = ~exhausted
+            # The last cell of the ray: nothing lies beyond its exit.
+            active &= ~(exhausted & (t_out >= t_span))
 
     # -- Stage 5: the hit in cell terms --------------------------------------
     # Hits inside the current segment come from its exact end points; a march
@@ -306,7 +333,7 @@ def intersect_grid(
     in_segment = hit_s >= 0
     p_hit = dr.fma(d, hit_t, p0)
     hit_cell = dr.select(in_segment, cell, _cell_of(grid, p_hit))
-    hit_local = dr.clip(dr.select(in_segment, lerp(u_in, u_out, hit_s), p_hit - mi.Vector3f(hit_cell)), 0.0, 1.0)
+    hit_local = fclip(dr.select(in_segment, lerp(u_in, u_out, hit_s), p_hit - mi.Vector3f(hit_cell)), 0.0, 1.0)
     flat = mi.UInt32((hit_cell.z * (ny - 1) + hit_cell.y) * (nx - 1) + hit_cell.x)
     return GridHit(
         dr.select(found, t_enter + hit_t, dr.inf),
@@ -365,22 +392,19 @@ def smooth_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
     return dr.select(fallback, analytic_gradient(grid, hit, active), grad)
 
 
-def make_grid(
-    values: np.ndarray,
-    bits: np.ndarray,
-    iso: float,
-    gradients: np.ndarray | None = None,
-    brick: int = 0,
-    brick_bits: np.ndarray | None = None,
-) -> GridData:
-    """Upload numpy data (``values`` ``[z, y, x]`` float32) into a :class:`GridData`."""
+def make_grid(values: np.ndarray, iso: float, brick: int, gradients: np.ndarray | None = None) -> GridData:
+    """Upload numpy data (``values`` ``[z, y, x]`` float32) into a :class:`GridData`.
+
+    The acceleration words start empty; :func:`mitsuba_trilinear.accel.update`
+    fills them for an iso value.
+    """
     nz, ny, nx = values.shape
     return GridData(
         res=(nx, ny, nz),
         values=mi.Float(np.ascontiguousarray(values, dtype=np.float32).ravel()),
-        bits=mi.UInt32(bits),
         iso=dr.opaque(mi.Float, iso, 1),
-        gradients=None if gradients is None else mi.Float(gradients.ravel()),
         brick=brick,
-        brick_bits=None if brick_bits is None else mi.UInt32(brick_bits),
+        bricks=mi.UInt32(0),
+        bits=mi.UInt32(0),
+        gradients=None if gradients is None else mi.Float(gradients.ravel()),
     )

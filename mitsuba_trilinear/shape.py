@@ -92,7 +92,7 @@ class TrilinearShape(mi.Mesh):
        * - step, refine
          - |float|, |int| ``march``: step in cells (0.5), bisection steps (10).
        * - macrocell
-         - |int| Brick side in cells for empty-space skipping (8; 0: none).
+         - |int| Brick side in cells for empty-space skipping (4).
        * - (nested bsdf)
          - |bsdf| Material of the surface.
 

@@ -35,6 +35,22 @@ DEFAULT_DEPTH = 14  # bisection leaves of 2^-14 of a segment, then a secant step
 MAX_DEPTH = 22  # dyadic indices must stay exact in float32
 
 
+def fmin(a, b):
+    """Float minimum as a compare and select: drjit's ``dr.minimum`` is the IEEE
+    NaN-propagating one, several instructions on x86. Not for NaN operands."""
+    return dr.select(b < a, b, a)
+
+
+def fmax(a, b):
+    """Float maximum as a compare and select (see :func:`fmin`)."""
+    return dr.select(b > a, b, a)
+
+
+def fclip(x, lo, hi):
+    """``x`` clamped to ``[lo, hi]`` by :func:`fmin` / :func:`fmax`."""
+    return fmin(fmax(x, lo), hi)
+
+
 def lerp(a, b, t):
     """``a + t (b - a)``, exact at t = 0 and t = 1 (the face snapping relies on it)."""
     return dr.fma(b, t, dr.fma(-a, t, a))
@@ -104,7 +120,7 @@ def _secant(s_a, s_b, f_a, f_b):
     """Zero of the chord through ``(s_a, f_a)``, ``(s_b, f_b)``, clamped to the interval."""
     denom = f_a - f_b
     frac = dr.select(denom != 0, f_a / denom, 0.5)
-    return dr.fma(s_b - s_a, dr.clip(frac, 0.0, 1.0), s_a)
+    return dr.fma(s_b - s_a, fclip(frac, 0.0, 1.0), s_a)
 
 
 def _regula_falsi(b, s_a, s_b, f_a, f_b, iterations: int):
@@ -116,6 +132,40 @@ def _regula_falsi(b, s_a, s_b, f_a, f_b, iterations: int):
         s_b, f_b = dr.select(keep_b, s, s_b), dr.select(keep_b, f, f_b)
         s_a, f_a = dr.select(keep_b, s_a, s), dr.select(keep_b, f_a, f)
     return _secant(s_a, s_b, f_a, f_b)
+
+
+def _hull_holds_zero(b) -> mi.Bool:
+    """Does the convex hull ``[min b, max b]`` of Bernstein coefficients hold 0? (False for NaN.)"""
+    b0, b1, b2, b3 = b
+    return ((b0 <= 0) | (b1 <= 0) | (b2 <= 0) | (b3 <= 0)) & ((b0 >= 0) | (b1 >= 0) | (b2 >= 0) | (b3 >= 0))
+
+
+#: Newton steps tried on a node that isolates one root.
+NEWTON_STEPS = 4
+
+
+def _isolated_root(b, half):
+    """Root of a Bernstein cubic on [0, 1] known to hold exactly one simple root.
+
+    Safeguarded Newton from the chord's zero (a step leaving the bracket
+    bisects it instead), then a certificate: the cubic changes sign between
+    ``x - half`` and ``x + half``. Returns ``(x, certified)``.
+    """
+    b0 = b[0]
+    lo, hi = mi.Float(0.0), mi.Float(1.0)
+    x = _secant(lo, hi, b0, b[3])
+    for _ in range(NEWTON_STEPS):
+        p01, p12, p23 = lerp(b[0], b[1], x), lerp(b[1], b[2], x), lerp(b[2], b[3], x)
+        q0, q1 = lerp(p01, p12, x), lerp(p12, p23, x)
+        f, df = lerp(q0, q1, x), 3.0 * (q1 - q0)
+        same = (f < 0) == (b0 < 0)  # the root lies to the right of x
+        lo, hi = dr.select(same, x, lo), dr.select(same, hi, x)
+        newton = x - f / df
+        inside = (newton > lo) & (newton < hi)  # false for NaN (df == 0)
+        x = dr.select(f == 0, x, dr.select(inside, newton, 0.5 * (lo + hi)))
+    f_a = bernstein_eval(b, fmax(x - half, 0.0))
+    f_b = bernstein_eval(b, fmin(x + half, 1.0))
+    return x, brackets(f_a, f_b)
 
 
 @dataclass
@@ -153,9 +203,23 @@ class Solver:
     options: dict = {}
     #: Does the solver read ``Segment.bern``? (The traversal skips computing it if not.)
     uses_bernstein = True
+    #: Does the traversal ask :meth:`may_hold` before handing a cell over?
+    prefilter = False
+
+    def may_hold(self, corners: list, u_in: mi.Vector3f, u_out: mi.Vector3f) -> mi.Bool:
+        """Can the segment from ``u_in`` to ``u_out`` hold a crossing? (Only if ``prefilter``.)"""
+        return mi.Bool(True)
 
     def initial_state(self):
         return _NoState(mi.Bool(False))
+
+    # Solvers with the same class and options trace the same code, so frozen
+    # kernel recordings (keyed by hash) are shared between them.
+    def __eq__(self, other):
+        return type(self) is type(other) and self.options == other.options
+
+    def __hash__(self):
+        return hash((type(self).__name__, tuple(sorted(self.options.items()))))
 
     def begin(self, seg: Segment, state, restart):
         return state
@@ -173,10 +237,21 @@ class IntervalSolver(Solver):
     of the leaf's end values is accepted and refined by one secant step. Each
     node's coefficients are blossom values at its end points, so adjacent
     nodes (and adjacent cells) share end values bit for bit.
+
+    Shortcut: a node whose coefficients change sign exactly once holds exactly
+    one simple root (Descartes' rule for Bernstein polynomials), the first of
+    the segment since every node to its left was dropped. It is then refined
+    by safeguarded Newton steps and accepted once a sign change brackets it
+    within a leaf's width; if that fails (a root too flat for float32), the
+    search splits the node as usual. Most hit cells finish in one step.
     """
 
     name = "interval"
     uses_bernstein = False  # each node computes its own coefficients
+    prefilter = True  # the root node's hull test, done during the walk
+
+    def may_hold(self, corners, u_in, u_out):
+        return _hull_holds_zero(bernstein_coefficients(corners, u_in, u_out))
 
     class State:
         DRJIT_STRUCT = {"level": mi.UInt32, "index": mi.UInt32, "leaf": mi.UInt32}
@@ -199,6 +274,7 @@ class IntervalSolver(Solver):
             leaf = mi.UInt32(dr.clip(need, 0.0, float(self.depth)))
         return self.State(mi.UInt32(0), mi.UInt32(0), leaf)
 
+    @dr.syntax
     def step(self, seg, state):
         level, index = state.level, state.index
         # Exactly 2^-level, built from the float's exponent bits.
@@ -208,19 +284,30 @@ class IntervalSolver(Solver):
         b0, b1, b2, b3 = bernstein_coefficients(
             seg.corners, lerp(seg.u_in, seg.u_out, s_a), lerp(seg.u_in, seg.u_out, s_b)
         )
-        lo = dr.minimum(dr.minimum(b0, b1), dr.minimum(b2, b3))
-        hi = dr.maximum(dr.maximum(b0, b1), dr.maximum(b2, b3))
-        may_cross = (lo <= 0) & (hi >= 0)
+        may_cross = _hull_holds_zero((b0, b1, b2, b3))
         at_leaf = level >= state.leaf
         found = may_cross & at_leaf & brackets(b0, b3)
-        descend = may_cross & ~at_leaf
+        s_hit = _secant(s_a, s_b, b0, b3)
+
+        # Shortcut for a node that isolates one simple root (see class doc).
+        rising = b0 < 0
+        strict = (rising & (b3 > 0)) | ((b0 > 0) & (b3 < 0))
+        wiggle = dr.select(rising, (b1 > 0) & (b2 < 0), (b1 < 0) & (b2 > 0))
+        single = may_cross & ~at_leaf & strict & ~wiggle
+        if single:
+            # Tolerance: half a leaf, in node units (2^(level - leaf) / 2).
+            half = dr.reinterpret_array(mi.Float, (mi.UInt32(126) + level - state.leaf) << 23)
+            x, certified = _isolated_root((b0, b1, b2, b3), half)
+            found |= single & certified
+            s_hit = dr.select(single, dr.fma(s_b - s_a, x, s_a), s_hit)
+        descend = may_cross & ~at_leaf & ~found
         # Next node in depth-first order: climb past right children.
         nxt = index + 1
         up = dr.tzcnt(nxt)
         exhausted = ~found & ~descend & (up >= level)
         level_next = dr.select(descend, level + 1, dr.select(exhausted, 0, level - up))
         index_next = dr.select(descend, index << 1, dr.select(exhausted, 0, nxt >> up))
-        s_hit, t_hit = self._segment_hit(seg, _secant(s_a, s_b, b0, b3))
+        s_hit, t_hit = self._segment_hit(seg, s_hit)
         return self.State(level_next, index_next, state.leaf), found, s_hit, t_hit, exhausted
 
 

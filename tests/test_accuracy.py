@@ -1127,11 +1127,12 @@ def test_non_finite_samples(mt, volumes, rng, bad_value):
         assert through.sum() > 200
 
 
-@pytest.mark.parametrize("macrocell", [0, 3, 8])
+@pytest.mark.parametrize("macrocell", [3, 4, 8, 40])
 def test_macrocells_keep_accuracy(mt, volumes, rng, macrocell):
-    """Empty-space skipping by bricks: 40 cells per axis are not a multiple of the
-    brick size, blobs leave most bricks empty, origins start inside empty bricks,
-    and axis-aligned rays run along brick faces (grid planes at multiples of 8)."""
+    """Empty-space skipping by bricks and cubes of bricks: 40 cells per axis are
+    not a multiple of most brick sizes, blobs leave most bricks empty, origins
+    start inside empty bricks, and axis-aligned rays run along brick faces (grid
+    planes at multiples of 8). Hits match brick-free traversal (bricks of one cell)."""
     vol = volumes("blobs", arrangement="tetrahedron", n=41)
     lo, hi = world_box(vol.values.shape, vol.spacing, vol.offset)
     o, d = random_rays(lo, hi, rng, 12000, inside_fraction=0.4)
@@ -1143,7 +1144,7 @@ def test_macrocells_keep_accuracy(mt, volumes, rng, macrocell):
     o, d = np.concatenate([o, o_axis]), np.concatenate([d, d_axis])
     _, (cmp,) = run_case(mt, f"macrocell={macrocell}", vol.values, 0.25, o, d, vol.spacing, vol.offset,
                       options={"macrocell": macrocell})
-    plain = mt.Isosurface(vol, 0.25, macrocell=0).intersect(o, d)
+    plain = mt.Isosurface(vol, 0.25, macrocell=1).intersect(o, d)
     hits = cmp.extra["hits"]
     assert np.array_equal(np.isfinite(hits.t), np.isfinite(plain.t))
     both = np.isfinite(plain.t)

@@ -83,10 +83,11 @@ def test_bad_options():
         mt.Isosurface(values, 0, method="neubauer", iterations=1.5)
     with pytest.raises(ValueError, match="normals: expected one of analytic, smooth"):
         mt.Isosurface(values, 0, normals="flat")
-    with pytest.raises(ValueError, match="macrocell: expected an integer >= 0"):
-        mt.Isosurface(values, 0, macrocell=-1)
+    for bad in (-1, 0, 2.5, True):
+        with pytest.raises(ValueError, match="macrocell: expected an integer >= 1"):
+            mt.Isosurface(values, 0, macrocell=bad)
     surf = mt.Isosurface(values, 0, method="march", step=0.25)
-    assert surf.options == {"step": 0.25, "refine": 10, "normals": "analytic", "macrocell": 8}
+    assert surf.options == {"step": 0.25, "refine": 10, "normals": "analytic", "macrocell": 4}
 
 
 def test_bad_rays():
@@ -176,13 +177,3 @@ def test_bad_vol(tmp_path, blob, message):
         mt.load_volume(path)
 
 
-def test_occupancy_bits_and_nan():
-    values = np.zeros((3, 3, 3), np.float32)
-    values[2, 2, 2] = 1.0  # only the last cell (flat index 7) brackets 0.5
-    lo, hi = accel.cell_ranges(values)
-    bits = accel.occupancy_bits(lo, hi, 0.5)
-    assert bits.dtype == np.uint32 and bits.tolist() == [1 << 7]
-    assert accel.occupancy_bits(lo, hi, 0.0).tolist() == [0xFF]  # iso equal to vertex values
-    values[0, 0, 0] = np.nan  # cell 0 touches the NaN
-    lo, hi = accel.cell_ranges(values)
-    assert accel.occupancy_bits(lo, hi, 0.0).tolist() == [0xFE]

@@ -1,0 +1,124 @@
+"""Acceleration data (mitsuba_trilinear.accel) against brute-force definitions."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+import mitsuba_trilinear as mt
+from mitsuba_trilinear import accel
+
+
+def _random_volume(rng, shape=(7, 9, 11), nan_fraction=0.02):
+    v = rng.random(shape).astype(np.float32)
+    v[rng.random(shape) < nan_fraction] = np.nan
+    return v
+
+
+def _brute_brick_ranges(v, size):
+    nz, ny, nx = v.shape
+    shape = accel.brick_shape((nx, ny, nz), size)[::-1]
+    lo, hi = np.full(shape, np.nan, np.float32), np.full(shape, np.nan, np.float32)
+    for bz, by, bx in itertools.product(*(range(n) for n in shape)):
+        block = v[bz * size: min((bz + 1) * size, nz - 1) + 1,
+                  by * size: min((by + 1) * size, ny - 1) + 1,
+                  bx * size: min((bx + 1) * size, nx - 1) + 1]
+        finite = block[np.isfinite(block)]
+        if finite.size:
+            lo[bz, by, bx], hi[bz, by, bx] = finite.min(), finite.max()
+    return lo, hi
+
+
+def _brute_cell_brackets(v, iso):
+    """Cells whose 8 corners are finite and bracket iso, [z, y, x]."""
+    c = [v[dz: v.shape[0] - 1 + dz, dy: v.shape[1] - 1 + dy, dx: v.shape[2] - 1 + dx]
+         for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)]
+    stack = np.stack(c)
+    finite = np.all(np.isfinite(stack), axis=0)
+    with np.errstate(invalid="ignore"):
+        return finite & (np.nanmin(stack, axis=0) <= iso) & (iso <= np.nanmax(stack, axis=0))
+
+
+def _decode_cell_bits(surf):
+    """Per-cell occupancy [z, y, x] as the kernel reads it (brick word, then cell bit)."""
+    grid = surf.grid
+    nx, ny, nz = grid.res
+    size = grid.brick
+    nbx, nby, _ = grid.brick_res
+    words = np.array(grid.bricks)
+    bits = np.array(grid.bits)
+    k, j, i = np.meshgrid(np.arange(nz - 1), np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
+    bflat = ((k // size) * nby + j // size) * nbx + i // size
+    w = words[bflat]
+    local = ((k % size) * size + j % size) * size + i % size
+    occupied = (w & 255) == 0
+    index = np.where(occupied, (w >> 8) * accel.words_per_brick(size) + (local >> 5), 0)
+    return occupied & (((bits[index] >> (local & 31)) & 1) == 1)
+
+
+@pytest.mark.parametrize("size", [1, 2, 3, 4, 5, 16])
+def test_brick_ranges_match_brute_force(rng, size):
+    v = _random_volume(rng)
+    v[:3, :3, :3] = np.nan  # a brick with no finite sample at size 1 and 2
+    lo, hi = accel.brick_ranges(v, size)
+    b_lo, b_hi = _brute_brick_ranges(v, size)
+    np.testing.assert_array_equal(lo, b_lo)
+    np.testing.assert_array_equal(hi, b_hi)
+
+
+def test_brick_clearance_is_chebyshev_distance(rng):
+    occupied = rng.random((9, 10, 11)) < 0.01
+    occupied[4, 5, 6] = True
+    dist = accel.brick_clearance(occupied)
+    occ = np.argwhere(occupied)
+    for idx in itertools.product(*(range(n) for n in occupied.shape)):
+        expected = np.min(np.max(np.abs(occ - np.array(idx)), axis=1))
+        assert dist[idx] == expected, idx
+    assert np.all(accel.brick_clearance(np.zeros((3, 4, 5), bool)) == accel.MAX_CLEARANCE)
+    capped = accel.brick_clearance(occupied, cap=2)
+    assert set(np.unique(capped)) <= {0, 1, 2} and np.all(capped[dist >= 2] == 2)
+
+
+@pytest.mark.parametrize("size", [1, 3, 4, 5])
+def test_cell_bits_are_the_corner_test(rng, size):
+    v = _random_volume(rng, shape=(9, 12, 14))
+    for iso in (0.5, 0.97, float(v[3, 4, 5])):  # the last: a sample value exactly
+        surf = mt.Isosurface(v, iso, macrocell=size)
+        expected = _brute_cell_brackets(surf.volume.values - np.float32(surf._centre),
+                                        np.float32(surf._kernel_iso(iso)))
+        assert expected.any()
+        np.testing.assert_array_equal(_decode_cell_bits(surf), expected)
+        # every bracketing cell lies in an occupied brick, and nothing else is stored
+        assert surf.occupied_bricks * accel.words_per_brick(size) == len(np.array(surf.grid.bits))
+
+
+def test_set_iso_rebuilds_what_a_fresh_build_has(rng):
+    vol = mt.data.blobs("cube", 33)
+    o = rng.uniform(-2, 2, (4000, 3))
+    d = rng.normal(size=(4000, 3))
+    surf = mt.Isosurface(vol, 0.6)
+    for iso in (0.25, 0.15, 5.0, 0.25):
+        surf.set_iso(iso)
+        fresh = mt.Isosurface(vol, iso)
+        np.testing.assert_array_equal(np.array(surf.grid.bricks), np.array(fresh.grid.bricks))
+        np.testing.assert_array_equal(np.array(surf.grid.bits), np.array(fresh.grid.bits))
+        np.testing.assert_array_equal(surf.intersect(o, d).t, fresh.intersect(o, d).t)
+    assert np.isfinite(surf.intersect(o, d).t).sum() > 500
+
+
+def test_memory_is_a_few_bits_per_cell():
+    vol = mt.data.blobs("cube", 65)
+    surf = mt.Isosurface(vol, 0.25)
+    cells = 64**3
+    # brick ranges (1 bit per cell at 4^3), brick words (0.5), cell bits of occupied bricks
+    assert surf.memory_bytes * 8 / cells < 2.5
+    surf.set_iso(5.0)  # nothing occupied: no cell bits at all
+    assert surf.occupied_bricks == 0 and surf.memory_bytes * 8 / cells < 1.6
+
+
+def test_too_many_occupied_bricks_is_a_clear_error(monkeypatch):
+    monkeypatch.setattr(accel, "MAX_OCCUPIED_BRICKS", 4)
+    with pytest.raises(ValueError, match="macrocell: .* occupied bricks exceed the limit of 4; use larger macrocells"):
+        mt.Isosurface(mt.data.blobs("cube", 17), 0.25, macrocell=1)

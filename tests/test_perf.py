@@ -1,0 +1,101 @@
+"""The speed benchmark (``bench --perf``) on a tiny configuration.
+
+No timing is asserted (shared machines are noisy): the tests check that the
+command measures what it says on the rays it says, and writes its outputs.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("skimage")
+
+from mitsuba_trilinear import cli  # noqa: E402
+from mitsuba_trilinear.bench import perf, rays  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("perf")
+    stream = io.StringIO()
+    results = perf.run_perf(out, quick=True, sizes=(17, 33), rounds=1, ct=False, render=False, stream=stream)
+    return out, results, stream.getvalue()
+
+
+def test_outputs_and_schema(tiny):
+    out, results, progress = tiny
+    data = json.loads((out / "perf.json").read_text())
+    assert [r["volume"] for r in data["records"]] == ["blobs_17", "blobs_33"]
+    for r in data["records"]:
+        assert r["rays"] == perf.CAMERA_SIDE[1] ** 2
+        for fam in ("primary", "secondary"):
+            rates = r["mrays_per_s"][fam]
+            assert set(rates) == {"ours", "sdfgrid", "mesh"} and all(v > 0 for v in rates.values())
+            assert r["ratios"][fam]["vs_mesh"] == pytest.approx(rates["ours"] / rates["mesh"])
+            assert r["ratios"][fam]["vs_sdfgrid"] == pytest.approx(rates["ours"] / rates["sdfgrid"])
+        assert 0.05 < r["primary_hit_fraction"] < 0.9
+        change = r["iso_change"]
+        assert change["isos"] == [perf.BLOB_ISO, perf.BLOB_NEW_ISO] and change["ours_s"] > 0 and change["mesh_s"] > 0
+        assert 0 < r["bits_per_cell"] < 4 and r["triangles"] > 100
+        assert 0 < r["occupied_bricks"] <= r["bricks"]
+    assert data["records"][-1]["occupied_bricks"] < data["records"][-1]["bricks"]
+    assert set(data["scaling"]) >= {"ours_primary", "mesh_primary", "sdfgrid_secondary", "ours_setup"}
+    assert data["compile"]["first_s"] > 0 and data["compile"]["cache_files"] > 0
+    assert data["render"] is None
+    md = (out / "perf.md").read_text()
+    for needle in ("| blobs_33 | secondary |", "A new iso value", "bits / cell", "JIT:", data["machine"]["cpu"]):
+        assert needle in md, needle
+    assert "bench: " in progress and "blobs_33: iso change" in progress
+
+
+def test_secondary_rays_leave_the_surface(rng):
+    import mitsuba_trilinear as mt
+    from mitsuba_trilinear.reference import to_grid, trilinear, trilinear_gradient
+
+    vol = perf.blob_volume(33)
+    surf = mt.Isosurface(vol.values, vol.iso, spacing=vol.spacing, offset=vol.offset)
+    o, d, _, _ = rays.camera(vol, 64 * 64, rng)
+    hits = surf.intersect(o, d)
+    so, sd, tmin, tmax = perf.secondary_rays(vol, o, d, hits.t, hits.normal, 5000, rng)
+    assert so.shape == sd.shape == (5000, 3) and np.all(tmin == 0) and np.all(np.isinf(tmax))
+    assert np.allclose(np.linalg.norm(sd, axis=1), 1, atol=1e-5)
+    g = to_grid(so.astype(np.float64), vol.spacing, vol.offset)
+    values = vol.values.astype(np.float64)
+    # just off the surface, on the low side (blobs are dense inside; normals point outward)
+    f = trilinear(values, g) - vol.iso
+    assert np.all(f < 0) and np.all(f > -1e-2)
+    outward = -trilinear_gradient(values, g, spacing=vol.spacing)
+    cos = np.sum(outward * sd, axis=1) / np.linalg.norm(outward, axis=1)
+    assert np.all(cos > -1e-3) and 0.6 < np.mean(cos) < 0.73  # cosine-distributed: mean 2/3
+
+
+def test_render_comparison_runs_both_integrators():
+    r = perf._render_times(32, 2, 17, 1)
+    assert r["res"] == 32 and r["triangles"] > 100
+    assert r["iso_path_s"] > 0 and r["path_mesh_s"] > 0 and r["ratio"] == pytest.approx(r["iso_path_s"] / r["path_mesh_s"])
+
+
+def test_cli_perf(tmp_path, capsys):
+    out = tmp_path / "p"
+    argv = ["bench", "--perf", "--quick", "--out", str(out), "--sizes", "17", "--rounds", "1", "--no-render", "--no-ct"]
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert "| blobs_17 | primary |" in captured.out and f"into {out}" in captured.out
+    assert (out / "perf.json").is_file() and (out / "perf.md").is_file()
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["bench", "--out", "{out}", "--sizes", "17"], "--sizes: only with --perf"),
+    (["bench", "--out", "{out}", "--perf", "--sizes", "2"], "expected grid sizes >= 3"),
+    (["bench", "--out", "{out}", "--perf", "--methods", "march"], "--methods: not used with --perf"),
+])
+def test_cli_perf_bad_arguments(tmp_path, capsys, argv, expect):
+    out = tmp_path / "out"
+    assert cli.main([a.format(out=out) for a in argv]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expect in err[0], err
+    assert not out.exists()
