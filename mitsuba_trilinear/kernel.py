@@ -200,15 +200,24 @@ def intersect_grid(
 
     positive = d > 0
     inv_d = dr.rcp(d)  # unused on axes with d == 0 (their boundary is at +inf)
-    ahead = dr.select(positive, mi.Vector3i(1), mi.Vector3i(0))  # next boundary = cell + ahead
     exit_face = dr.select(positive, mi.Vector3f(1.0), mi.Vector3f(0.0))
     entry_face = dr.select(positive, mi.Vector3f(0.0), mi.Vector3f(1.0))
 
     def field(t):  # for solvers that sample the volume along the ray
         return field_at(grid, dr.fma(d, t, p0), active)
 
-    def segment(cell, t_in, axis_in):
-        """The ray's segment in ``cell``: entry and exit points (cell coordinates), exit t."""
+    def exits(lo, hi):
+        """Ray parameters of the exit faces of the box of cells ``[lo, hi)``, per axis."""
+        t_face = dr.select(d == 0, dr.inf, (mi.Vector3f(dr.select(positive, hi, lo)) - p0) * inv_d)
+        # A box face is never left before t_span, which the slab test took from
+        # the exact origin: at grazing angles p0's rounding would move it.
+        outward = dr.select(positive, hi == cell_max + 1, lo == 0)
+        return dr.select(outward, fmax(t_face, t_span), t_face)
+
+    def segment(cell, t_in, axis_in, t_next=None):
+        """The ray's segment in ``cell``: entry and exit points (cell coordinates), exit t.
+
+        ``t_next``: the cell's :func:`exits`, if already known."""
         # Entry point: the previous cell's snapped exit point (same arithmetic,
         # so the two cells agree bit for bit), or p0 itself in the first cell.
         # p0 is not clamped: rounding can leave it a hair outside its cell, and
@@ -222,11 +231,8 @@ def intersect_grid(
             dr.select(axis_in == 2, entry_face.z, u_in.z),
         )
         u_in = dr.select(axis_in == 3, p0 - mi.Vector3f(cell), u_in)
-        t_next = dr.select(d == 0, dr.inf, (mi.Vector3f(cell + ahead) - p0) * inv_d)
-        # A box face is never left before t_span, which the slab test took from
-        # the exact origin: at grazing angles p0's rounding would move it.
-        outward = dr.select(positive, cell == cell_max, cell == 0)
-        t_next = dr.select(outward, fmax(t_next, t_span), t_next)
+        if t_next is None:
+            t_next = exits(cell, cell + 1)
         t_out = fmin(fmin(fmin(t_next.x, t_next.y), t_next.z), t_span)
         # Exit point, snapped exactly onto the face the ray leaves through.
         u_out = fclip(dr.fma(d, t_out, p0) - mi.Vector3f(cell), 0.0, 1.0)
@@ -275,35 +281,36 @@ def intersect_grid(
             b_lo = (cell // size - reach) * size
             lo = dr.select(jump, dr.maximum(b_lo, 0), cell)
             hi = dr.select(jump, dr.minimum(b_lo + (2 * reach + 1) * size, cell_max + 1), cell + 1)
+            # Where the ray leaves the box (for every lane, without a branch: the
+            # result is used only where the walk goes on).
+            t_face = exits(lo, hi)
+            t_x = fmax(fmin(fmin(t_face.x, t_face.y), t_face.z), t_in)
+            go_x = (t_face.x <= t_face.y) & (t_face.x <= t_face.z)
+            go_y = ~go_x & (t_face.y <= t_face.z)
+            # The cell beyond the face the ray leaves through; on the other
+            # axes, the cell of the exit point (kept inside the box).
+            inside = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, t_x, p0))), lo, hi - 1)
+            beyond = dr.select(positive, hi, lo - 1)
+            cell_next = mi.Vector3i(
+                dr.select(go_x, beyond.x, inside.x),
+                dr.select(go_y, beyond.y, inside.y),
+                dr.select(~go_x & ~go_y, beyond.z, inside.z),
+            )
             if dr.hint(solver.prefilter, mode="scalar"):
                 # Cheap per-ray test of an occupied cell, without leaving the walk.
                 if occupied:
-                    u_a, u_b, _ = segment(cell, t_in, axis_in)
+                    u_a, u_b, _ = segment(cell, t_in, axis_in, t_face)  # the box is the cell here
                     occupied &= solver.may_hold(_gather_corners(grid, cell, occupied), u_a, u_b)
             walking &= ~occupied
-            if walking:
-                t_face = dr.select(d == 0, dr.inf, (mi.Vector3f(dr.select(positive, hi, lo)) - p0) * inv_d)
-                outward = dr.select(positive, hi == cell_max + 1, lo == 0)
-                t_face = dr.select(outward, fmax(t_face, t_span), t_face)
-                t_x = fmax(fmin(fmin(t_face.x, t_face.y), t_face.z), t_in)
-                go_x = (t_face.x <= t_face.y) & (t_face.x <= t_face.z)
-                go_y = ~go_x & (t_face.y <= t_face.z)
-                # The cell beyond the face the ray leaves through; on the other
-                # axes, the cell of the exit point (kept inside the box).
-                inside = dr.clip(mi.Vector3i(dr.floor(dr.fma(d, t_x, p0))), lo, hi - 1)
-                beyond = dr.select(positive, hi, lo - 1)
-                cell = mi.Vector3i(
-                    dr.select(go_x, beyond.x, inside.x),
-                    dr.select(go_y, beyond.y, inside.y),
-                    dr.select(~go_x & ~go_y, beyond.z, inside.z),
-                )
-                axis_in = dr.select(go_x, mi.UInt32(0), dr.select(go_y, mi.UInt32(1), mi.UInt32(2)))
-                t_in = mi.Float(t_x)
-                searched_last = mi.Bool(leaving)
-                leaving = mi.Bool(False)
-                gone = (t_x >= t_span) | dr.any((cell < 0) | (cell > cell_max))
-                active &= ~gone
-                walking &= ~gone
+            cell = dr.select(walking, cell_next, cell)
+            axis_in = dr.select(walking, dr.select(go_x, mi.UInt32(0), dr.select(go_y, mi.UInt32(1), mi.UInt32(2))),
+                                axis_in)
+            t_in = dr.select(walking, t_x, t_in)
+            searched_last = dr.select(walking, leaving, searched_last)
+            leaving &= ~walking
+            gone = walking & ((t_x >= t_span) | dr.any((cell < 0) | (cell > cell_max)))
+            active &= ~gone
+            walking &= ~gone
 
         # -- Stage 3: set up a newly reached occupied cell ------------------
         if active & ~searching:

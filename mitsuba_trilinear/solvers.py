@@ -140,6 +140,24 @@ def _hull_holds_zero(b) -> mi.Bool:
     return ((b0 <= 0) | (b1 <= 0) | (b2 <= 0) | (b3 <= 0)) & ((b0 >= 0) | (b1 >= 0) | (b2 >= 0) | (b3 >= 0))
 
 
+def _isolates(b) -> mi.Bool:
+    """Do the coefficients change sign exactly once, with nonzero end values?
+
+    Then the cubic has exactly one root in the open interval, a simple one
+    (Descartes' rule of signs for the Bernstein basis).
+    """
+    b0, b1, b2, b3 = b
+    rising = b0 < 0
+    strict = (rising & (b3 > 0)) | ((b0 > 0) & (b3 < 0))
+    wiggle = dr.select(rising, (b1 > 0) & (b2 < 0), (b1 < 0) & (b2 > 0))
+    return strict & ~wiggle
+
+
+def _half_leaf(level, leaf) -> mi.Float:
+    """Half a leaf's length in units of a node at ``level``: ``2^(level - leaf) / 2`` (exact)."""
+    return dr.reinterpret_array(mi.Float, (mi.UInt32(126) + level - leaf) << 23)
+
+
 #: Newton steps tried on a node that isolates one root.
 NEWTON_STEPS = 4
 
@@ -266,13 +284,16 @@ class IntervalSolver(Solver):
     def initial_state(self):
         return self.State(mi.UInt32(0), mi.UInt32(0), mi.UInt32(self.depth))
 
-    def begin(self, seg, state, restart):
-        leaf = mi.UInt32(self.depth)
+    def _leaf(self, u_in, u_out) -> mi.UInt32:
+        """Leaf depth of a segment: ``depth``, or less where ``tol`` is reached sooner."""
         if self.tol > 0:
-            length = dr.norm(seg.u_out - seg.u_in)
+            length = dr.norm(u_out - u_in)
             need = dr.ceil(dr.log2(dr.maximum(length, 1e-30) / self.tol))
-            leaf = mi.UInt32(dr.clip(need, 0.0, float(self.depth)))
-        return self.State(mi.UInt32(0), mi.UInt32(0), leaf)
+            return mi.UInt32(dr.clip(need, 0.0, float(self.depth)))
+        return mi.UInt32(self.depth)
+
+    def begin(self, seg, state, restart):
+        return self.State(mi.UInt32(0), mi.UInt32(0), self._leaf(seg.u_in, seg.u_out))
 
     @dr.syntax
     def step(self, seg, state):
@@ -290,14 +311,9 @@ class IntervalSolver(Solver):
         s_hit = _secant(s_a, s_b, b0, b3)
 
         # Shortcut for a node that isolates one simple root (see class doc).
-        rising = b0 < 0
-        strict = (rising & (b3 > 0)) | ((b0 > 0) & (b3 < 0))
-        wiggle = dr.select(rising, (b1 > 0) & (b2 < 0), (b1 < 0) & (b2 > 0))
-        single = may_cross & ~at_leaf & strict & ~wiggle
+        single = may_cross & ~at_leaf & _isolates((b0, b1, b2, b3))
         if single:
-            # Tolerance: half a leaf, in node units (2^(level - leaf) / 2).
-            half = dr.reinterpret_array(mi.Float, (mi.UInt32(126) + level - state.leaf) << 23)
-            x, certified = _isolated_root((b0, b1, b2, b3), half)
+            x, certified = _isolated_root((b0, b1, b2, b3), _half_leaf(level, state.leaf))
             found |= single & certified
             s_hit = dr.select(single, dr.fma(s_b - s_a, x, s_a), s_hit)
         descend = may_cross & ~at_leaf & ~found
