@@ -21,6 +21,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from . import layout
+
 #: Largest clearance stored per empty brick (in bricks; it fits the word's low byte).
 MAX_CLEARANCE = 255
 #: Occupied bricks are numbered in the word's upper 24 bits.
@@ -119,7 +121,7 @@ def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
     Cell ``(lx, ly, lz)`` of the brick in slot ``s`` is bit ``l & 31`` of word
     ``s * words_per_brick(size) + (l >> 5)``, ``l = (lz*size + ly)*size + lx``.
     A cell's bit is set when its 8 corners are finite and bracket ``iso``.
-    ``values`` are the kernel's samples (``[z, y, x]`` flattened), ``iso`` the
+    ``values`` are the kernel's samples (blocked, :mod:`mitsuba_trilinear.layout`), ``iso`` the
     kernel's iso value (a drjit array, so the kernel is reused for new values).
     """
     nx, ny, nz = res
@@ -142,11 +144,9 @@ def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
     lz = local // (size * size)
     cx, cy, cz = bx * size + lx, by * size + ly, bz * size + lz
     valid = (cx < nx - 1) & (cy < ny - 1) & (cz < nz - 1)
-    base = (cz * ny + cy) * nx + cx
     below, above, finite = mi.Bool(False), mi.Bool(False), mi.Bool(True)
-    for corner in range(8):
-        dx, dy, dz = corner & 1, (corner >> 1) & 1, corner >> 2
-        c = dr.gather(mi.Float, values, base + (dz * ny + dy) * nx + dx, valid)
+    for index in layout.corner_indices(res, mi.Vector3i(mi.Int32(cx), mi.Int32(cy), mi.Int32(cz))):
+        c = dr.gather(mi.Float, values, index, valid)
         below |= c <= iso
         above |= c >= iso
         finite &= dr.isfinite(c)

@@ -14,7 +14,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import accel, kernel, solvers
+from . import accel, kernel, layout, solvers
 from .volume import Volume, as_volume, validate_iso
 
 #: Macrocell (brick) side in cells for empty-space skipping.
@@ -176,8 +176,10 @@ class Isosurface:
     @property
     def memory_bytes(self) -> int:
         """Bytes held beyond the samples themselves: brick ranges, brick words, cell
-        bits of the occupied bricks, and per-sample gradients if smooth normals."""
+        bits of the occupied bricks, the padding of the blocked sample layout, and
+        per-sample gradients if smooth normals."""
         extra = self._brick_min.nbytes + self._brick_max.nbytes
+        extra += 4 * layout.padding_samples(self.volume.values.shape)
         extra += 4 * dr.width(self.grid.bricks) + 4 * dr.width(self.grid.bits)
         if self.grid.gradients is not None:
             extra += 4 * dr.width(self.grid.gradients)

@@ -44,6 +44,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from . import layout
 from .accel import words_per_brick
 from .solvers import (
     DEFAULT_DEPTH,
@@ -83,7 +84,7 @@ class GridHit:
 class GridData:
     """Device-side grid: samples, acceleration words and the iso value.
 
-    ``values`` holds the samples flattened ``[z, y, x]``. Cells are grouped in
+    ``values`` holds the samples in the blocked order of :mod:`mitsuba_trilinear.layout`. Cells are grouped in
     bricks of ``brick^3``; ``bricks`` holds one word per brick and ``bits`` one
     bit per cell of the occupied bricks (see :mod:`mitsuba_trilinear.accel`).
     ``iso`` is a one-element opaque array, so a new iso value reuses compiled
@@ -106,14 +107,8 @@ class GridData:
 
 def _gather_corners(grid: GridData, cell: mi.Vector3i, active) -> list:
     """The 8 corner samples minus iso, ordered by bits (x | y << 1 | z << 2)."""
-    nx, ny, _ = grid.res
-    base = mi.UInt32((cell.z * ny + cell.y) * nx + cell.x)
-    corners = []
-    for corner in range(8):
-        dx, dy, dz = corner & 1, (corner >> 1) & 1, corner >> 2
-        index = base + (dz * ny + dy) * nx + dx
-        corners.append(dr.gather(mi.Float, grid.values, index, active) - grid.iso)
-    return corners
+    return [dr.gather(mi.Float, grid.values, index, active) - grid.iso
+            for index in layout.corner_indices(grid.res, cell)]
 
 
 def _cell_of(grid: GridData, p: mi.Point3f) -> mi.Vector3i:
@@ -402,13 +397,14 @@ def smooth_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
 def make_grid(values: np.ndarray, iso: float, brick: int, gradients: np.ndarray | None = None) -> GridData:
     """Upload numpy data (``values`` ``[z, y, x]`` float32) into a :class:`GridData`.
 
-    The acceleration words start empty; :func:`mitsuba_trilinear.accel.update`
-    fills them for an iso value.
+    The samples go to the device in the blocked order of
+    :mod:`mitsuba_trilinear.layout`. The acceleration words start empty;
+    :class:`~mitsuba_trilinear.isosurface.Isosurface` fills them for an iso value.
     """
     nz, ny, nx = values.shape
     return GridData(
         res=(nx, ny, nz),
-        values=mi.Float(np.ascontiguousarray(values, dtype=np.float32).ravel()),
+        values=mi.Float(layout.blocked(values)),
         iso=dr.opaque(mi.Float, iso, 1),
         brick=brick,
         bricks=mi.UInt32(0),

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
-from mitsuba_trilinear import accel
+from mitsuba_trilinear import accel, layout
 
 
 def _random_volume(rng, shape=(7, 9, 11), nan_fraction=0.02):
@@ -109,13 +109,33 @@ def test_set_iso_rebuilds_what_a_fresh_build_has(rng):
 
 
 def test_memory_is_a_few_bits_per_cell():
-    vol = mt.data.blobs("cube", 65)
+    vol = mt.data.blobs("cube", 64)  # a multiple of the layout's block: no padding
     surf = mt.Isosurface(vol, 0.25)
-    cells = 64**3
+    cells = 63**3
     # brick ranges (1 bit per cell at 4^3), brick words (0.5), cell bits of occupied bricks
     assert surf.memory_bytes * 8 / cells < 2.5
     surf.set_iso(5.0)  # nothing occupied: no cell bits at all
     assert surf.occupied_bricks == 0 and surf.memory_bytes * 8 / cells < 1.6
+    # other sizes pad each axis up to a multiple of 4 samples, and say so
+    odd = mt.Isosurface(mt.data.blobs("cube", 65), 0.25)
+    assert odd.memory_bytes - mt.Isosurface(vol, 0.25).memory_bytes > 4 * (68**3 - 65**3) - 20000
+
+
+@pytest.mark.parametrize("shape", [(4, 4, 4), (5, 9, 6), (13, 7, 17), (2, 3, 5)])
+def test_blocked_layout_corners_are_the_cell_corners(rng, shape):
+    import drjit as dr
+    import mitsuba as mi
+
+    values = rng.random(shape).astype(np.float32)
+    flat = mi.Float(layout.blocked(values))
+    assert dr.width(flat) == np.prod(layout.padded_shape(shape)) == np.prod(shape) + layout.padding_samples(shape)
+    nz, ny, nx = shape
+    k, j, i = np.meshgrid(np.arange(nz - 1), np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
+    cell = mi.Vector3i(*(mi.Int32(a.ravel().astype(np.int32)) for a in (i, j, k)))
+    for corner, index in enumerate(layout.corner_indices((nx, ny, nz), cell)):
+        dx, dy, dz = corner & 1, (corner >> 1) & 1, corner >> 2
+        expected = values[k + dz, j + dy, i + dx].ravel()
+        np.testing.assert_array_equal(np.array(dr.gather(mi.Float, flat, index)), expected)
 
 
 def test_too_many_occupied_bricks_is_a_clear_error(monkeypatch):

@@ -22,14 +22,14 @@ from mitsuba_trilinear.bench import perf, rays  # noqa: E402
 def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("perf")
     stream = io.StringIO()
-    results = perf.run_perf(out, quick=True, sizes=(17, 33), rounds=1, ct=False, render=False, stream=stream)
+    results = perf.run_perf(out, quick=True, sizes=(16, 32), rounds=1, ct=False, render=False, stream=stream)
     return out, results, stream.getvalue()
 
 
 def test_outputs_and_schema(tiny):
     out, results, progress = tiny
     data = json.loads((out / "perf.json").read_text())
-    assert [r["volume"] for r in data["records"]] == ["blobs_17", "blobs_33"]
+    assert [r["volume"] for r in data["records"]] == ["blobs_16", "blobs_32"]
     for r in data["records"]:
         assert r["rays"] == perf.CAMERA_SIDE[1] ** 2
         for fam in ("primary", "secondary"):
@@ -47,9 +47,9 @@ def test_outputs_and_schema(tiny):
     assert data["compile"]["first_s"] > 0 and data["compile"]["cache_files"] > 0
     assert data["render"] is None
     md = (out / "perf.md").read_text()
-    for needle in ("| blobs_33 | secondary |", "A new iso value", "bits / cell", "JIT:", data["machine"]["cpu"]):
+    for needle in ("| blobs_32 | secondary |", "A new iso value", "bits / cell", "JIT:", data["machine"]["cpu"]):
         assert needle in md, needle
-    assert "bench: " in progress and "blobs_33: iso change" in progress
+    assert "bench: " in progress and "blobs_32: iso change" in progress
 
 
 def test_secondary_rays_leave_the_surface(rng):
