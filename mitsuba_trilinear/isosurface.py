@@ -187,18 +187,20 @@ class Isosurface:
 
     # -- drjit level (shared with the renderer) ----------------------------
     def intersect_grid(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True,
-                       frozen: bool = False) -> kernel.GridHit:
+                       frozen: bool = False, any_hit: bool = False) -> kernel.GridHit:
         """Kernel call on grid-space rays (see :func:`kernel.intersect_grid`).
 
-        ``frozen=True`` evaluates the hits at once by replaying the kernel that
+        ``any_hit=True`` answers occlusion queries: a hit is valid where the ray
+        crosses the surface in range, but its ``t`` need not be the first
+        crossing. ``frozen=True`` evaluates the hits at once by replaying the kernel that
         the first such call recorded (``dr.freeze``), without tracing Python
         again: for standalone launches, not inside a traced computation such as
         a render.
         """
         args = (mi.Point3f(o), mi.Vector3f(d), mi.Float(tmin), mi.Float(tmax), mi.Bool(active))
         if frozen:
-            return _frozen_hits(self.grid, *args, self.solver)
-        return kernel.intersect_grid(self.grid, *args, self.solver)
+            return _frozen_hits(self.grid, *args, self.solver, any_hit)
+        return kernel.intersect_grid(self.grid, *args, self.solver, any_hit)
 
     def grid_gradient(self, hit: kernel.GridHit, active=True) -> mi.Vector3f:
         """Gradient of the field at ``hit`` in grid units (per the ``normals`` option)."""
@@ -254,8 +256,8 @@ def _grid_gradient(grid, hit, active, normals: str) -> mi.Vector3f:
 # another records. Recordings are keyed by the arguments' layout and by the
 # solver (equal solvers compare equal); ``limit`` bounds how many are kept.
 @dr.freeze(limit=16, warn_after=64)
-def _frozen_hits(grid, o, d, tmin, tmax, active, solver):
-    return kernel.intersect_grid(grid, o, d, tmin, tmax, active, solver)
+def _frozen_hits(grid, o, d, tmin, tmax, active, solver, any_hit):
+    return kernel.intersect_grid(grid, o, d, tmin, tmax, active, solver, any_hit)
 
 
 @dr.freeze(limit=16, warn_after=64)

@@ -167,6 +167,7 @@ def intersect_grid(
     tmax: mi.Float,
     active: mi.Bool,
     solver: Solver | None = None,
+    any_hit: bool = False,
 ) -> GridHit:
     """First crossing of the iso value along ``o + t d`` (grid space), ``t`` in ``[tmin, tmax]``.
 
@@ -178,6 +179,9 @@ def intersect_grid(
     active : lanes to trace.
     solver : per-cell root finder (:mod:`mitsuba_trilinear.solvers`);
         default interval bisection at depth 14.
+    any_hit : for occlusion: with a prefiltering solver, stop at the first cell
+        whose segment certainly holds a crossing (its end values have strictly
+        opposite signs) and report its exit point, not the crossing.
     """
     if solver is None:
         solver = IntervalSolver()
@@ -294,8 +298,14 @@ def intersect_grid(
             if dr.hint(solver.prefilter, mode="scalar"):
                 # Cheap per-ray test of an occupied cell, without leaving the walk.
                 if occupied:
-                    u_a, u_b, _ = segment(cell, t_in, axis_in, t_face)  # the box is the cell here
-                    occupied &= solver.may_hold(_gather_corners(grid, cell, occupied), u_a, u_b)
+                    u_a, u_b, t_b = segment(cell, t_in, axis_in, t_face)  # the box is the cell here
+                    bern = bernstein_coefficients(_gather_corners(grid, cell, occupied), u_a, u_b)
+                    occupied &= solver.may_hold(bern)
+                    if dr.hint(any_hit, mode="scalar"):
+                        certain = occupied & (((bern[0] < 0) & (bern[3] > 0)) | ((bern[0] > 0) & (bern[3] < 0)))
+                        found |= certain
+                        hit_t = dr.select(certain, t_b, hit_t)
+                        hit_s = dr.select(certain, -1.0, hit_s)  # located from the ray below
             walking &= ~occupied
             cell = dr.select(walking, cell_next, cell)
             axis_in = dr.select(walking, dr.select(go_x, mi.UInt32(0), dr.select(go_y, mi.UInt32(1), mi.UInt32(2))),
@@ -306,6 +316,8 @@ def intersect_grid(
             gone = walking & ((t_x >= t_span) | dr.any((cell < 0) | (cell > cell_max)))
             active &= ~gone
             walking &= ~gone
+
+        active &= ~found
 
         # -- Stage 3: set up a newly reached occupied cell ------------------
         if active & ~searching:

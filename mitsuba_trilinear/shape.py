@@ -164,12 +164,16 @@ class TrilinearShape(mi.Mesh):
     # -- intersection (called by the package's integrators) ----------------
     def intersect_preliminary(self, ray: mi.Ray3f, active: mi.Bool = True) -> PreliminaryHit:
         """First crossing with ``0 <= t <= ray.maxt`` (``t`` in units of ``ray.d``; inf on a miss)."""
-        o = mi.Point3f(self._world_to_grid @ mi.Vector3f(ray.o - self._grid_corner))
-        d = self._world_to_grid @ ray.d
-        return self.isosurface.intersect_grid(o, d, 0.0, ray.maxt, active)
+        return self.isosurface.intersect_grid(*self._grid_ray(ray), 0.0, ray.maxt, active)
 
     def ray_test(self, ray: mi.Ray3f, active: mi.Bool = True) -> mi.Bool:
-        return self.intersect_preliminary(ray, active).is_valid()
+        """Does the ray cross the surface with ``0 <= t <= ray.maxt``? (Any crossing will do.)"""
+        return self.isosurface.intersect_grid(*self._grid_ray(ray), 0.0, ray.maxt, active, any_hit=True).is_valid()
+
+    def _grid_ray(self, ray: mi.Ray3f) -> tuple[mi.Point3f, mi.Vector3f]:
+        """The ray in grid space; the parameter t is unchanged (an affine map)."""
+        o = mi.Point3f(self._world_to_grid @ mi.Vector3f(ray.o - self._grid_corner))
+        return o, self._world_to_grid @ ray.d
 
     def compute_interaction(
         self, ray: mi.Ray3f, hit: PreliminaryHit, active: mi.Bool = True

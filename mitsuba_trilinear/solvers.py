@@ -224,8 +224,8 @@ class Solver:
     #: Does the traversal ask :meth:`may_hold` before handing a cell over?
     prefilter = False
 
-    def may_hold(self, corners: list, u_in: mi.Vector3f, u_out: mi.Vector3f) -> mi.Bool:
-        """Can the segment from ``u_in`` to ``u_out`` hold a crossing? (Only if ``prefilter``.)"""
+    def may_hold(self, bern: tuple) -> mi.Bool:
+        """Can a segment with Bernstein coefficients ``bern`` hold a crossing? (Only if ``prefilter``.)"""
         return mi.Bool(True)
 
     def initial_state(self):
@@ -268,8 +268,8 @@ class IntervalSolver(Solver):
     uses_bernstein = False  # each node computes its own coefficients
     prefilter = True  # the root node's hull test, done during the walk
 
-    def may_hold(self, corners, u_in, u_out):
-        return _hull_holds_zero(bernstein_coefficients(corners, u_in, u_out))
+    def may_hold(self, bern):
+        return _hull_holds_zero(bern)
 
     class State:
         DRJIT_STRUCT = {"level": mi.UInt32, "index": mi.UInt32, "leaf": mi.UInt32}

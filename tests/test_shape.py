@@ -157,3 +157,31 @@ def test_set_iso_rerenders_without_reload_or_recompile():
     assert history and all(k["cache_hit"] for k in history), "a new iso value must reuse the compiled kernels"
     fresh = np.array(mt.render(mt.load_dict(demo.paper_scene("cube", 0.25, res=32, spp=2)), spp=2))
     np.testing.assert_allclose(changed, fresh, atol=1e-5)
+
+
+@pytest.mark.parametrize("method", ["interval", "march"])
+def test_ray_test_is_occlusion_by_any_crossing(method):
+    """``ray_test`` (any-hit) is true exactly where the first-hit query with the
+    same ``maxt`` finds a crossing, for windows that end just before or just
+    after the first crossing."""
+    vol = mt.Volume(data.blobs("cube", 33).values, spacing=0.06, offset=(-0.96, -0.96, -0.96))
+    scene = mt.load_dict({
+        "type": "scene",
+        "blob": {"type": "trilinear", "data": mi.TensorXf(vol.values), "iso": 0.25, "to_world": _to_world(vol),
+                 "method": method},
+    })
+    (shape,) = iso_shapes(scene)
+    o, d = _rays(6000, seed=3)
+    first = mt.Isosurface(vol, 0.25, method=method).intersect(o, d)
+    assert first.hit.sum() > 1000
+    rng = np.random.default_rng(4)
+    t_first = np.where(first.hit, first.t, 10.0)
+    maxt = t_first * np.where(rng.random(o.shape[0]) < 0.5, 0.999, 1.001)
+    ray = mi.Ray3f(mi.Point3f(*(mi.Float(o[:, a]) for a in range(3))), mi.Vector3f(*(mi.Float(d[:, a]) for a in range(3))))
+    ray.maxt = mi.Float(maxt.astype(np.float32))
+    occluded = np.array(shape.ray_test(ray))
+    windowed = mt.Isosurface(vol, 0.25, method=method).intersect(o, d, tmax=maxt.astype(np.float32))
+    np.testing.assert_array_equal(occluded, windowed.hit)
+    if method == "interval":  # exact: the window decides
+        np.testing.assert_array_equal(occluded, first.hit & (first.t <= maxt.astype(np.float32)))
+        assert 0.3 < occluded[first.hit].mean() < 0.7
