@@ -9,7 +9,8 @@ samples it covers. So the structure has two parts:
   (8 bytes per brick, 1 bit per cell at the default brick of 4^3 cells);
 * per iso value, :func:`brick_table` and :func:`occupied_cell_bits`: one
   32-bit word per brick (empty bricks hold their clearance, occupied ones an
-  index into the cell bits) and one bit per cell of the occupied bricks only.
+  index into the cell bits and which of their 8 half-size sub-bricks hold an
+  occupied cell) and one bit per cell of the occupied bricks only.
 
 A new iso value only recomputes the second part; nothing is kept for cells in
 empty bricks. Cells touching a non-finite sample never get their bit.
@@ -25,8 +26,9 @@ from . import layout
 
 #: Largest clearance stored per empty brick (in bricks; it fits the word's low byte).
 MAX_CLEARANCE = 255
-#: Occupied bricks are numbered in the word's upper 24 bits.
-MAX_OCCUPIED_BRICKS = 1 << 24
+#: An occupied brick's word: this flag, its slot in bits 8..30, its sub-brick mask in bits 0..7.
+OCCUPIED = 1 << 31
+MAX_OCCUPIED_BRICKS = 1 << 23
 
 
 def brick_shape(res: tuple[int, int, int], size: int) -> tuple[int, int, int]:
@@ -91,12 +93,15 @@ def brick_clearance(occupied: np.ndarray, cap: int = MAX_CLEARANCE) -> np.ndarra
     return dist
 
 
-def brick_table(occupied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def brick_table(occupied: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
     """One uint32 word per brick (flat ``[z, y, x]`` order) and the occupied bricks' flat indices.
 
-    An occupied brick's word is ``slot << 8`` (its cell bits start at word
-    ``slot * words_per_brick`` of :func:`occupied_cell_bits`); an empty
-    brick's is its clearance (1..255, see :func:`brick_clearance`).
+    An occupied brick's word is ``OCCUPIED | slot << 8 | mask``: its cell bits
+    start at word ``slot * words_per_brick`` of :func:`occupied_cell_bits`,
+    which also fills ``mask`` (bit ``sx | sy << 1 | sz << 2`` for the
+    sub-brick of side ``size / 2`` at ``(sx, sy, sz)`` that holds an occupied
+    cell; for odd sizes there are no sub-bricks and the mask is all ones). An
+    empty brick's word is its clearance (1..255, see :func:`brick_clearance`).
     """
     flat = np.flatnonzero(occupied.ravel())
     if flat.size >= MAX_OCCUPIED_BRICKS:
@@ -105,7 +110,7 @@ def brick_table(occupied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             "use larger macrocells"
         )
     words = brick_clearance(occupied).astype(np.uint32).ravel()
-    words[flat] = np.arange(flat.size, dtype=np.uint32) << 8
+    words[flat] = OCCUPIED | (np.arange(flat.size, dtype=np.uint32) << 8) | (0 if size % 2 == 0 else 0xFF)
     return words, flat.astype(np.uint32)
 
 
@@ -115,8 +120,9 @@ def words_per_brick(size: int) -> int:
 
 
 def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
-                       occupied_flat: np.ndarray, iso) -> mi.UInt32:
-    """One bit per cell of the occupied bricks, computed on the device.
+                       occupied_flat: np.ndarray, iso, bricks: mi.UInt32) -> mi.UInt32:
+    """One bit per cell of the occupied bricks, computed on the device; sets the
+    sub-brick masks of ``bricks`` (the words of :func:`brick_table`) on the way.
 
     Cell ``(lx, ly, lz)`` of the brick in slot ``s`` is bit ``l & 31`` of word
     ``s * words_per_brick(size) + (l >> 5)``, ``l = (lz*size + ly)*size + lx``.
@@ -152,6 +158,10 @@ def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
         finite &= dr.isfinite(c)
     on = valid & below & above & finite
     dr.scatter_reduce(dr.ReduceOp.Or, bits, mi.UInt32(1) << (local & 31), slot * wpb + (local >> 5), on)
+    if size % 2 == 0:
+        half = size // 2
+        sub = (lx // half) | ((ly // half) << 1) | ((lz // half) << 2)
+        dr.scatter_reduce(dr.ReduceOp.Or, bricks, mi.UInt32(1) << sub, brick, on)
     return bits
 
 

@@ -167,11 +167,12 @@ class Isosurface:
     def _update_acceleration(self) -> None:
         """Brick words and occupied-brick cell bits for the current iso value."""
         occupied = accel.brick_occupancy(self._brick_min, self._brick_max, self._kernel_iso(self._iso))
-        words, flat = accel.brick_table(occupied)
+        words, flat = accel.brick_table(occupied, self.grid.brick)
         self.occupied_bricks = int(flat.size)
-        self.grid.bricks = mi.UInt32(words)
+        bricks = mi.UInt32(words)
         self.grid.bits = accel.occupied_cell_bits(self.grid.values, self.grid.res, self.grid.brick, flat,
-                                                  self.grid.iso)
+                                                  self.grid.iso, bricks)
+        self.grid.bricks = bricks
 
     @property
     def memory_bytes(self) -> int:

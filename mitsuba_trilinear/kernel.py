@@ -16,7 +16,8 @@ tight inner walk):
 2. Walk the cells with a 3-D DDA whose loop carries only the cell, its entry
    t and entry axis. An empty brick (macrocell) is left through the faces of
    the cube of empty bricks its clearance guarantees, in one step; inside
-   occupied bricks, a cell whose bit is off is stepped over, and a solver
+   occupied bricks, an empty half-size sub-brick is left in one step and a
+   cell whose bit is off is stepped over, and a solver
    with a cheap per-ray test (``prefilter``) drops cells that cannot hold a
    crossing without leaving the walk. On LLVM a packet of lanes runs a loop
    while any lane needs it, so the walk is kept small.
@@ -45,7 +46,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import layout
-from .accel import words_per_brick
+from .accel import OCCUPIED, words_per_brick
 from .solvers import (
     DEFAULT_DEPTH,
     MAX_DEPTH,
@@ -117,19 +118,28 @@ def _cell_of(grid: GridData, p: mi.Point3f) -> mi.Vector3i:
 
 
 def _locate(grid: GridData, cell: mi.Vector3i, active):
-    """The brick holding ``cell``: ``(clearance, occupied)``, where ``clearance``
-    is 0 for a brick that brackets the iso value and otherwise its distance in
-    bricks to the nearest one that does, and ``occupied`` is the cell's bit."""
+    """Where ``cell`` sits in the acceleration words: ``(clearance, hop, occupied)``.
+
+    ``clearance`` is 0 in a brick that brackets the iso value, otherwise the
+    brick's distance in bricks to the nearest one that does; ``hop``: the
+    cell's half-size sub-brick of an occupied brick holds no occupied cell;
+    ``occupied``: the cell's own bit.
+    """
     size = grid.brick
     nbx, nby, _ = grid.brick_res
     b = cell // size
     word = dr.gather(mi.UInt32, grid.bricks, mi.UInt32((b.z * nby + b.y) * nbx + b.x), active)
-    clearance = word & 255
+    in_use = word >= OCCUPIED
+    clearance = dr.select(in_use, 0, word & 255)
     local = cell - b * size
+    hop = mi.Bool(False)
+    if size % 2 == 0:
+        sub = local // (size // 2)
+        hop = in_use & (((word >> mi.UInt32(sub.x | (sub.y << 1) | (sub.z << 2))) & 1) == 0)
     flat = mi.UInt32((local.z * size + local.y) * size + local.x)
-    index = (word >> 8) * words_per_brick(size) + (flat >> 5)
-    bit = dr.gather(mi.UInt32, grid.bits, index, active & (clearance == 0))
-    return clearance, (clearance == 0) & (((bit >> (flat & 31)) & 1) == 1)
+    index = ((word >> 8) & 0x7FFFFF) * words_per_brick(size) + (flat >> 5)
+    bit = dr.gather(mi.UInt32, grid.bits, index, active & in_use & ~hop)
+    return clearance, hop, in_use & ~hop & (((bit >> (flat & 31)) & 1) == 1)
 
 
 def field_at(grid: GridData, p: mi.Point3f, active) -> mi.Float:
@@ -270,16 +280,22 @@ def intersect_grid(
         # space is crossed a cube of bricks or a cell per step.
         walking = active & ~searching
         while walking:
-            clearance, occupied = _locate(grid, cell, walking & ~leaving)
+            clearance, hop, occupied = _locate(grid, cell, walking & ~leaving)
             occupied &= ~leaving
-            # The box to leave: the cell, or the cube of empty bricks around an
-            # empty brick (clearance k: k - 1 bricks on every side are empty too).
+            # The box to leave: the cell; or the cube of empty bricks around an
+            # empty brick (clearance k: k - 1 bricks on every side are empty too);
+            # or, in an occupied brick, an empty half-size sub-brick.
             size = grid.brick
             reach = mi.Int32(clearance) - 1
             jump = ~leaving & (clearance > 0)
             b_lo = (cell // size - reach) * size
             lo = dr.select(jump, dr.maximum(b_lo, 0), cell)
             hi = dr.select(jump, dr.minimum(b_lo + (2 * reach + 1) * size, cell_max + 1), cell + 1)
+            if dr.hint(size % 2 == 0, mode="scalar"):
+                hop &= ~leaving
+                s_lo = (cell // (size // 2)) * (size // 2)
+                lo = dr.select(hop, s_lo, lo)
+                hi = dr.select(hop, dr.minimum(s_lo + size // 2, cell_max + 1), hi)
             # Where the ray leaves the box (for every lane, without a branch: the
             # result is used only where the walk goes on).
             t_face = exits(lo, hi)

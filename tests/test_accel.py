@@ -53,9 +53,26 @@ def _decode_cell_bits(surf):
     bflat = ((k // size) * nby + j // size) * nbx + i // size
     w = words[bflat]
     local = ((k % size) * size + j % size) * size + i % size
-    occupied = (w & 255) == 0
-    index = np.where(occupied, (w >> 8) * accel.words_per_brick(size) + (local >> 5), 0)
+    occupied = w >= accel.OCCUPIED
+    index = np.where(occupied, ((w >> 8) & 0x7FFFFF) * accel.words_per_brick(size) + (local >> 5), 0)
     return occupied & (((bits[index] >> (local & 31)) & 1) == 1)
+
+
+def _sub_brick_masks(surf, cell_bits):
+    """Expected mask per occupied brick: sub-bricks (half the brick side) with an occupied cell."""
+    size = surf.grid.brick
+    nbx, nby, nbz = surf.grid.brick_res
+    expected = {}
+    for bz, by, bx in np.argwhere(np.ones((nbz, nby, nbx), bool)):
+        block = cell_bits[bz * size:(bz + 1) * size, by * size:(by + 1) * size, bx * size:(bx + 1) * size]
+        mask = 0
+        for sub in range(8):
+            sx, sy, sz = sub & 1, (sub >> 1) & 1, sub >> 2
+            h = size // 2
+            if block[sz * h:(sz + 1) * h, sy * h:(sy + 1) * h, sx * h:(sx + 1) * h].any():
+                mask |= 1 << sub
+        expected[(bz * nby + by) * nbx + bx] = mask
+    return expected
 
 
 @pytest.mark.parametrize("size", [1, 2, 3, 4, 5, 16])
@@ -92,6 +109,16 @@ def test_cell_bits_are_the_corner_test(rng, size):
         np.testing.assert_array_equal(_decode_cell_bits(surf), expected)
         # every bracketing cell lies in an occupied brick, and nothing else is stored
         assert surf.occupied_bricks * accel.words_per_brick(size) == len(np.array(surf.grid.bits))
+        words = np.array(surf.grid.bricks)
+        occupied = words >= accel.OCCUPIED
+        assert occupied.sum() == surf.occupied_bricks
+        assert np.all((words[~occupied] >= 1) & (words[~occupied] <= accel.MAX_CLEARANCE))
+        if size % 2 == 0:  # sub-brick masks: exactly the halves holding an occupied cell
+            masks = _sub_brick_masks(surf, expected)
+            for flat in np.flatnonzero(occupied):
+                assert words[flat] & 0xFF == masks[flat], (size, flat)
+        else:
+            assert np.all(words[occupied] & 0xFF == 0xFF)
 
 
 def test_set_iso_rebuilds_what_a_fresh_build_has(rng):
