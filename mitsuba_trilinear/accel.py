@@ -36,27 +36,39 @@ def brick_shape(res: tuple[int, int, int], size: int) -> tuple[int, int, int]:
     return tuple(-(-(n - 1) // size) for n in res)
 
 
-def brick_ranges(values: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+@dr.syntax
+def brick_ranges(values: mi.Float, res: tuple[int, int, int], size: int) -> tuple[np.ndarray, np.ndarray]:
     """Per-brick ``(min, max)`` of the samples it covers, shape ``brick_shape`` as ``[z, y, x]``.
 
     Brick ``b`` holds cells ``b*size .. b*size + size - 1`` on each axis and so
     the samples ``b*size .. (b+1)*size`` (the last one shared with the next
-    brick). Non-finite samples are ignored (``fmin``/``fmax``): cells touching
-    them are excluded per cell instead. A brick with no finite sample gets
-    NaN bounds and stays empty.
+    brick). Computed on the device from the kernel's samples (``values``, in
+    the blocked layout of :mod:`mitsuba_trilinear.layout`). Non-finite
+    samples are ignored: cells touching them are excluded per cell instead. A
+    brick with no finite sample gets NaN bounds and stays empty.
     """
-    v = np.where(np.isfinite(values), values, np.nan).astype(np.float32, copy=False)
-    lo = hi = v
-    for axis in range(3):
-        n = v.shape[axis]
-        starts = np.arange(0, n - 1, size)
-        # Blocks [b*size, (b+1)*size), then the shared sample (b+1)*size.
-        lo_b = np.fmin.reduceat(lo, starts, axis=axis)
-        hi_b = np.fmax.reduceat(hi, starts, axis=axis)
-        nxt = np.minimum(starts + size, n - 1)
-        lo = np.fmin(lo_b, np.take(lo, nxt, axis=axis))
-        hi = np.fmax(hi_b, np.take(hi, nxt, axis=axis))
-    return lo, hi
+    nx, ny, nz = res
+    nbx, nby, nbz = brick_shape(res, size)
+    brick = dr.arange(mi.UInt32, nbx * nby * nbz)
+    bx, by, bz = brick % nbx, (brick // nbx) % nby, brick // (nbx * nby)
+    lo = dr.full(mi.Float, dr.inf, nbx * nby * nbz)
+    hi = dr.full(mi.Float, -dr.inf, nbx * nby * nbz)
+    side = size + 1
+    k = mi.UInt32(0)
+    while k < side**3:  # the same sample offset for every brick at once
+        x = bx * size + k % side
+        y = by * size + (k // side) % side
+        z = bz * size + k // (side * side)
+        inside = (x < nx) & (y < ny) & (z < nz)
+        v = dr.gather(mi.Float, values, layout.sample_index(res, x, y, z), inside)
+        use = inside & dr.isfinite(v)
+        lo = dr.select(use & (v < lo), v, lo)
+        hi = dr.select(use & (v > hi), v, hi)
+        k += 1
+    none = lo > hi  # no finite sample
+    shape = (nbz, nby, nbx)
+    return (np.array(dr.select(none, dr.nan, lo)).reshape(shape),
+            np.array(dr.select(none, dr.nan, hi)).reshape(shape))
 
 
 def brick_occupancy(brick_min: np.ndarray, brick_max: np.ndarray, iso: float) -> np.ndarray:

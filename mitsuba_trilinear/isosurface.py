@@ -139,12 +139,12 @@ class Isosurface:
         self._centre = float(0.5 * (finite.min() + finite.max())) if finite.size else 0.0
         centred = (values - values.dtype.type(self._centre)).astype(np.float32)
         brick = self.options["macrocell"]
-        self._brick_min, self._brick_max = accel.brick_ranges(centred, brick)
         self._iso = validate_iso(iso)
         gradients = None
         if self.options["normals"] == "smooth":
             gradients = accel.vertex_gradients(values)
         self.grid = kernel.make_grid(centred, self._kernel_iso(self._iso), brick, gradients)
+        self._brick_min, self._brick_max = accel.brick_ranges(self.grid.values, self.grid.res, brick)
         self._update_acceleration()
 
     # -- iso value ---------------------------------------------------------

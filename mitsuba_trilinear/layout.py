@@ -40,6 +40,14 @@ def blocked(values: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(padded.reshape(pz // b, b, py // b, b, px // b, b).transpose(0, 2, 4, 1, 3, 5)).ravel()
 
 
+def sample_index(res: tuple[int, int, int], x: mi.UInt32, y: mi.UInt32, z: mi.UInt32) -> mi.UInt32:
+    """Index of sample ``(x, y, z)`` in the blocked array (``res = (nx, ny, nz)``)."""
+    nx, ny, _ = res
+    bnx, bny = -(-nx // BLOCK), -(-ny // BLOCK)
+    block = ((z >> 2) * bny + (y >> 2)) * bnx + (x >> 2)
+    return block * 64 + (((z & 3) * 4 + (y & 3)) * 4 + (x & 3))
+
+
 def corner_indices(res: tuple[int, int, int], cell: mi.Vector3i) -> list:
     """Indices of the 8 corners of ``cell`` (ordered by bits x | y << 1 | z << 2) in the blocked array.
 
@@ -48,8 +56,8 @@ def corner_indices(res: tuple[int, int, int], cell: mi.Vector3i) -> list:
     nx, ny, _ = res
     bnx, bny = -(-nx // BLOCK), -(-ny // BLOCK)
     c = mi.Vector3u(cell)
-    b, local = c >> 2, c & 3
-    base = ((b.z * bny + b.y) * bnx + b.x) * 64 + ((local.z * 4 + local.y) * 4 + local.x)
+    local = c & 3
+    base = sample_index(res, c.x, c.y, c.z)
     # +1 along an axis stays in the block, or (from its last sample) enters the next one.
     step_x = dr.select(local.x == 3, mi.UInt32(64 - 3), mi.UInt32(1))
     step_y = dr.select(local.y == 3, mi.UInt32(bnx * 64 - 3 * 4), mi.UInt32(4))

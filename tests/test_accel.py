@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 
+import mitsuba as mi
 import numpy as np
 import pytest
 
@@ -79,7 +80,8 @@ def _sub_brick_masks(surf, cell_bits):
 def test_brick_ranges_match_brute_force(rng, size):
     v = _random_volume(rng)
     v[:3, :3, :3] = np.nan  # a brick with no finite sample at size 1 and 2
-    lo, hi = accel.brick_ranges(v, size)
+    nz, ny, nx = v.shape
+    lo, hi = accel.brick_ranges(mi.Float(layout.blocked(v)), (nx, ny, nz), size)
     b_lo, b_hi = _brute_brick_ranges(v, size)
     np.testing.assert_array_equal(lo, b_lo)
     np.testing.assert_array_equal(hi, b_hi)
