@@ -255,13 +255,18 @@ def _grid_gradient(grid, hit, active, normals: str) -> mi.Vector3f:
 # Module-level functions: a frozen function owned by each Isosurface would form
 # a reference cycle, and the cycle collector could then destroy one while
 # another records. Recordings are keyed by the arguments' layout and by the
-# solver (equal solvers compare equal); ``limit`` bounds how many are kept.
-@dr.freeze(limit=16, warn_after=64)
+# solver (equal solvers compare equal); ``limit`` bounds how many are kept. A
+# call with another number of rays records anew (drjit 1.5), no dearer than
+# plain tracing, so that is not warned about.
+_NO_WARNING = 2**31 - 1
+
+
+@dr.freeze(limit=16, warn_after=_NO_WARNING)
 def _frozen_hits(grid, o, d, tmin, tmax, active, solver, any_hit):
     return kernel.intersect_grid(grid, o, d, tmin, tmax, active, solver, any_hit)
 
 
-@dr.freeze(limit=16, warn_after=64)
+@dr.freeze(limit=16, warn_after=_NO_WARNING)
 def _frozen_hits_and_normals(grid, o, d, tmin, tmax, inv_spacing, solver, normals):
     hit = kernel.intersect_grid(grid, o, d, tmin, tmax, mi.Bool(True), solver)
     valid = hit.is_valid()

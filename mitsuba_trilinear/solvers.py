@@ -167,7 +167,8 @@ def _isolated_root(b, half):
 
     Safeguarded Newton from the chord's zero (a step leaving the bracket
     bisects it instead), then a certificate: the cubic changes sign between
-    ``x - half`` and ``x + half``. Returns ``(x, certified)``.
+    ``x - half`` and ``x + half``. Returns the chord's zero across that
+    bracket and whether the certificate holds.
     """
     b0 = b[0]
     lo, hi = mi.Float(0.0), mi.Float(1.0)
@@ -181,9 +182,11 @@ def _isolated_root(b, half):
         newton = x - f / df
         inside = (newton > lo) & (newton < hi)  # false for NaN (df == 0)
         x = dr.select(f == 0, x, dr.select(inside, newton, 0.5 * (lo + hi)))
-    f_a = bernstein_eval(b, fmax(x - half, 0.0))
-    f_b = bernstein_eval(b, fmin(x + half, 1.0))
-    return x, brackets(f_a, f_b)
+    x_a, x_b = fmax(x - half, 0.0), fmin(x + half, 1.0)
+    f_a, f_b = bernstein_eval(b, x_a), bernstein_eval(b, x_b)
+    # The chord across the certified bracket: as accurate as a bisection leaf's,
+    # even where Newton has not settled to the last bit.
+    return _secant(x_a, x_b, f_a, f_b), brackets(f_a, f_b)
 
 
 @dataclass

@@ -39,3 +39,15 @@ def test_readme_bench_table_is_the_generated_one():
     start = results.index("## Default parameters and baselines")
     table = results[start:].split("\n\n")[1]
     assert table.count("\n") >= 5 and table in README.read_text()
+
+
+def test_readme_perf_tables_are_the_generated_ones():
+    """The README's speed tables are copied from the committed ``bench --perf`` output."""
+    perf = (README.parent / "docs" / "perf" / "perf.md").read_text()
+    text = README.read_text()
+    tables = [block for block in perf.split("\n\n") if block.startswith("| ")]
+    assert len(tables) >= 4
+    for table in tables:
+        assert table in text, table.splitlines()[0]
+    machine = next(line for line in perf.splitlines() if line.startswith("Machine: "))
+    assert machine in text

@@ -8,11 +8,12 @@ family the rays are made, the reference is computed once, and each method is
 called once untimed (compiling its kernel; its hits are the ones scored),
 then ``rounds`` timed rounds go round robin over all methods. A timed call is
 the drjit-level call on prepared device arrays (``Isosurface.intersect_grid``
-on grid-space rays, ``frozen=True``: a replay of the recorded kernel, with no
-Python tracing; ``scene.ray_intersect_preliminary`` on Mitsuba rays, which
-Mitsuba traces anew each call), then ``dr.eval`` of the hit record (t, cell
-or primitive, local or uv coordinates) and ``dr.sync_thread()``. The
-reported time is the median of the rounds.
+on grid-space rays, ``scene.ray_intersect_preliminary`` on Mitsuba rays),
+then ``dr.eval`` of the hit record (t, cell or primitive, local or uv
+coordinates) and ``dr.sync_thread()``; it includes the Python tracing of
+the kernel (about 3 ms), which drjit compiles once and then finds in its
+cache. (``bench --perf`` times frozen replays instead.) The reported time is
+the median of the rounds.
 
 Outputs in ``out``: ``results.json``, ``results.md``,
 ``accuracy_vs_speed.png``, ``failures.png``.
@@ -210,7 +211,7 @@ class MethodRunner:
         )
 
     def trace(self, args, coherent: bool = False):
-        hit = self.surf.intersect_grid(*args, frozen=True)
+        hit = self.surf.intersect_grid(*args)
         return hit, (hit.t, hit.cell, hit.local)
 
     @staticmethod
