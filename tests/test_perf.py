@@ -99,3 +99,12 @@ def test_cli_perf_bad_arguments(tmp_path, capsys, argv, expect):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and expect in err[0], err
     assert not out.exists()
+
+
+def test_perf_times_frozen_replays_and_the_accuracy_bench_does_not():
+    from mitsuba_trilinear.bench import run as bench_run
+
+    vol = perf.blob_volume(16)
+    runner, _ = perf._build("ours", vol)
+    assert runner.frozen
+    assert not bench_run.MethodRunner(bench_run.Config("interval", {}, "method"), vol).frozen

@@ -126,7 +126,7 @@ def _build(name: str, vol):
     """A runner for ``ours`` or a baseline, with its set-up time and resident-memory growth."""
     before = _rss()
     if name == "ours":
-        runner = MethodRunner(Config("interval", {}, "method"), vol)
+        runner = MethodRunner(Config("interval", {}, "method"), vol, frozen=True)
     else:
         runner = BaselineRunner(Config(name, {}, "baseline"), vol)
     return runner, max(0, _rss() - before)
@@ -204,7 +204,7 @@ _COMPILE_SCRIPT = textwrap.dedent("""
     from mitsuba_trilinear.bench.run import MethodRunner, Config, _sync
     vol = blob_volume(int(sys.argv[1]))
     o, d, lo, hi = rays.camera(vol, 256 * 256, np.random.default_rng(0))
-    runner = MethodRunner(Config("interval", {}, "method"), vol)
+    runner = MethodRunner(Config("interval", {}, "method"), vol, frozen=True)
     args = runner.prepare(vol, o, d, lo, hi)
     times = []
     for _ in range(4):

@@ -181,7 +181,10 @@ def _sync(values) -> None:
 
 
 class MethodRunner:
-    def __init__(self, cfg: Config, vol):
+    """One of our methods on one volume. ``frozen``: time replays of the recorded
+    kernel (``bench --perf``) instead of traced calls (the accuracy bench)."""
+
+    def __init__(self, cfg: Config, vol, frozen: bool = False):
         import drjit as dr
         import mitsuba_trilinear as mt
 
@@ -194,6 +197,7 @@ class MethodRunner:
         self.memory_bytes = int(self.surf.memory_bytes)
         self.info: dict = {}
         self.vol = vol
+        self.frozen = frozen
 
     @staticmethod
     def prepare(vol, o, d, tmin, tmax):
@@ -211,7 +215,7 @@ class MethodRunner:
         )
 
     def trace(self, args, coherent: bool = False):
-        hit = self.surf.intersect_grid(*args)
+        hit = self.surf.intersect_grid(*args, frozen=self.frozen)
         return hit, (hit.t, hit.cell, hit.local)
 
     @staticmethod
