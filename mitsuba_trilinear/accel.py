@@ -13,7 +13,9 @@ samples it covers. So the structure has two parts:
   occupied cell) and one bit per cell of the occupied bricks only.
 
 A new iso value only recomputes the second part; nothing is kept for cells in
-empty bricks. Cells touching a non-finite sample never get their bit.
+empty bricks, and brick words only for the bounding box of the occupied bricks
+(:func:`crop`), to which rays are clipped. Cells touching a non-finite sample
+never get their bit.
 """
 
 from __future__ import annotations
@@ -105,8 +107,26 @@ def brick_clearance(occupied: np.ndarray, cap: int = MAX_CLEARANCE) -> np.ndarra
     return dist
 
 
+def crop(occupied: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+    """Bounding box of the occupied bricks: ``(lo, shape)``, both ``[z, y, x]`` in bricks
+    (shape ``(0, 0, 0)`` when none is occupied)."""
+    if not occupied.any():
+        return (0, 0, 0), (0, 0, 0)
+    lo, hi = [], []
+    for axis in range(3):
+        other = tuple(a for a in range(3) if a != axis)
+        used = np.flatnonzero(occupied.any(axis=other))
+        lo.append(int(used[0]))
+        hi.append(int(used[-1]) + 1)
+    return tuple(lo), tuple(h - l for l, h in zip(lo, hi))
+
+
 def brick_table(occupied: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """One uint32 word per brick (flat ``[z, y, x]`` order) and the occupied bricks' flat indices.
+    """One uint32 word per brick of the crop region (:func:`crop`; flat ``[z, y, x]``
+    order within it) and the occupied bricks' flat indices in the whole brick grid.
+
+    Only the crop region gets words: rays are clipped to it, and everything
+    outside is empty.
 
     An occupied brick's word is ``OCCUPIED | slot << 8 | mask``: its cell bits
     start at word ``slot * words_per_brick`` of :func:`occupied_cell_bits`,
@@ -121,8 +141,13 @@ def brick_table(occupied: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray
             f"macrocell: {flat.size} occupied bricks exceed the limit of {MAX_OCCUPIED_BRICKS}; "
             "use larger macrocells"
         )
-    words = brick_clearance(occupied).astype(np.uint32).ravel()
-    words[flat] = OCCUPIED | (np.arange(flat.size, dtype=np.uint32) << 8) | (0 if size % 2 == 0 else 0xFF)
+    (z0, y0, x0), (cz, cy, cx) = crop(occupied)
+    region = occupied[z0:z0 + cz, y0:y0 + cy, x0:x0 + cx]
+    words = brick_clearance(region).astype(np.uint32).ravel()
+    words[np.flatnonzero(region.ravel())] = (OCCUPIED | (np.arange(flat.size, dtype=np.uint32) << 8)
+                                            | (0 if size % 2 == 0 else 0xFF))
+    if words.size == 0:
+        words = np.ones(1, np.uint32)  # nothing occupied: one empty word (drjit cannot gather from nothing)
     return words, flat.astype(np.uint32)
 
 
@@ -132,9 +157,11 @@ def words_per_brick(size: int) -> int:
 
 
 def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
-                       occupied_flat: np.ndarray, iso, bricks: mi.UInt32) -> mi.UInt32:
+                       occupied_flat: np.ndarray, iso, bricks: mi.UInt32,
+                       crop_lo: tuple[int, int, int], crop_shape: tuple[int, int, int]) -> mi.UInt32:
     """One bit per cell of the occupied bricks, computed on the device; sets the
-    sub-brick masks of ``bricks`` (the words of :func:`brick_table`) on the way.
+    sub-brick masks of ``bricks`` (the words of :func:`brick_table`, over the crop
+    region ``crop_lo``, ``crop_shape``, ``[z, y, x]``) on the way.
 
     Cell ``(lx, ly, lz)`` of the brick in slot ``s`` is bit ``l & 31`` of word
     ``s * words_per_brick(size) + (l >> 5)``, ``l = (lz*size + ly)*size + lx``.
@@ -173,7 +200,9 @@ def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
     if size % 2 == 0:
         half = size // 2
         sub = (lx // half) | ((ly // half) << 1) | ((lz // half) << 2)
-        dr.scatter_reduce(dr.ReduceOp.Or, bricks, mi.UInt32(1) << sub, brick, on)
+        (z0, y0, x0), (_, cy, cx) = crop_lo, crop_shape
+        in_crop = ((bz - z0) * cy + (by - y0)) * cx + (bx - x0)
+        dr.scatter_reduce(dr.ReduceOp.Or, bricks, mi.UInt32(1) << sub, in_crop, on)
     return bits
 
 

@@ -168,11 +168,13 @@ class Isosurface:
         """Brick words and occupied-brick cell bits for the current iso value."""
         occupied = accel.brick_occupancy(self._brick_min, self._brick_max, self._kernel_iso(self._iso))
         words, flat = accel.brick_table(occupied, self.grid.brick)
+        crop_lo, crop_shape = accel.crop(occupied)
         self.occupied_bricks = int(flat.size)
         bricks = mi.UInt32(words)
         self.grid.bits = accel.occupied_cell_bits(self.grid.values, self.grid.res, self.grid.brick, flat,
-                                                  self.grid.iso, bricks)
+                                                  self.grid.iso, bricks, crop_lo, crop_shape)
         self.grid.bricks = bricks
+        self.grid.set_crop(crop_lo[::-1], crop_shape[::-1])
 
     @property
     def memory_bytes(self) -> int:

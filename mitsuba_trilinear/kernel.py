@@ -11,8 +11,9 @@ from ``ray_intersect_preliminary``.
 Method (per ray; an outer loop, one solver step per iteration, around a
 tight inner walk):
 
-1. Clip the ray to the grid box and ``[tmin, tmax]``; re-base it at the entry
-   point so that cell-local coordinates stay small and exact.
+1. Clip the ray to the crop box (the bounding box of the bricks that bracket
+   the iso value) and ``[tmin, tmax]``; re-base it at the entry point so that
+   cell-local coordinates stay small and exact.
 2. Walk the cells with a 3-D DDA whose loop carries only the cell, its entry
    t and entry axis. An empty brick (macrocell) is left through the faces of
    the cube of empty bricks its clearance guarantees, in one step; inside
@@ -96,14 +97,23 @@ class GridData:
     values: mi.Float
     iso: mi.Float
     brick: int  # brick side in cells
-    bricks: mi.UInt32  # per brick: clearance (empty) or slot << 8 (occupied)
+    bricks: mi.UInt32  # per brick of the crop region: clearance (empty) or OCCUPIED | slot << 8 | mask
     bits: mi.UInt32  # cell bits of the occupied bricks, by slot
     gradients: mi.Float | None = None
+    # The crop region, in bricks (x, y, z): the bounding box of the occupied
+    # bricks. Opaque arrays, so a new iso value reuses compiled kernels.
+    crop_lo: mi.Vector3i | None = None
+    crop_res: mi.Vector3i | None = None
 
     @property
     def brick_res(self) -> tuple[int, int, int]:
-        """Bricks per axis (x, y, z)."""
+        """Bricks per axis (x, y, z) of the whole grid."""
         return tuple(-(-(n - 1) // self.brick) for n in self.res)
+
+    def set_crop(self, lo: tuple[int, int, int], res: tuple[int, int, int]) -> None:
+        """Set the crop region: first brick ``lo`` and bricks per axis ``res`` (x, y, z)."""
+        self.crop_lo = mi.Vector3i(*(dr.opaque(mi.Int32, int(v), 1) for v in lo))
+        self.crop_res = mi.Vector3i(*(dr.opaque(mi.Int32, int(v), 1) for v in res))
 
 
 def _gather_corners(grid: GridData, cell: mi.Vector3i, active) -> list:
@@ -126,9 +136,12 @@ def _locate(grid: GridData, cell: mi.Vector3i, active):
     ``occupied``: the cell's own bit.
     """
     size = grid.brick
-    nbx, nby, _ = grid.brick_res
     b = cell // size
-    word = dr.gather(mi.UInt32, grid.bricks, mi.UInt32((b.z * nby + b.y) * nbx + b.x), active)
+    c = b - grid.crop_lo
+    in_crop = dr.all((c >= 0) & (c < grid.crop_res))
+    word = dr.gather(mi.UInt32, grid.bricks, mi.UInt32((c.z * grid.crop_res.y + c.y) * grid.crop_res.x + c.x),
+                     active & in_crop)
+    word = dr.select(in_crop, word, 1)  # outside the crop region all is empty: a brick-sized step
     in_use = word >= OCCUPIED
     clearance = dr.select(in_use, 0, word & 255)
     local = cell - b * size
@@ -149,18 +162,17 @@ def field_at(grid: GridData, p: mi.Point3f, active) -> mi.Float:
     return bernstein_coefficients(_gather_corners(grid, cell, active), u, u)[0]
 
 
-def clip_to_box(res, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float, tmax: mi.Float):
-    """Ray interval ``[t_enter, t_exit]`` inside the grid box ``[0, n-1]^3`` and ``[tmin, tmax]``.
+def clip_to_box(lo: mi.Vector3f, hi: mi.Vector3f, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float, tmax: mi.Float):
+    """Ray interval ``[t_enter, t_exit]`` inside the box ``[lo, hi]`` and ``[tmin, tmax]``.
 
     Zero direction components are handled explicitly (the slab is then the
     whole line or nothing), so rays along grid planes never produce NaN.
     """
-    hi = mi.Vector3f(res[0] - 1, res[1] - 1, res[2] - 1)
     inv_d = dr.rcp(d)
-    t_lo = (0.0 - o) * inv_d
+    t_lo = (lo - o) * inv_d
     t_hi = (hi - o) * inv_d
     zero = d == 0
-    within = (o >= 0) & (o <= hi)
+    within = (o >= lo) & (o <= hi)
     t_a = dr.select(zero, dr.select(within, -dr.inf, dr.inf), fmin(t_lo, t_hi))
     t_b = dr.select(zero, dr.select(within, dr.inf, -dr.inf), fmax(t_lo, t_hi))
     t_enter = fmax(fmax(fmax(t_a.x, t_a.y), t_a.z), tmin)
@@ -198,8 +210,11 @@ def intersect_grid(
     nx, ny, nz = grid.res
     cell_max = mi.Vector3i(nx - 2, ny - 2, nz - 2)
 
-    # -- Stage 1: clip to the box, re-base at the entry point -------------
-    t_enter, t_exit = clip_to_box(grid.res, o, d, tmin, tmax)
+    # -- Stage 1: clip to the crop box, re-base at the entry point --------
+    # The box: the grid's cells, cropped to the bounding box of the occupied bricks.
+    box_lo = mi.Vector3f(grid.crop_lo * grid.brick)
+    box_hi = mi.Vector3f(dr.minimum((grid.crop_lo + grid.crop_res) * grid.brick, cell_max + 1))
+    t_enter, t_exit = clip_to_box(box_lo, box_hi, o, d, tmin, tmax)
     # Strict: a ray that only touches the box (at an edge or corner) has no segment.
     active = mi.Bool(active) & (t_enter < t_exit)
     t_enter = dr.select(active, t_enter, 0.0)

@@ -47,16 +47,30 @@ def _decode_cell_bits(surf):
     grid = surf.grid
     nx, ny, nz = grid.res
     size = grid.brick
-    nbx, nby, _ = grid.brick_res
     words = np.array(grid.bricks)
     bits = np.array(grid.bits)
     k, j, i = np.meshgrid(np.arange(nz - 1), np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
-    bflat = ((k // size) * nby + j // size) * nbx + i // size
-    w = words[bflat]
+    w = _word_of_brick(surf, k // size, j // size, i // size)
     local = ((k % size) * size + j % size) * size + i % size
     occupied = w >= accel.OCCUPIED
     index = np.where(occupied, ((w >> 8) & 0x7FFFFF) * accel.words_per_brick(size) + (local >> 5), 0)
     return occupied & (((bits[index] >> (local & 31)) & 1) == 1)
+
+
+def _crop(surf):
+    lo = [int(np.array(v)[0]) for v in (surf.grid.crop_lo.z, surf.grid.crop_lo.y, surf.grid.crop_lo.x)]
+    res = [int(np.array(v)[0]) for v in (surf.grid.crop_res.z, surf.grid.crop_res.y, surf.grid.crop_res.x)]
+    return lo, res
+
+
+def _word_of_brick(surf, bz, by, bx):
+    """The kernel's word for bricks [z, y, x] of the whole grid (1 = empty outside the crop)."""
+    (z0, y0, x0), (cz, cy, cx) = _crop(surf)
+    words = np.array(surf.grid.bricks)
+    lz, ly, lx = np.asarray(bz) - z0, np.asarray(by) - y0, np.asarray(bx) - x0
+    inside = (lz >= 0) & (lz < cz) & (ly >= 0) & (ly < cy) & (lx >= 0) & (lx < cx)
+    index = np.where(inside, (lz * cy + ly) * cx + lx, 0)
+    return np.where(inside, words[index], 1)
 
 
 def _sub_brick_masks(surf, cell_bits):
@@ -72,7 +86,7 @@ def _sub_brick_masks(surf, cell_bits):
             h = size // 2
             if block[sz * h:(sz + 1) * h, sy * h:(sy + 1) * h, sx * h:(sx + 1) * h].any():
                 mask |= 1 << sub
-        expected[(bz * nby + by) * nbx + bx] = mask
+        expected[(bz, by, bx)] = mask
     return expected
 
 
@@ -111,14 +125,21 @@ def test_cell_bits_are_the_corner_test(rng, size):
         np.testing.assert_array_equal(_decode_cell_bits(surf), expected)
         # every bracketing cell lies in an occupied brick, and nothing else is stored
         assert surf.occupied_bricks * accel.words_per_brick(size) == len(np.array(surf.grid.bits))
-        words = np.array(surf.grid.bricks)
+        nbx, nby, nbz = surf.grid.brick_res
+        bz, by, bx = np.meshgrid(np.arange(nbz), np.arange(nby), np.arange(nbx), indexing="ij")
+        words = _word_of_brick(surf, bz, by, bx)
         occupied = words >= accel.OCCUPIED
         assert occupied.sum() == surf.occupied_bricks
         assert np.all((words[~occupied] >= 1) & (words[~occupied] <= accel.MAX_CLEARANCE))
+        # the crop region is the bounding box of the occupied bricks, and only it has words
+        (z0, y0, x0), (cz, cy, cx) = _crop(surf)
+        where = np.argwhere(occupied)
+        assert (z0, y0, x0) == tuple(where.min(axis=0)) and (cz, cy, cx) == tuple(where.max(axis=0) + 1 - [z0, y0, x0])
+        assert len(np.array(surf.grid.bricks)) == cz * cy * cx
         if size % 2 == 0:  # sub-brick masks: exactly the halves holding an occupied cell
             masks = _sub_brick_masks(surf, expected)
-            for flat in np.flatnonzero(occupied):
-                assert words[flat] & 0xFF == masks[flat], (size, flat)
+            for idx in where:
+                assert words[tuple(idx)] & 0xFF == masks[tuple(idx)], (size, idx)
         else:
             assert np.all(words[occupied] & 0xFF == 0xFF)
 

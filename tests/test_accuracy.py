@@ -1149,3 +1149,31 @@ def test_macrocells_keep_accuracy(mt, volumes, rng, macrocell):
     assert np.array_equal(np.isfinite(hits.t), np.isfinite(plain.t))
     both = np.isfinite(plain.t)
     assert np.max(np.abs(hits.t[both] - plain.t[both]) / np.asarray(vol.spacing).min()) < 1e-4
+
+
+def test_crop_to_the_occupied_bricks_keeps_accuracy(mt, rng):
+    """Rays are clipped to the bounding box of the occupied bricks: a blob in one
+    corner of a 48^3 grid, origins inside the grid but outside that box, rays
+    through it and along its faces, and an iso value change that moves it."""
+    n = 48
+    axis = np.arange(n, dtype=np.float64)
+    z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
+    values = np.exp(-((x - 9.3) ** 2 + (y - 11.1) ** 2 + (z - 8.7) ** 2) / 30.0).astype(np.float32)
+    o, d = random_rays(np.zeros(3), np.full(3, n - 1.0), rng, 8000, inside_fraction=0.6)
+    # axis-aligned rays on the grid planes x = 4k (brick faces, the crop's faces among them)
+    og = rng.integers(0, n, size=(2000, 3)).astype(np.float64)
+    og[:, 0], og[:, 1] = -2.0, 4 * rng.integers(0, 12, 2000)
+    # and rays from everywhere in and around the grid aimed at the blob
+    ob = rng.uniform(-10, n + 10, size=(6000, 3))
+    db = np.array([9.3, 11.1, 8.7]) + rng.normal(0, 4, size=(6000, 3)) - ob
+    o = np.concatenate([o, f32(og), f32(ob)])
+    d = np.concatenate([d, np.tile([1.0, 0.0, 0.0], (2000, 1)), f32(db)])
+    for iso in (0.5, 0.05):
+        surf = mt.Isosurface(values, iso)
+        (cz, cy, cx) = (int(np.array(v)[0]) for v in (surf.grid.crop_res.z, surf.grid.crop_res.y, surf.grid.crop_res.x))
+        assert 0 < cx * cy * cz < 12**3 // 4  # a small part of the 12^3 bricks
+        _, (cmp,) = run_case(mt, f"crop iso={iso}", values, iso, o, d)
+        hits = cmp.extra["hits"]
+        assert hits.hit.sum() > 1500
+        uncropped = mt.Isosurface(values, iso, macrocell=48)  # one brick: the crop is the grid
+        np.testing.assert_array_equal(hits.hit, uncropped.intersect(o, d).hit)
