@@ -8,8 +8,15 @@ Each loader takes a path (and loader options) and returns a
 suffix     format
 =========  ==========================================================
 ``.npy``   NumPy array ``[z, y, x]`` (pickles are never loaded)
+``.npz``   NumPy archive: its only array, or the one named ``key``
+``.raw``   headerless samples: ``dims=(nx, ny, nz)`` and ``dtype``
+           required, ``byte_order`` (``"little"``/``"big"``) and
+           ``header_bytes`` to skip optional; x varies fastest
 ``.vol``   Mitsuba's binary grid volume (version 3, float32, 1 channel)
 =========  ==========================================================
+
+Every loader takes ``spacing`` and ``offset`` where the format has no
+placement of its own.
 """
 
 from __future__ import annotations
@@ -73,6 +80,63 @@ def _load_npy(path: Path, spacing=(1, 1, 1), offset=(0, 0, 0)) -> Volume:
     return Volume(values, spacing=spacing, offset=offset, source=str(path))
 
 
+def _load_npz(path: Path, key: str | None = None, spacing=(1, 1, 1), offset=(0, 0, 0)) -> Volume:
+    try:
+        archive = np.load(path, allow_pickle=False)
+    except ValueError as exc:
+        raise VolumeFileError(f"{path}: not a readable .npz archive ({exc})") from None
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise VolumeFileError(f"{path}: is a single .npy array, not an .npz archive")
+    with archive:
+        names = list(archive.files)
+        if key is None:
+            if len(names) != 1:
+                raise VolumeFileError(f"{path}: holds {len(names)} arrays ({', '.join(names) or 'none'}); "
+                                      "choose one with key=")
+            key = names[0]
+        if key not in names:
+            raise VolumeFileError(f"{path}: no array {key!r}; it holds {', '.join(names) or 'none'}")
+        try:
+            values = archive[key]
+        except ValueError as exc:
+            if "pickle" in str(exc):
+                raise VolumeFileError(f"{path}: array {key!r} holds Python objects (pickled data), "
+                                      "which are never loaded") from None
+            raise
+    return Volume(values, spacing=spacing, offset=offset, source=f"{path}[{key}]")
+
+
+def _load_raw(path: Path, dims=None, dtype=None, byte_order: str = "little", header_bytes: int = 0,
+              spacing=(1, 1, 1), offset=(0, 0, 0)) -> Volume:
+    """Headerless samples, x fastest: ``dims = (nx, ny, nz)``, ``dtype`` a NumPy type name."""
+    if dims is None or dtype is None:
+        raise VolumeFileError(f"{path}: raw data needs dims=(nx, ny, nz) and dtype= (e.g. 'uint16')")
+    try:
+        nx, ny, nz = (int(n) for n in dims)
+    except (TypeError, ValueError):
+        raise VolumeFileError(f"{path}: dims: expected three integers (nx, ny, nz), got {dims!r}") from None
+    if min(nx, ny, nz) < 2:
+        raise VolumeFileError(f"{path}: dims {nx}x{ny}x{nz}, expected at least 2 samples per axis")
+    try:
+        kind = np.dtype(dtype)
+    except TypeError:
+        raise VolumeFileError(f"{path}: dtype: not a NumPy type name: {dtype!r}") from None
+    if kind.kind not in "iuf":
+        raise VolumeFileError(f"{path}: dtype: expected an integer or float type, got {kind}")
+    if byte_order not in ("little", "big"):
+        raise VolumeFileError(f"{path}: byte_order: expected 'little' or 'big', got {byte_order!r}")
+    if isinstance(header_bytes, bool) or int(header_bytes) != header_bytes or header_bytes < 0:
+        raise VolumeFileError(f"{path}: header_bytes: expected an integer >= 0, got {header_bytes!r}")
+    kind = kind.newbyteorder("<" if byte_order == "little" else ">")
+    expected = int(header_bytes) + nx * ny * nz * kind.itemsize
+    size = path.stat().st_size
+    if size != expected:
+        raise VolumeFileError(f"{path}: {size} bytes, expected {expected} for {nx}x{ny}x{nz} {kind.name} "
+                              f"samples after {int(header_bytes)} header bytes")
+    values = np.fromfile(path, dtype=kind, count=nx * ny * nz, offset=int(header_bytes)).reshape(nz, ny, nx)
+    return Volume(values.astype(kind.newbyteorder("="), copy=False), spacing=spacing, offset=offset, source=str(path))
+
+
 _VOL_HEADER = struct.Struct("<3sB i 3i i 6f")
 
 
@@ -119,4 +183,6 @@ def write_vol(path: str | os.PathLike, volume: Volume) -> None:
 
 
 register_loader(".npy", _load_npy)
+register_loader(".npz", _load_npz)
+register_loader(".raw", _load_raw)
 register_loader(".vol", _load_vol)

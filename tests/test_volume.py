@@ -177,3 +177,57 @@ def test_bad_vol(tmp_path, blob, message):
         mt.load_volume(path)
 
 
+
+
+def test_npz_archives(tmp_path):
+    values = np.random.default_rng(1).random((3, 4, 5)).astype(np.float32)
+    one = tmp_path / "one.npz"
+    np.savez_compressed(one, density=values)
+    vol = mt.load_volume(one, spacing=(0.5, 1, 2))
+    np.testing.assert_array_equal(vol.values, values)
+    assert vol.spacing == (0.5, 1.0, 2.0) and vol.source.endswith("one.npz[density]")
+    two = tmp_path / "two.npz"
+    np.savez(two, a=values, b=2 * values)
+    np.testing.assert_array_equal(mt.load_volume(two, key="b").values, 2 * values)
+    with pytest.raises(VolumeFileError, match=r"two.npz: holds 2 arrays \(a, b\); choose one with key="):
+        mt.load_volume(two)
+    with pytest.raises(VolumeFileError, match=r"two.npz: no array 'c'; it holds a, b"):
+        mt.load_volume(two, key="c")
+    pickled = tmp_path / "objects.npz"
+    np.savez(pickled, v=np.array([{"x": 1}], dtype=object))
+    with pytest.raises(VolumeFileError, match="objects.npz: array 'v' holds Python objects"):
+        mt.load_volume(pickled)
+    single = tmp_path / "single.npz"
+    np.save(tmp_path / "single.npy", values)
+    (tmp_path / "single.npy").rename(single)
+    with pytest.raises(VolumeFileError, match="single.npz: is a single .npy array"):
+        mt.load_volume(single)
+
+
+@pytest.mark.parametrize("dtype, order", [("uint16", "little"), ("uint16", "big"), ("int16", "big"),
+                                          ("float32", "little"), ("float64", "big"), ("uint8", "little")])
+def test_raw_samples(tmp_path, dtype, order):
+    values = (np.random.default_rng(2).random((3, 4, 5)) * 100).astype(dtype)
+    path = tmp_path / "scan.raw"
+    header = b"HDR!" * 4
+    path.write_bytes(header + values.astype(np.dtype(dtype).newbyteorder("<" if order == "little" else ">")).tobytes())
+    vol = mt.load_volume(path, dims=(5, 4, 3), dtype=dtype, byte_order=order, header_bytes=16, spacing=(1, 1, 2.5))
+    np.testing.assert_array_equal(vol.values, values.astype(vol.values.dtype))
+    assert vol.shape == (3, 4, 5) and vol.spacing == (1.0, 1.0, 2.5)
+
+
+@pytest.mark.parametrize("options, message", [
+    ({}, "raw data needs dims=\\(nx, ny, nz\\) and dtype="),
+    ({"dims": (5, 4, 6), "dtype": "uint16"}, "120 bytes, expected 240 for 5x4x6 uint16 samples after 0 header bytes"),
+    ({"dims": (5, 4), "dtype": "uint8"}, "dims: expected three integers"),
+    ({"dims": (5, 4, 1), "dtype": "uint8"}, "dims 5x4x1, expected at least 2 samples per axis"),
+    ({"dims": (5, 4, 3), "dtype": "complex64"}, "dtype: expected an integer or float type"),
+    ({"dims": (5, 4, 3), "dtype": "nonsense"}, "dtype: not a NumPy type name"),
+    ({"dims": (5, 4, 3), "dtype": "uint8", "byte_order": "middle"}, "byte_order: expected 'little' or 'big'"),
+    ({"dims": (5, 4, 3), "dtype": "uint8", "header_bytes": -1}, "header_bytes: expected an integer >= 0"),
+])
+def test_raw_errors_name_the_file_and_parameter(tmp_path, options, message):
+    path = tmp_path / "bad.raw"
+    path.write_bytes(bytes(120))
+    with pytest.raises(VolumeFileError, match=f"bad.raw: {message}"):
+        mt.load_volume(path, **options)
