@@ -13,10 +13,12 @@ suffix     format
            required, ``byte_order`` (``"little"``/``"big"``) and
            ``header_bytes`` to skip optional; x varies fastest
 ``.vol``   Mitsuba's binary grid volume (version 3, float32, 1 channel)
+``.nii``,  NIfTI-1/2 through nibabel (extra ``nifti``): the affine gives
+``.nii.gz`` spacing and placement, ``scl_slope``/``scl_inter`` are applied,
+           4-D files need ``volume=`` (an index)
 =========  ==========================================================
 
-Every loader takes ``spacing`` and ``offset`` where the format has no
-placement of its own.
+Every loader without a placement of its own takes ``spacing`` and ``offset``.
 """
 
 from __future__ import annotations
@@ -137,6 +139,64 @@ def _load_raw(path: Path, dims=None, dtype=None, byte_order: str = "little", hea
     return Volume(values.astype(kind.newbyteorder("="), copy=False), spacing=spacing, offset=offset, source=str(path))
 
 
+def _load_nifti(path: Path, volume: int | None = None) -> Volume:
+    """NIfTI through nibabel. Voxel ``(i, j, k)`` maps to world ``affine @ (i, j, k, 1)``.
+
+    Axis-aligned affines (a scale per axis, with flips and axis swaps) become
+    spacing and offset: axes are permuted and flipped so that spacing is
+    positive and ``values[k, j, i]`` follows world z, y, x. Oblique (rotated
+    or sheared) affines are refused: this volume model has no rotation.
+    """
+    try:
+        import nibabel
+    except ImportError:
+        raise VolumeFileError(f"{path}: reading NIfTI needs nibabel: pip install \"mitsuba-trilinear[nifti]\"") from None
+    try:
+        img = nibabel.load(str(path))
+    except Exception as exc:  # noqa: BLE001 (nibabel raises many kinds on bad files)
+        raise VolumeFileError(f"{path}: not a readable NIfTI file ({exc})") from None
+    shape = tuple(img.shape)
+    while len(shape) > 3 and shape[-1] == 1:
+        shape = shape[:-1]
+    if len(shape) == 4:
+        if volume is None:
+            raise VolumeFileError(f"{path}: 4-D file with {shape[3]} volumes; choose one with volume= (0..{shape[3] - 1})")
+        if isinstance(volume, bool) or int(volume) != volume or not 0 <= volume < shape[3]:
+            raise VolumeFileError(f"{path}: volume: expected an index in 0..{shape[3] - 1}, got {volume!r}")
+    elif len(shape) != 3:
+        raise VolumeFileError(f"{path}: {len(shape)}-D data of shape {shape}, expected 3-D (or 4-D with volume=)")
+    elif volume is not None:
+        raise VolumeFileError(f"{path}: volume={volume!r} given, but the file holds a single 3-D volume")
+    wide = np.dtype(img.get_data_dtype()).itemsize > 2
+    try:
+        data = np.asarray(img.dataobj[..., int(volume)] if len(shape) == 4 else img.dataobj).reshape(shape[:3])
+    except Exception as exc:  # noqa: BLE001 (truncated or compressed-stream errors)
+        raise VolumeFileError(f"{path}: cannot read the data ({exc})") from None
+    # nibabel's array proxy has applied scl_slope / scl_inter already
+    data = data.astype(np.float64 if wide or data.dtype == np.float64 else np.float32, copy=False)
+    affine = np.asarray(img.affine, dtype=np.float64)
+    linear = affine[:3, :3]
+    # world axis of each voxel axis: the one nonzero entry of each column
+    world_axis = np.argmax(np.abs(linear), axis=0)
+    scale = linear[world_axis, np.arange(3)]
+    off_axis = linear.copy()
+    off_axis[world_axis, np.arange(3)] = 0.0
+    if sorted(world_axis) != [0, 1, 2] or np.any(scale == 0) or np.any(np.abs(off_axis) > 1e-6 * np.abs(scale).max()):
+        raise VolumeFileError(f"{path}: oblique affine (rotated or sheared voxel axes) is not supported; "
+                              "resample to an axis-aligned grid first")
+    origin = affine[:3, 3].copy()
+    for axis in range(3):  # flip axes with negative steps
+        if scale[axis] < 0:
+            data = np.flip(data, axis=axis)
+            origin[world_axis[axis]] += (data.shape[axis] - 1) * scale[axis]
+    spacing = np.abs(scale)
+    # data is [i, j, k]; order its axes as world (x, y, z), then store [z, y, x]
+    order = np.argsort(world_axis)  # voxel axis for world x, y, z
+    data = np.transpose(data, tuple(order))
+    values = np.ascontiguousarray(np.transpose(data, (2, 1, 0)))
+    return Volume(values, spacing=tuple(spacing[order]), offset=tuple(origin), source=str(path))
+
+
 _VOL_HEADER = struct.Struct("<3sB i 3i i 6f")
 
 
@@ -186,3 +246,5 @@ register_loader(".npy", _load_npy)
 register_loader(".npz", _load_npz)
 register_loader(".raw", _load_raw)
 register_loader(".vol", _load_vol)
+register_loader(".nii", _load_nifti)
+register_loader(".nii.gz", _load_nifti)

@@ -231,3 +231,90 @@ def test_raw_errors_name_the_file_and_parameter(tmp_path, options, message):
     path.write_bytes(bytes(120))
     with pytest.raises(VolumeFileError, match=f"bad.raw: {message}"):
         mt.load_volume(path, **options)
+
+
+def _nifti(tmp_path, name, data, affine, slope=None, inter=None):
+    nib = pytest.importorskip("nibabel")
+    img = nib.Nifti1Image(data, affine)
+    if slope is not None:
+        img.header.set_slope_inter(slope, inter)
+    path = tmp_path / name
+    nib.save(img, str(path))
+    return path
+
+
+def test_nifti_axis_aligned_with_scaling(tmp_path):
+    data = np.arange(4 * 5 * 6, dtype=np.int16).reshape(4, 5, 6)  # [i, j, k]
+    affine = np.diag([0.5, 0.75, 2.0, 1.0])
+    affine[:3, 3] = (-10, 20, 5)
+    vol = mt.load_volume(_nifti(tmp_path, "ct.nii.gz", data, affine, slope=2.0, inter=-1024.0))
+    assert vol.shape == (6, 5, 4) and vol.spacing == (0.5, 0.75, 2.0) and vol.offset == (-10.0, 20.0, 5.0)
+    np.testing.assert_array_equal(vol.values, 2.0 * data.transpose(2, 1, 0) - 1024.0)
+
+
+def test_nifti_flips_and_axis_swaps_keep_world_positions(tmp_path, rng):
+    data = rng.random((5, 6, 7)).astype(np.float32)
+    affine = np.array([[0, 0, -1.5, 40.0], [0.8, 0, 0, -3.0], [0, -1.1, 0, 12.0], [0, 0, 0, 1]])
+    vol = mt.load_volume(_nifti(tmp_path, "rot90.nii", data, affine))
+    ijk = np.stack([rng.integers(0, n, 200) for n in data.shape], axis=1)
+    world = (affine @ np.c_[ijk, np.ones(200)].T).T[:, :3]
+    g = np.rint((world - np.array(vol.offset)) / np.array(vol.spacing)).astype(int)
+    np.testing.assert_array_equal(vol.values[g[:, 2], g[:, 1], g[:, 0]], data[ijk[:, 0], ijk[:, 1], ijk[:, 2]])
+    assert all(s > 0 for s in vol.spacing)
+
+
+def test_nifti_placement_reaches_the_isosurface(tmp_path):
+    """A sphere of radius 3 around world (1, 2, 3), sampled through a flipped affine:
+    the isosurface of the loaded volume is hit where the world sphere is."""
+    n = 24
+    affine = np.array([[-0.5, 0, 0, 7.0], [0, 0.5, 0, -4.0], [0, 0, -0.5, 9.0], [0, 0, 0, 1]])
+    i, j, k = np.meshgrid(*(np.arange(n),) * 3, indexing="ij")
+    world = np.einsum("ab,bijk->aijk", affine[:3, :3], np.stack([i, j, k])) + affine[:3, 3, None, None, None]
+    r = np.sqrt(((world - np.array([1.0, 2.0, 3.0])[:, None, None, None]) ** 2).sum(axis=0))
+    vol = mt.load_volume(_nifti(tmp_path, "sphere.nii", r.astype(np.float32), affine))
+    hits = mt.Isosurface(vol, 3.0).intersect([[1.0, 2.0, -20.0], [1.0, 20.0, 3.0]], [[0, 0, 1.0], [0, -1.0, 0]])
+    np.testing.assert_allclose(hits.t, [20.0, 15.0], atol=0.05)
+
+
+def test_nifti_4d_and_errors(tmp_path, monkeypatch):
+    data = np.random.default_rng(3).random((4, 4, 4, 3)).astype(np.float32)
+    path = _nifti(tmp_path, "fmri.nii.gz", data, np.eye(4))
+    np.testing.assert_array_equal(mt.load_volume(path, volume=2).values, data[..., 2].transpose(2, 1, 0))
+    with pytest.raises(VolumeFileError, match=r"fmri.nii.gz: 4-D file with 3 volumes; choose one with volume= \(0..2\)"):
+        mt.load_volume(path)
+    with pytest.raises(VolumeFileError, match=r"fmri.nii.gz: volume: expected an index in 0..2, got 3"):
+        mt.load_volume(path, volume=3)
+    single = _nifti(tmp_path, "one.nii", data[..., 0], np.eye(4))
+    with pytest.raises(VolumeFileError, match="one.nii: volume=0 given, but the file holds a single 3-D volume"):
+        mt.load_volume(single, volume=0)
+    oblique = np.eye(4)
+    oblique[:2, :2] = [[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]]
+    with pytest.raises(VolumeFileError, match="tilted.nii: oblique affine"):
+        mt.load_volume(_nifti(tmp_path, "tilted.nii", data[..., 0], oblique))
+    cut = tmp_path / "cut.nii"
+    cut.write_bytes(single.read_bytes()[:400])
+    with pytest.raises(VolumeFileError, match="cut.nii: "):
+        mt.load_volume(cut)
+    monkeypatch.setitem(__import__("sys").modules, "nibabel", None)
+    with pytest.raises(VolumeFileError, match=r'one.nii: reading NIfTI needs nibabel: pip install "mitsuba-trilinear\[nifti\]"'):
+        mt.load_volume(single)
+
+
+def test_nifti_files_shipped_with_nibabel():
+    """Real files: an axis-aligned anatomical scan loads and renders; a scanner file with an
+    oblique affine is refused with a clear message."""
+    nib = pytest.importorskip("nibabel")
+    from pathlib import Path
+
+    data = Path(nib.__file__).parent / "tests" / "data"
+    if not (data / "anatomical.nii").is_file():
+        pytest.skip("this nibabel wheel ships no test data")
+    vol = mt.load_volume(data / "anatomical.nii")
+    assert vol.shape == (25, 41, 33) and vol.spacing == (2.0, 2.0, 2.0) and np.all(np.isfinite(vol.values))
+    iso = float(np.percentile(vol.values, 70))
+    lo = np.array(vol.offset)
+    centre = lo + 0.5 * np.array(vol.extent)
+    hits = mt.Isosurface(vol, iso).intersect(np.tile(centre + [0, 0, 200.0], (1, 1)), [[0, 0, -1.0]])
+    assert hits.hit.all()
+    with pytest.raises(VolumeFileError, match="example4d.nii.gz: oblique affine"):
+        mt.load_volume(data / "example4d.nii.gz", volume=0)
