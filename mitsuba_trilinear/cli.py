@@ -97,6 +97,17 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--variant", metavar="V", help="Mitsuba variant")
     demo.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
 
+    info = sub.add_parser("info", help="what is in a volume file: size, spacing, values, suggested iso values")
+    info.add_argument("file", metavar="FILE", help="volume file (.npy, .npz, .raw, .vol, .nii, .nii.gz)")
+    info.add_argument("--key", help=".npz: which array")
+    info.add_argument("--volume", type=int, metavar="N", help="4-D NIfTI: which volume")
+    info.add_argument("--dims", type=_dims, metavar="NX,NY,NZ", help=".raw: samples per axis")
+    info.add_argument("--dtype", help=".raw: sample type, e.g. uint16")
+    info.add_argument("--byte-order", choices=("little", "big"), help=".raw: byte order (default little)")
+    info.add_argument("--header-bytes", type=int, metavar="N", help=".raw: bytes to skip")
+    info.add_argument("--json", action="store_true", help="print JSON instead of text")
+    info.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+
     bench = sub.add_parser("bench", help="speed against accuracy of the methods and baselines")
     bench.add_argument("--out", metavar="DIR", required=True, help="output folder")
     bench.add_argument("--quick", action="store_true", help="a smaller suite (a few minutes)")
@@ -127,6 +138,16 @@ def _sizes(text: str) -> list[int]:
     if not sizes or any(n < 3 for n in sizes):
         raise argparse.ArgumentTypeError(f"expected grid sizes >= 3, got {text!r}")
     return sizes
+
+
+def _dims(text: str) -> tuple[int, int, int]:
+    try:
+        dims = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three integers NX,NY,NZ, got {text!r}") from None
+    if len(dims) != 3:
+        raise argparse.ArgumentTypeError(f"expected three integers NX,NY,NZ, got {text!r}")
+    return dims
 
 
 def _names(text: str) -> list[str]:
@@ -304,7 +325,20 @@ def _bench_perf(args, out: Path) -> int:
     return 0
 
 
-_COMMANDS = {"render": _render, "demo": _demo, "bench": _bench}
+def _info(args) -> int:
+    import json
+
+    from .info import describe, format_description
+    from .volume import load_volume
+
+    options = {name: getattr(args, name) for name in ("key", "volume", "dims", "dtype", "byte_order", "header_bytes")
+               if getattr(args, name) is not None}
+    info = describe(load_volume(args.file, **options))
+    print(json.dumps(info, indent=1) if args.json else format_description(info))
+    return 0
+
+
+_COMMANDS = {"render": _render, "demo": _demo, "bench": _bench, "info": _info}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -315,7 +349,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
         debug = debug or args.debug
         if args.command is None:
-            raise CliError(f"missing command: render, demo or bench (see '{PROG} --help')")
+            raise CliError(f"missing command: render, demo, bench or info (see '{PROG} --help')")
         with _notices():
             return _COMMANDS[args.command](args)
     except KeyboardInterrupt:
