@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
 
     info = sub.add_parser("info", help="what is in a volume file: size, spacing, values, suggested iso values")
-    info.add_argument("file", metavar="FILE", help="volume file (.npy, .npz, .raw, .vol, .nii, .nii.gz)")
+    info.add_argument("file", metavar="FILE", help="volume file (.npy, .npz, .raw, .vol, .nii, .nii.gz, .dcm) or DICOM folder")
     info.add_argument("--key", help=".npz: which array")
     info.add_argument("--volume", type=int, metavar="N", help="4-D NIfTI: which volume")
     info.add_argument("--dims", type=_dims, metavar="NX,NY,NZ", help=".raw: samples per axis")

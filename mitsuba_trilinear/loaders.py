@@ -16,6 +16,9 @@ suffix     format
 ``.nii``,  NIfTI-1/2 through nibabel (extra ``nifti``): the affine gives
 ``.nii.gz`` spacing and placement, ``scl_slope``/``scl_inter`` are applied,
            4-D files need ``volume=`` (an index)
+folder,    DICOM through pydicom (extra ``dicom``): a folder holding one
+``.dcm``   series of slices, or one multi-frame file; rescaled (Hounsfield
+           units for CT), placed by position, orientation and spacing
 =========  ==========================================================
 
 Every loader without a placement of its own takes ``spacing`` and ``offset``.
@@ -52,18 +55,28 @@ def supported_suffixes() -> list[str]:
 def load(path: str | os.PathLike, **options) -> Volume:
     """Load ``path`` with the loader registered for its suffix."""
     path = Path(path)
-    name = path.name.lower()
-    suffix = next((s for s in sorted(_LOADERS, key=len, reverse=True) if name.endswith(s)), None)
-    if suffix is None:
-        raise VolumeFileError(
-            f"{path}: unsupported volume format; supported suffixes: {', '.join(supported_suffixes())}"
-        )
-    if not path.is_file():
-        raise VolumeFileError(f"{path}: no such file")
+    if path.is_dir():  # a DICOM series
+        loader = _load_dicom
+    else:
+        name = path.name.lower()
+        suffix = next((s for s in sorted(_LOADERS, key=len, reverse=True) if name.endswith(s)), None)
+        if suffix is None:
+            raise VolumeFileError(
+                f"{path}: unsupported volume format; supported suffixes: {', '.join(supported_suffixes())}"
+                " (or a DICOM series folder)"
+            )
+        if not path.is_file():
+            raise VolumeFileError(f"{path}: no such file")
+        loader = _LOADERS[suffix]
     try:
-        return _LOADERS[suffix](path, **options)
+        return loader(path, **options)
     except VolumeFileError:
         raise
+    except TypeError as exc:
+        if "unexpected keyword argument" not in str(exc):
+            raise
+        option = str(exc).split("argument")[-1].strip(" '")
+        raise VolumeFileError(f"{path}: this format takes no option {option!r}") from None
     except (OSError, ValueError, EOFError) as exc:
         raise VolumeFileError(f"{path}: {exc}") from None
 
@@ -139,14 +152,36 @@ def _load_raw(path: Path, dims=None, dtype=None, byte_order: str = "little", hea
     return Volume(values.astype(kind.newbyteorder("="), copy=False), spacing=spacing, offset=offset, source=str(path))
 
 
-def _load_nifti(path: Path, volume: int | None = None) -> Volume:
-    """NIfTI through nibabel. Voxel ``(i, j, k)`` maps to world ``affine @ (i, j, k, 1)``.
+def _axis_aligned(path: Path, data: np.ndarray, affine: np.ndarray) -> Volume:
+    """A Volume from voxels ``data[i, j, k]`` placed at world ``affine @ (i, j, k, 1)``.
 
     Axis-aligned affines (a scale per axis, with flips and axis swaps) become
     spacing and offset: axes are permuted and flipped so that spacing is
-    positive and ``values[k, j, i]`` follows world z, y, x. Oblique (rotated
+    positive and ``values[z, y, x]`` follows world z, y, x. Oblique (rotated
     or sheared) affines are refused: this volume model has no rotation.
     """
+    linear = affine[:3, :3]
+    # world axis of each voxel axis: the one nonzero entry of each column
+    world_axis = np.argmax(np.abs(linear), axis=0)
+    scale = linear[world_axis, np.arange(3)]
+    off_axis = linear.copy()
+    off_axis[world_axis, np.arange(3)] = 0.0
+    if sorted(world_axis) != [0, 1, 2] or np.any(scale == 0) or np.any(np.abs(off_axis) > 1e-6 * np.abs(scale).max()):
+        raise VolumeFileError(f"{path}: oblique affine (rotated or sheared voxel axes) is not supported; "
+                              "resample to an axis-aligned grid first")
+    origin = affine[:3, 3].astype(np.float64).copy()
+    for axis in range(3):  # flip axes with negative steps
+        if scale[axis] < 0:
+            data = np.flip(data, axis=axis)
+            origin[world_axis[axis]] += (data.shape[axis] - 1) * scale[axis]
+    spacing = np.abs(scale)
+    order = np.argsort(world_axis)  # the voxel axis along world x, y, z
+    values = np.ascontiguousarray(np.transpose(data, tuple(order[::-1])))  # [z, y, x]
+    return Volume(values, spacing=tuple(spacing[order]), offset=tuple(origin), source=str(path))
+
+
+def _load_nifti(path: Path, volume: int | None = None) -> Volume:
+    """NIfTI through nibabel; voxel ``(i, j, k)`` sits at ``affine @ (i, j, k, 1)`` (:func:`_axis_aligned`)."""
     try:
         import nibabel
     except ImportError:
@@ -174,27 +209,100 @@ def _load_nifti(path: Path, volume: int | None = None) -> Volume:
         raise VolumeFileError(f"{path}: cannot read the data ({exc})") from None
     # nibabel's array proxy has applied scl_slope / scl_inter already
     data = data.astype(np.float64 if wide or data.dtype == np.float64 else np.float32, copy=False)
-    affine = np.asarray(img.affine, dtype=np.float64)
-    linear = affine[:3, :3]
-    # world axis of each voxel axis: the one nonzero entry of each column
-    world_axis = np.argmax(np.abs(linear), axis=0)
-    scale = linear[world_axis, np.arange(3)]
-    off_axis = linear.copy()
-    off_axis[world_axis, np.arange(3)] = 0.0
-    if sorted(world_axis) != [0, 1, 2] or np.any(scale == 0) or np.any(np.abs(off_axis) > 1e-6 * np.abs(scale).max()):
-        raise VolumeFileError(f"{path}: oblique affine (rotated or sheared voxel axes) is not supported; "
-                              "resample to an axis-aligned grid first")
-    origin = affine[:3, 3].copy()
-    for axis in range(3):  # flip axes with negative steps
-        if scale[axis] < 0:
-            data = np.flip(data, axis=axis)
-            origin[world_axis[axis]] += (data.shape[axis] - 1) * scale[axis]
-    spacing = np.abs(scale)
-    # data is [i, j, k]; order its axes as world (x, y, z), then store [z, y, x]
-    order = np.argsort(world_axis)  # voxel axis for world x, y, z
-    data = np.transpose(data, tuple(order))
-    values = np.ascontiguousarray(np.transpose(data, (2, 1, 0)))
-    return Volume(values, spacing=tuple(spacing[order]), offset=tuple(origin), source=str(path))
+    return _axis_aligned(path, data, np.asarray(img.affine, dtype=np.float64))
+
+
+def _pydicom(path: Path):
+    try:
+        import pydicom
+    except ImportError:
+        raise VolumeFileError(f"{path}: reading DICOM needs pydicom: pip install \"mitsuba-trilinear[dicom]\"") from None
+    return pydicom
+
+
+def _rescaled(ds, pixels: np.ndarray) -> np.ndarray:
+    """Stored values to physical ones: RescaleSlope/Intercept (CT: Hounsfield units), or
+    DoseGridScaling for RT dose."""
+    slope = float(getattr(ds, "RescaleSlope", getattr(ds, "DoseGridScaling", 1.0)) or 1.0)
+    intercept = float(getattr(ds, "RescaleIntercept", 0.0) or 0.0)
+    return pixels.astype(np.float64) * slope + intercept
+
+
+def _dicom_axes(path: Path, ds) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Row and column directions, slice normal and (row, column) pixel spacing of a slice."""
+    try:
+        orient = np.array([float(x) for x in ds.ImageOrientationPatient])
+        spacing = np.array([float(x) for x in ds.PixelSpacing])
+    except AttributeError as exc:
+        raise VolumeFileError(f"{path}: DICOM image without {exc.args[0].split()[-1]}") from None
+    row, col = orient[:3], orient[3:]
+    return row, col, np.cross(row, col), spacing
+
+
+def _load_dicom(path: Path) -> Volume:
+    """A folder holding one DICOM series of slices, or one multi-frame DICOM file.
+
+    Slices are sorted by their position along the slice normal; their spacing
+    must be uniform (a gap means missing slices). Voxel ``(i, j, k)`` = (column,
+    row, slice) then goes through :func:`_axis_aligned`.
+    """
+    pydicom = _pydicom(path)
+    if path.is_dir():
+        slices = []
+        for f in sorted(p for p in path.iterdir() if p.is_file()):
+            try:
+                ds = pydicom.dcmread(str(f))
+            except Exception:  # noqa: BLE001 (not DICOM: other files in the folder)
+                continue
+            if "PixelData" in ds:
+                slices.append((f, ds))
+        if not slices:
+            raise VolumeFileError(f"{path}: no DICOM images in this folder")
+        series = sorted({str(getattr(ds, "SeriesInstanceUID", "")) for _, ds in slices})
+        if len(series) > 1:
+            raise VolumeFileError(f"{path}: holds {len(series)} DICOM series; put each series in a folder of its own")
+        if len(slices) < 2:
+            raise VolumeFileError(f"{path}: a single DICOM slice; a volume needs at least 2")
+        row, col, normal, pixel = _dicom_axes(slices[0][0], slices[0][1])
+        where = []
+        for f, ds in slices:
+            if "ImagePositionPatient" not in ds:
+                raise VolumeFileError(f"{f}: DICOM slice without ImagePositionPatient")
+            where.append(float(np.dot([float(x) for x in ds.ImagePositionPatient], normal)))
+        order = np.argsort(where)
+        slices = [slices[i] for i in order]
+        steps = np.diff(np.sort(where))
+        if np.any(steps <= 1e-6):
+            raise VolumeFileError(f"{path}: two slices at the same position")
+        if np.max(np.abs(steps - np.median(steps))) > 1e-3 * max(1.0, np.median(steps)):
+            raise VolumeFileError(f"{path}: uneven slice spacing ({steps.min():g} to {steps.max():g} mm): "
+                                  "missing slices?")
+        shape = {(int(ds.Rows), int(ds.Columns)) for _, ds in slices}
+        if len(shape) > 1:
+            raise VolumeFileError(f"{path}: slices of different sizes {sorted(shape)}")
+        first = slices[0][1]
+        data = np.stack([_rescaled(ds, ds.pixel_array).T for _, ds in slices], axis=2)  # [column, row, slice]
+        step = float(np.median(steps))
+    else:
+        first = pydicom.dcmread(str(path))
+        frames = int(getattr(first, "NumberOfFrames", 1) or 1)
+        if "PixelData" not in first or frames < 2:
+            raise VolumeFileError(f"{path}: not a multi-frame DICOM volume; for a series, give its folder")
+        offsets = getattr(first, "GridFrameOffsetVector", None)
+        if offsets is None or len(offsets) != frames:
+            raise VolumeFileError(f"{path}: multi-frame file without a GridFrameOffsetVector for its {frames} frames")
+        steps = np.diff([float(x) for x in offsets])
+        if np.any(steps <= 0) or np.max(np.abs(steps - steps[0])) > 1e-3 * max(1.0, abs(steps[0])):
+            raise VolumeFileError(f"{path}: uneven frame offsets")
+        row, col, normal, pixel = _dicom_axes(path, first)
+        data = np.transpose(_rescaled(first, first.pixel_array), (2, 1, 0))  # frames, rows, cols -> [col, row, frame]
+        step = float(steps[0])
+    affine = np.eye(4)
+    affine[:3, 0] = row * pixel[1]  # along a row: the next column
+    affine[:3, 1] = col * pixel[0]  # down a column: the next row
+    affine[:3, 2] = normal * step
+    affine[:3, 3] = [float(x) for x in first.ImagePositionPatient]
+    return _axis_aligned(path, data, affine)
 
 
 _VOL_HEADER = struct.Struct("<3sB i 3i i 6f")
@@ -248,3 +356,4 @@ register_loader(".raw", _load_raw)
 register_loader(".vol", _load_vol)
 register_loader(".nii", _load_nifti)
 register_loader(".nii.gz", _load_nifti)
+register_loader(".dcm", _load_dicom)

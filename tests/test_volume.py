@@ -318,3 +318,84 @@ def test_nifti_files_shipped_with_nibabel():
     assert hits.hit.all()
     with pytest.raises(VolumeFileError, match="example4d.nii.gz: oblique affine"):
         mt.load_volume(data / "example4d.nii.gz", volume=0)
+
+
+def _ct_slice(path, z, pixels, series="1.2.3.4", orientation=(1, 0, 0, 0, 1, 0), position=None):
+    pydicom = pytest.importorskip("pydicom")
+    from pydicom.dataset import FileMetaDataset
+    from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = CTImageStorage
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = pydicom.Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID, ds.SOPInstanceUID = CTImageStorage, meta.MediaStorageSOPInstanceUID
+    ds.SeriesInstanceUID, ds.Modality = series, "CT"
+    ds.Rows, ds.Columns = pixels.shape
+    ds.PixelSpacing = [0.6, 0.8]  # between rows, between columns
+    ds.ImageOrientationPatient = list(orientation)
+    ds.ImagePositionPatient = list(position if position is not None else (-50.0, -40.0, z))
+    ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
+    ds.RescaleSlope, ds.RescaleIntercept = 1.0, -1024.0
+    ds.PixelData = pixels.astype("<i2").tobytes()
+    ds.save_as(str(path), enforce_file_format=True)
+
+
+def test_dicom_series_in_hounsfield_units_placed_by_position(tmp_path, rng):
+    stored = rng.integers(0, 2000, size=(5, 6, 7)).astype(np.int16)  # [slice, row, column]
+    z_positions = [12.5 + 2.5 * k for k in range(5)]
+    for k in rng.permutation(5):  # file order is not slice order
+        _ct_slice(tmp_path / f"im{k:03d}.dcm", z_positions[k], stored[k])
+    (tmp_path / "README.txt").write_text("not DICOM")
+    vol = mt.load_volume(tmp_path)
+    assert vol.shape == (5, 6, 7) and vol.spacing == pytest.approx((0.8, 0.6, 2.5))
+    assert vol.offset == pytest.approx((-50.0, -40.0, 12.5))
+    np.testing.assert_array_equal(vol.values, stored.astype(np.float64) - 1024.0)
+
+
+def test_dicom_series_errors(tmp_path, rng):
+    px = rng.integers(0, 100, size=(4, 4)).astype(np.int16)
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    for k in range(3):
+        _ct_slice(mixed / f"a{k}.dcm", float(k), px)
+    _ct_slice(mixed / "b0.dcm", 0.0, px, series="9.9.9")
+    with pytest.raises(VolumeFileError, match="mixed: holds 2 DICOM series"):
+        mt.load_volume(mixed)
+    gap = tmp_path / "gap"
+    gap.mkdir()
+    for k in (0, 1, 2, 4):
+        _ct_slice(gap / f"s{k}.dcm", 2.0 * k, px)
+    with pytest.raises(VolumeFileError, match=r"gap: uneven slice spacing \(2 to 4 mm\): missing slices\?"):
+        mt.load_volume(gap)
+    tilted = tmp_path / "tilted"
+    tilted.mkdir()
+    c, s = np.cos(0.2), np.sin(0.2)
+    for k in range(3):
+        _ct_slice(tilted / f"t{k}.dcm", 0.0, px, orientation=(c, s, 0, -s, c, 0), position=(0.0, 0.0, 1.0 * k))
+    with pytest.raises(VolumeFileError, match="tilted: oblique affine"):
+        mt.load_volume(tilted)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "x.txt").write_text("x")
+    with pytest.raises(VolumeFileError, match="empty: no DICOM images in this folder"):
+        mt.load_volume(empty)
+    with pytest.raises(VolumeFileError, match="s0.dcm: not a multi-frame DICOM volume; for a series, give its folder"):
+        mt.load_volume(gap / "s0.dcm")
+    with pytest.raises(VolumeFileError, match="this format takes no option 'key'"):
+        mt.load_volume(gap, key="a")
+
+
+def test_dicom_multiframe_rt_dose_from_pydicom():
+    pydicom = pytest.importorskip("pydicom")
+    from pydicom.data import get_testdata_file
+
+    ds = pydicom.dcmread(get_testdata_file("rtdose.dcm"))
+    vol = mt.load_volume(get_testdata_file("rtdose.dcm"))
+    assert vol.shape == (15, 10, 10) and vol.spacing == (10.0, 10.0, 5.0)
+    assert vol.offset == pytest.approx([float(x) for x in ds.ImagePositionPatient])
+    expected = ds.pixel_array.astype(np.float64) * float(ds.DoseGridScaling)
+    np.testing.assert_allclose(vol.values, expected)
