@@ -29,16 +29,28 @@ def _param_error(shape_id: str, message: str) -> ValueError:
     return ValueError(f"trilinear shape {shape_id!r}: {message}")
 
 
+#: Loader options a scene may give with ``filename`` (see :mod:`mitsuba_trilinear.loaders`).
+_LOADER_OPTIONS = {"key": str, "volume": int, "dims": str, "dtype": str, "byte_order": str, "header_bytes": int}
+
+
 def _volume_from_props(props: mi.Properties, shape_id: str) -> Volume:
     has_file, has_data = "filename" in props, "data" in props
     if has_file == has_data:
         raise _param_error(shape_id, "give exactly one of 'filename' or 'data'")
+    options = {name: kind(props[name]) for name, kind in _LOADER_OPTIONS.items() if name in props}
     if has_file:
         from .loaders import load
 
+        if "dims" in options:  # "nx, ny, nz" or "nx ny nz"
+            parts = options["dims"].replace(",", " ").split()
+            if len(parts) != 3 or not all(p.isdigit() for p in parts):
+                raise _param_error(shape_id, f"'dims' must be three integers 'nx, ny, nz', got {options['dims']!r}")
+            options["dims"] = tuple(int(p) for p in parts)
         name = str(props["filename"])
         resolved = mi.file_resolver().resolve(name)
-        return load(str(resolved))
+        return load(str(resolved), **options)
+    if options:
+        raise _param_error(shape_id, f"{', '.join(sorted(options))}: loader options need 'filename'")
     data = props["data"]
     if isinstance(data, Volume):
         return data
@@ -62,8 +74,13 @@ class TrilinearShape(mi.Mesh):
        :widths: 20 80
 
        * - filename
-         - |string| Volume file (``.npy``, ``.vol``), resolved like other
-           scene files. Give this or ``data``.
+         - |string| Volume file (``.npy``, ``.npz``, ``.raw``, ``.vol``,
+           ``.nii``, ``.nii.gz``, ``.dcm``) or DICOM series folder, resolved
+           like other scene files. Give this or ``data``.
+       * - key, volume, dims, dtype, byte_order, header_bytes
+         - |string|, |int| Loader options with ``filename``: the ``.npz``
+           array, the 4-D NIfTI volume, and for raw files ``dims`` ("nx, ny,
+           nz"), ``dtype``, ``byte_order``, ``header_bytes``.
        * - data
          - |tensor| Python only: array ``[z, y, x]`` (or ``[z, y, x, 1]``).
        * - iso

@@ -185,3 +185,37 @@ def test_ray_test_is_occlusion_by_any_crossing(method):
     if method == "interval":  # exact: the window decides
         np.testing.assert_array_equal(occluded, first.hit & (first.t <= maxt.astype(np.float32)))
         assert 0.3 < occluded[first.hit].mean() < 0.7
+
+
+def test_xml_loader_options_raw_and_npz(tmp_path):
+    vol = data.blobs("cube", 16)
+    (tmp_path / "blobs.raw").write_bytes(vol.values.astype(">f4").tobytes())
+    np.savez(tmp_path / "blobs.npz", other=np.zeros((2, 2, 2)), density=vol.values)
+    o, d = _rays(500, seed=2)
+    ref = mt.Isosurface(vol, 0.4).intersect(o, d)
+    shapes = {
+        "blobs.raw": '<string name="dims" value="16, 16, 16"/><string name="dtype" value="float32"/>'
+                     '<string name="byte_order" value="big"/>',
+        "blobs.npz": '<string name="key" value="density"/>',
+    }
+    for name, extra in shapes.items():
+        xml = f"""<scene version="3.0.0">
+            <integrator type="iso_path"/>
+            <shape type="trilinear" id="s">
+                <string name="filename" value="{name}"/>{extra}
+                <float name="iso" value="0.4"/>
+                <transform name="to_world"><scale value="2"/><translate value="-1, -1, -1"/></transform>
+            </shape>
+        </scene>"""
+        (tmp_path / "scene.xml").write_text(xml)
+        (shape,) = iso_shapes(mt.load_file(tmp_path / "scene.xml"))
+        t = _shape_hits(shape, o, d)[0]
+        np.testing.assert_array_equal(np.isfinite(t), ref.hit)
+    bad = '<string name="filename" value="blobs.raw"/><string name="dims" value="16, 16"/><string name="dtype" value="float32"/>'
+    (tmp_path / "bad.xml").write_text(f'<scene version="3.0.0"><shape type="trilinear" id="s">{bad}'
+                                      '<float name="iso" value="0.4"/></shape></scene>')
+    with pytest.raises(Exception, match="'dims' must be three integers"):
+        mt.load_file(tmp_path / "bad.xml")
+    with pytest.raises(Exception, match="key: loader options need 'filename'"):
+        mt.load_dict({"type": "scene", "s": {"type": "trilinear", "data": mi.TensorXf(vol.values), "iso": 0.4,
+                                             "key": "density"}})
