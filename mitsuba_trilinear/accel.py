@@ -121,9 +121,10 @@ def crop(occupied: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, in
     return tuple(lo), tuple(h - l for l, h in zip(lo, hi))
 
 
-def brick_table(occupied: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """One uint32 word per brick of the crop region (:func:`crop`; flat ``[z, y, x]``
-    order within it) and the occupied bricks' flat indices in the whole brick grid.
+def brick_table(occupied: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, tuple, tuple]:
+    """One uint32 word per brick of the crop region (flat ``[z, y, x]`` order within
+    it), the occupied bricks' flat indices in the whole brick grid, and the crop
+    region itself (``lo``, ``shape`` of :func:`crop`).
 
     Only the crop region gets words: rays are clipped to it, and everything
     outside is empty.
@@ -141,14 +142,15 @@ def brick_table(occupied: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray
             f"macrocell: {flat.size} occupied bricks exceed the limit of {MAX_OCCUPIED_BRICKS}; "
             "use larger macrocells"
         )
-    (z0, y0, x0), (cz, cy, cx) = crop(occupied)
+    lo, shape = crop(occupied)
+    (z0, y0, x0), (cz, cy, cx) = lo, shape
     region = occupied[z0:z0 + cz, y0:y0 + cy, x0:x0 + cx]
     words = brick_clearance(region).astype(np.uint32).ravel()
     words[np.flatnonzero(region.ravel())] = (OCCUPIED | (np.arange(flat.size, dtype=np.uint32) << 8)
                                             | (0 if size % 2 == 0 else 0xFF))
     if words.size == 0:
         words = np.ones(1, np.uint32)  # nothing occupied: one empty word (drjit cannot gather from nothing)
-    return words, flat.astype(np.uint32)
+    return words, flat.astype(np.uint32), lo, shape
 
 
 def words_per_brick(size: int) -> int:

@@ -167,8 +167,7 @@ class Isosurface:
     def _update_acceleration(self) -> None:
         """Brick words and occupied-brick cell bits for the current iso value."""
         occupied = accel.brick_occupancy(self._brick_min, self._brick_max, self._kernel_iso(self._iso))
-        words, flat = accel.brick_table(occupied, self.grid.brick)
-        crop_lo, crop_shape = accel.crop(occupied)
+        words, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick)
         self.occupied_bricks = int(flat.size)
         bricks = mi.UInt32(words)
         self.grid.bits = accel.occupied_cell_bits(self.grid.values, self.grid.res, self.grid.brick, flat,

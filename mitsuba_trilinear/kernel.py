@@ -47,7 +47,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import layout
-from .accel import OCCUPIED, words_per_brick
+from .accel import OCCUPIED, brick_shape, words_per_brick
 from .solvers import (
     DEFAULT_DEPTH,
     MAX_DEPTH,
@@ -59,6 +59,7 @@ from .solvers import (
     fmax,
     fmin,
     lerp,
+    strictly_opposite,
 )
 
 __all__ = ["DEFAULT_DEPTH", "MAX_DEPTH", "GridData", "GridHit", "intersect_grid"]
@@ -108,7 +109,7 @@ class GridData:
     @property
     def brick_res(self) -> tuple[int, int, int]:
         """Bricks per axis (x, y, z) of the whole grid."""
-        return tuple(-(-(n - 1) // self.brick) for n in self.res)
+        return brick_shape(self.res, self.brick)
 
     def set_crop(self, lo: tuple[int, int, int], res: tuple[int, int, int]) -> None:
         """Set the crop region: first brick ``lo`` and bricks per axis ``res`` (x, y, z)."""
@@ -333,7 +334,7 @@ def intersect_grid(
                     bern = bernstein_coefficients(_gather_corners(grid, cell, occupied), u_a, u_b)
                     occupied &= solver.may_hold(bern)
                     if dr.hint(any_hit, mode="scalar"):
-                        certain = occupied & (((bern[0] < 0) & (bern[3] > 0)) | ((bern[0] > 0) & (bern[3] < 0)))
+                        certain = occupied & strictly_opposite(bern[0], bern[3])
                         found |= certain
                         hit_t = dr.select(certain, t_b, hit_t)
                         hit_s = dr.select(certain, -1.0, hit_s)  # located from the ray below

@@ -116,6 +116,11 @@ def brackets(fa, fb):
     return ((fa <= 0) & (fb >= 0)) | ((fa >= 0) & (fb <= 0))
 
 
+def strictly_opposite(fa, fb):
+    """Nonzero values of opposite signs: a crossing lies strictly between them."""
+    return ((fa < 0) & (fb > 0)) | ((fa > 0) & (fb < 0))
+
+
 def _secant(s_a, s_b, f_a, f_b):
     """Zero of the chord through ``(s_a, f_a)``, ``(s_b, f_b)``, clamped to the interval."""
     denom = f_a - f_b
@@ -147,10 +152,8 @@ def _isolates(b) -> mi.Bool:
     (Descartes' rule of signs for the Bernstein basis).
     """
     b0, b1, b2, b3 = b
-    rising = b0 < 0
-    strict = (rising & (b3 > 0)) | ((b0 > 0) & (b3 < 0))
-    wiggle = dr.select(rising, (b1 > 0) & (b2 < 0), (b1 < 0) & (b2 > 0))
-    return strict & ~wiggle
+    wiggle = dr.select(b0 < 0, (b1 > 0) & (b2 < 0), (b1 < 0) & (b2 > 0))
+    return strictly_opposite(b0, b3) & ~wiggle
 
 
 def _half_leaf(level, leaf) -> mi.Float:

@@ -47,7 +47,6 @@ def _decode_cell_bits(surf):
     grid = surf.grid
     nx, ny, nz = grid.res
     size = grid.brick
-    words = np.array(grid.bricks)
     bits = np.array(grid.bits)
     k, j, i = np.meshgrid(np.arange(nz - 1), np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
     w = _word_of_brick(surf, k // size, j // size, i // size)

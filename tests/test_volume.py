@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
-from mitsuba_trilinear import accel
 from mitsuba_trilinear.loaders import VolumeFileError, write_vol
 
 

@@ -26,7 +26,6 @@ and ``perf.md`` in ``out``.
 from __future__ import annotations
 
 import json
-import math
 import os
 import statistics
 import subprocess
