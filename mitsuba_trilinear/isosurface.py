@@ -10,12 +10,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+import warnings
+import weakref
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import accel, kernel, layout, solvers
-from .volume import Volume, as_volume, validate_iso
+from . import accel, clipping, kernel, layout, solvers
+from .volume import EmptySurfaceWarning, Volume, as_volume, validate_iso
 
 #: Macrocell (brick) side in cells for empty-space skipping.
 DEFAULT_MACROCELL = 4
@@ -131,20 +134,18 @@ class Isosurface:
         self.method = method
         self.solver = solvers.make_solver(method, **options)
         self.options = {**self.solver.options, "normals": normals, "macrocell": int(macrocell)}
-        # The kernel works on float32 samples centred on the data's mid-range:
-        # differences stay resolved even for values like 1e6 +- 1e-2, and a new
-        # iso value does not touch the samples.
-        values = self.volume.values
-        finite = values[np.isfinite(values)]
-        self._centre = float(0.5 * (finite.min() + finite.max())) if finite.size else 0.0
-        centred = (values - values.dtype.type(self._centre)).astype(np.float32)
         brick = self.options["macrocell"]
         self._iso = validate_iso(iso)
-        gradients = None
-        if self.options["normals"] == "smooth":
-            gradients = accel.vertex_gradients(values)
-        self.grid = kernel.make_grid(centred, self._kernel_iso(self._iso), brick, gradients)
-        self._brick_min, self._brick_max = accel.brick_ranges(self.grid.values, self.grid.res, brick)
+        shared = _shared_samples(self.volume)
+        self._centre = shared.centre
+        self._finite_range = shared.finite_range
+        gradients = shared.gradients() if self.options["normals"] == "smooth" else None
+        self.grid = kernel.GridData(res=self.volume.resolution, values=shared.device_values,
+                                    iso=dr.opaque(mi.Float, self._kernel_iso(self._iso), 1), brick=brick,
+                                    bricks=mi.UInt32(0), bits=mi.UInt32(0), gradients=gradients)
+        self._brick_min, self._brick_max = shared.brick_ranges(brick)
+        self.clip = clipping.ClipData()
+        self._warn_if_empty()
         self._update_acceleration()
 
     # -- iso value ---------------------------------------------------------
@@ -156,7 +157,17 @@ class Isosurface:
         """Change the iso value; only the per-iso acceleration words are recomputed."""
         self._iso = validate_iso(iso)
         self.grid.iso = dr.opaque(mi.Float, self._kernel_iso(self._iso), 1)
+        self._warn_if_empty()
         self._update_acceleration()
+
+    def _warn_if_empty(self) -> None:
+        lo, hi = self._finite_range
+        if lo == hi:
+            warnings.warn(f"{self.volume.source}: constant volume (every finite sample is {lo:g}): "
+                          "no isosurface", EmptySurfaceWarning, stacklevel=3)
+        elif not lo <= self._iso <= hi:
+            warnings.warn(f"{self.volume.source}: iso value {self._iso:g} is outside the data range "
+                          f"[{lo:g}, {hi:g}]: the surface is empty", EmptySurfaceWarning, stacklevel=3)
 
     def _kernel_iso(self, iso: float) -> float:
         """The iso value in the samples' precision, centred by the same arithmetic as
@@ -174,6 +185,21 @@ class Isosurface:
                                                   self.grid.iso, bricks, crop_lo, crop_shape)
         self.grid.bricks = bricks
         self.grid.set_crop(crop_lo[::-1], crop_shape[::-1])
+
+    # -- cut regions -------------------------------------------------------
+    def set_clip(self, plane: tuple | None = None, box: tuple | None = None,
+                 grid_to_space: np.ndarray | None = None) -> None:
+        """Cut regions away from the surface (rays see what lies beyond); ``None`` for none.
+
+        ``plane = (point, normal)`` cuts away the half-space into which
+        ``normal`` points; ``box = (min_corner, max_corner)`` cuts away the
+        box. Coordinates are world coordinates of the volume, or of the space
+        that ``grid_to_space`` (4x4, from grid coordinates) leads to.
+        """
+        m = self.volume.grid_to_world if grid_to_space is None else grid_to_space
+        point, normal = (None, None) if plane is None else plane
+        lo, hi = (None, None) if box is None else box
+        self.clip = clipping.ClipData(clipping.Clip.make(point, normal, lo, hi, m))
 
     @property
     def memory_bytes(self) -> int:
@@ -200,9 +226,10 @@ class Isosurface:
         a render.
         """
         args = (mi.Point3f(o), mi.Vector3f(d), mi.Float(tmin), mi.Float(tmax), mi.Bool(active))
+        cuts = (self.clip.has_plane, self.clip.has_box)
         if frozen:
-            return _frozen_hits(self.grid, *args, self.solver, any_hit)
-        return kernel.intersect_grid(self.grid, *args, self.solver, any_hit)
+            return _frozen_hits(self.grid, self.clip, cuts, *args, self.solver, any_hit)
+        return _clipped_hits(self.grid, self.clip, *args, self.solver, any_hit)
 
     def grid_gradient(self, hit: kernel.GridHit, active=True) -> mi.Vector3f:
         """Gradient of the field at ``hit`` in grid units (per the ``normals`` option)."""
@@ -226,14 +253,15 @@ class Isosurface:
             z = np.zeros((0, 3), np.float32)
             return Hits(np.zeros(0, np.float32), z, np.zeros(0, np.int64), z.copy())
 
-        spacing = np.array(self.volume.spacing)
-        og = ((o - np.array(self.volume.offset)) / spacing).astype(np.float32)
-        dg = (d / spacing).astype(np.float32)
+        # World -> grid: x_grid = L^-1 (x - offset); normals take L^-T (gradients are covectors).
+        inv_linear = np.linalg.inv(self.volume.linear)
+        og = ((o - np.array(self.volume.offset)) @ inv_linear.T).astype(np.float32)
+        dg = (d @ inv_linear.T).astype(np.float32)
         o_mi = mi.Point3f(*(mi.Float(og[:, a]) for a in range(3)))
         d_mi = mi.Vector3f(*(mi.Float(dg[:, a]) for a in range(3)))
         hit, normal = _frozen_hits_and_normals(
-            self.grid, o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)),
-            mi.Vector3f(*(float(1.0 / s) for s in spacing)), self.solver, self.options["normals"],
+            self.grid, self.clip, (self.clip.has_plane, self.clip.has_box), o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)),
+            mi.Matrix3f(inv_linear.T.astype(np.float32)), self.solver, self.options["normals"],
         )
 
         t = np.array(hit.t)
@@ -244,6 +272,48 @@ class Isosurface:
             cell=np.where(valid_np, np.array(hit.cell).astype(np.int64), -1),
             local=np.array(hit.local).T.astype(np.float32),
         )
+
+
+class _SharedSamples:
+    """Device data of one Volume that every isosurface of it shares: the centred
+    float32 samples in blocked order, brick value ranges per brick size and
+    per-sample gradients (the latter two computed on first use)."""
+
+    def __init__(self, volume: Volume) -> None:
+        values = volume.values
+        finite = values[np.isfinite(values)]
+        if finite.size == 0:
+            raise ValueError(f"{volume.source}: no finite samples (all NaN or infinite)")
+        self.finite_range = (float(finite.min()), float(finite.max()))
+        # The kernel works on float32 samples centred on the data's mid-range:
+        # differences stay resolved even for values like 1e6 +- 1e-2, and a new
+        # iso value does not touch the samples.
+        self.centre = float(0.5 * (self.finite_range[0] + self.finite_range[1]))
+        centred = (values - values.dtype.type(self.centre)).astype(np.float32)
+        self.device_values = mi.Float(layout.blocked(centred))
+        self._volume = weakref.ref(volume)
+        self._ranges: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._gradients: mi.Float | None = None
+
+    def brick_ranges(self, brick: int) -> tuple[np.ndarray, np.ndarray]:
+        if brick not in self._ranges:
+            self._ranges[brick] = accel.brick_ranges(self.device_values, self._volume().resolution, brick)
+        return self._ranges[brick]
+
+    def gradients(self) -> mi.Float:
+        if self._gradients is None:
+            self._gradients = mi.Float(accel.vertex_gradients(self._volume().values).ravel())
+        return self._gradients
+
+
+# One entry per live Volume object (Volumes compare by identity).
+_SHARED: "weakref.WeakKeyDictionary[Volume, _SharedSamples]" = weakref.WeakKeyDictionary()
+
+
+def _shared_samples(volume: Volume) -> _SharedSamples:
+    if volume not in _SHARED:
+        _SHARED[volume] = _SharedSamples(volume)
+    return _SHARED[volume]
 
 
 def _grid_gradient(grid, hit, active, normals: str) -> mi.Vector3f:
@@ -262,17 +332,30 @@ def _grid_gradient(grid, hit, active, normals: str) -> mi.Vector3f:
 _NO_WARNING = 2**31 - 1
 
 
+def _clipped_hits(grid, clip, o, d, tmin, tmax, active, solver, any_hit):
+    """The kernel on the parts of ``[tmin, tmax]`` outside the cut regions (one or two calls)."""
+    if not (clip.has_plane or clip.has_box):
+        return kernel.intersect_grid(grid, o, d, tmin, tmax, active, solver, any_hit)
+    a0, b0, a1, b1 = clipping.kept_intervals(clip, o, d, tmin, tmax)
+    hit = kernel.intersect_grid(grid, o, d, a0, b0, active & (a0 <= b0), solver, any_hit)
+    if clip.has_box:
+        beyond = active & ~hit.is_valid() & (a1 <= b1)
+        hit = dr.select(beyond, kernel.intersect_grid(grid, o, d, a1, b1, beyond, solver, any_hit), hit)
+    return hit
+
+
+# ``cuts`` (which cut regions exist) is passed apart from ``clip`` so that it keys the recordings.
 @dr.freeze(limit=16, warn_after=_NO_WARNING)
-def _frozen_hits(grid, o, d, tmin, tmax, active, solver, any_hit):
-    return kernel.intersect_grid(grid, o, d, tmin, tmax, active, solver, any_hit)
+def _frozen_hits(grid, clip, cuts, o, d, tmin, tmax, active, solver, any_hit):
+    return _clipped_hits(grid, clip, o, d, tmin, tmax, active, solver, any_hit)
 
 
 @dr.freeze(limit=16, warn_after=_NO_WARNING)
-def _frozen_hits_and_normals(grid, o, d, tmin, tmax, inv_spacing, solver, normals):
-    hit = kernel.intersect_grid(grid, o, d, tmin, tmax, mi.Bool(True), solver)
+def _frozen_hits_and_normals(grid, clip, cuts, o, d, tmin, tmax, normal_matrix, solver, normals):
+    hit = _clipped_hits(grid, clip, o, d, tmin, tmax, mi.Bool(True), solver, False)
     valid = hit.is_valid()
-    # World gradient: f_world(x) = f_grid((x - offset) / spacing).
-    grad_world = _grid_gradient(grid, hit, valid, normals) * inv_spacing
+    # World gradient: f_world(x) = f_grid(L^-1 (x - offset)), so grad_world = L^-T grad_grid.
+    grad_world = normal_matrix @ _grid_gradient(grid, hit, valid, normals)
     return hit, dr.select(valid, -dr.normalize(grad_world), 0.0)
 
 

@@ -44,7 +44,6 @@ from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
-import numpy as np
 
 from . import layout
 from .accel import OCCUPIED, brick_shape, words_per_brick
@@ -436,22 +435,3 @@ def smooth_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
     grad = lerp(lerp(ex[0], ex[1], v), lerp(ex[2], ex[3], v), w)
     fallback = ~dr.all(dr.isfinite(grad)) | (dr.squared_norm(grad) == 0)
     return dr.select(fallback, analytic_gradient(grid, hit, active), grad)
-
-
-def make_grid(values: np.ndarray, iso: float, brick: int, gradients: np.ndarray | None = None) -> GridData:
-    """Upload numpy data (``values`` ``[z, y, x]`` float32) into a :class:`GridData`.
-
-    The samples go to the device in the blocked order of
-    :mod:`mitsuba_trilinear.layout`. The acceleration words start empty;
-    :class:`~mitsuba_trilinear.isosurface.Isosurface` fills them for an iso value.
-    """
-    nz, ny, nx = values.shape
-    return GridData(
-        res=(nx, ny, nz),
-        values=mi.Float(layout.blocked(values)),
-        iso=dr.opaque(mi.Float, iso, 1),
-        brick=brick,
-        bricks=mi.UInt32(0),
-        bits=mi.UInt32(0),
-        gradients=None if gradients is None else mi.Float(gradients.ravel()),
-    )

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import struct
+import weakref
 from pathlib import Path
 from typing import Callable
 
@@ -52,9 +53,40 @@ def supported_suffixes() -> list[str]:
     return sorted(_LOADERS)
 
 
+# Volumes loaded and still in use, by file identity and options: shapes that
+# name the same file share one Volume (and so one device copy of its samples).
+_LOADED: "weakref.WeakValueDictionary[tuple, Volume]" = weakref.WeakValueDictionary()
+
+
+def _file_key(path: Path, options: dict) -> tuple | None:
+    try:
+        stat = path.stat()
+        key_options = tuple(sorted((k, repr(v)) for k, v in options.items()))
+    except (OSError, TypeError):
+        return None
+    return (str(path.resolve()), stat.st_mtime_ns, stat.st_size, key_options)
+
+
 def load(path: str | os.PathLike, **options) -> Volume:
-    """Load ``path`` with the loader registered for its suffix."""
+    """Load ``path`` with the loader registered for its suffix.
+
+    While a Volume loaded from a file is alive, loading the same unchanged
+    file with the same options returns that Volume again (its samples are
+    read-only), so several shapes of one file keep one copy of the data.
+    """
     path = Path(path)
+    key = _file_key(path, options)
+    cached = _LOADED.get(key) if key is not None else None
+    if cached is not None:
+        return cached
+    volume = _load(path, **options)
+    volume.values.flags.writeable = False
+    if key is not None:
+        _LOADED[key] = volume
+    return volume
+
+
+def _load(path: Path, **options) -> Volume:
     if path.is_dir():  # a DICOM series
         loader = _load_dicom
     else:
@@ -121,6 +153,15 @@ def _load_npz(path: Path, key: str | None = None, spacing=(1, 1, 1), offset=(0, 
     return Volume(values, spacing=spacing, offset=offset, source=f"{path}[{key}]")
 
 
+def parse_dims(text: str) -> tuple[int, int, int]:
+    """Raw-data ``dims`` from text: three positive integers ``nx, ny, nz`` separated by
+    commas, spaces or ``x`` (``"256,256,128"``, ``"256 256 128"``, ``"256x256x128"``)."""
+    parts = str(text).replace(",", " ").replace("x", " ").split()
+    if len(parts) != 3 or not all(p.isdigit() for p in parts):
+        raise ValueError(f"dims: expected three integers 'nx, ny, nz', got {text!r}")
+    return tuple(int(p) for p in parts)  # type: ignore[return-value]
+
+
 def _load_raw(path: Path, dims=None, dtype=None, byte_order: str = "little", header_bytes: int = 0,
               spacing=(1, 1, 1), offset=(0, 0, 0)) -> Volume:
     """Headerless samples, x fastest: ``dims = (nx, ny, nz)``, ``dtype`` a NumPy type name."""
@@ -152,24 +193,27 @@ def _load_raw(path: Path, dims=None, dtype=None, byte_order: str = "little", hea
     return Volume(values.astype(kind.newbyteorder("="), copy=False), spacing=spacing, offset=offset, source=str(path))
 
 
-def _axis_aligned(path: Path, data: np.ndarray, affine: np.ndarray) -> Volume:
+def _from_affine(path: Path, data: np.ndarray, affine: np.ndarray) -> Volume:
     """A Volume from voxels ``data[i, j, k]`` placed at world ``affine @ (i, j, k, 1)``.
 
     Axis-aligned affines (a scale per axis, with flips and axis swaps) become
     spacing and offset: axes are permuted and flipped so that spacing is
     positive and ``values[z, y, x]`` follows world z, y, x. Oblique (rotated
-    or sheared) affines are refused: this volume model has no rotation.
+    or sheared) affines keep the voxel order and become an orientation.
     """
     linear = affine[:3, :3]
+    if not np.all(np.isfinite(affine)) or abs(np.linalg.det(linear)) <= 1e-12 * max(np.abs(linear).max(), 1e-300) ** 3:
+        raise VolumeFileError(f"{path}: degenerate voxel-to-world affine {linear.tolist()}")
     # world axis of each voxel axis: the one nonzero entry of each column
     world_axis = np.argmax(np.abs(linear), axis=0)
     scale = linear[world_axis, np.arange(3)]
     off_axis = linear.copy()
     off_axis[world_axis, np.arange(3)] = 0.0
-    if sorted(world_axis) != [0, 1, 2] or np.any(scale == 0) or np.any(np.abs(off_axis) > 1e-6 * np.abs(scale).max()):
-        raise VolumeFileError(f"{path}: oblique affine (rotated or sheared voxel axes) is not supported; "
-                              "resample to an axis-aligned grid first")
     origin = affine[:3, 3].astype(np.float64).copy()
+    if sorted(world_axis) != [0, 1, 2] or np.any(np.abs(off_axis) > 1e-6 * np.abs(scale).max()):
+        spacing = np.linalg.norm(linear, axis=0)
+        return Volume(np.ascontiguousarray(np.transpose(data, (2, 1, 0))), spacing=tuple(spacing), offset=tuple(origin),
+                      orientation=linear / spacing, source=str(path), placed=True)
     for axis in range(3):  # flip axes with negative steps
         if scale[axis] < 0:
             data = np.flip(data, axis=axis)
@@ -177,11 +221,11 @@ def _axis_aligned(path: Path, data: np.ndarray, affine: np.ndarray) -> Volume:
     spacing = np.abs(scale)
     order = np.argsort(world_axis)  # the voxel axis along world x, y, z
     values = np.ascontiguousarray(np.transpose(data, tuple(order[::-1])))  # [z, y, x]
-    return Volume(values, spacing=tuple(spacing[order]), offset=tuple(origin), source=str(path))
+    return Volume(values, spacing=tuple(spacing[order]), offset=tuple(origin), source=str(path), placed=True)
 
 
 def _load_nifti(path: Path, volume: int | None = None) -> Volume:
-    """NIfTI through nibabel; voxel ``(i, j, k)`` sits at ``affine @ (i, j, k, 1)`` (:func:`_axis_aligned`)."""
+    """NIfTI through nibabel; voxel ``(i, j, k)`` sits at ``affine @ (i, j, k, 1)`` (:func:`_from_affine`)."""
     try:
         import nibabel
     except ImportError:
@@ -209,7 +253,7 @@ def _load_nifti(path: Path, volume: int | None = None) -> Volume:
         raise VolumeFileError(f"{path}: cannot read the data ({exc})") from None
     # nibabel's array proxy has applied scl_slope / scl_inter already
     data = data.astype(np.float64 if wide or data.dtype == np.float64 else np.float32, copy=False)
-    return _axis_aligned(path, data, np.asarray(img.affine, dtype=np.float64))
+    return _from_affine(path, data, np.asarray(img.affine, dtype=np.float64))
 
 
 def _pydicom(path: Path):
@@ -244,7 +288,7 @@ def _load_dicom(path: Path) -> Volume:
 
     Slices are sorted by their position along the slice normal; their spacing
     must be uniform (a gap means missing slices). Voxel ``(i, j, k)`` = (column,
-    row, slice) then goes through :func:`_axis_aligned`.
+    row, slice) then goes through :func:`_from_affine`.
     """
     pydicom = _pydicom(path)
     if path.is_dir():
@@ -302,7 +346,7 @@ def _load_dicom(path: Path) -> Volume:
     affine[:3, 1] = col * pixel[0]  # down a column: the next row
     affine[:3, 2] = normal * step
     affine[:3, 3] = [float(x) for x in first.ImagePositionPatient]
-    return _axis_aligned(path, data, affine)
+    return _from_affine(path, data, affine)
 
 
 _VOL_HEADER = struct.Struct("<3sB i 3i i 6f")

@@ -17,12 +17,14 @@ import numpy as np
 
 from . import kernel
 from .isosurface import METHODS, NORMALS, Isosurface
+from .loaders import parse_dims
 from .volume import Volume, validate_iso
 
 #: What :meth:`TrilinearShape.intersect_preliminary` returns.
 PreliminaryHit = kernel.GridHit
 
 _INSIDE = ("above", "below")
+_PLACEMENTS = ("unit", "volume")
 
 
 def _param_error(shape_id: str, message: str) -> ValueError:
@@ -33,33 +35,54 @@ def _param_error(shape_id: str, message: str) -> ValueError:
 _LOADER_OPTIONS = {"key": str, "volume": int, "dims": str, "dtype": str, "byte_order": str, "header_bytes": int}
 
 
-def _volume_from_props(props: mi.Properties, shape_id: str) -> Volume:
-    has_file, has_data = "filename" in props, "data" in props
-    if has_file == has_data:
-        raise _param_error(shape_id, "give exactly one of 'filename' or 'data'")
+def _volume_from_props(props: mi.Properties, shape_id: str) -> tuple[Volume, bool]:
+    """The shape's volume, and whether its placement is known (a file that records one,
+    a named data set that has one, or a Volume object given as ``data``)."""
+    sources = [name for name in ("filename", "data", "dataset") if name in props]
+    if len(sources) != 1:
+        raise _param_error(shape_id, "give exactly one of 'filename', 'data' or 'dataset'"
+                           + (f" (got {', '.join(sources)})" if sources else ""))
     options = {name: kind(props[name]) for name, kind in _LOADER_OPTIONS.items() if name in props}
-    if has_file:
+    if options and sources != ["filename"]:
+        raise _param_error(shape_id, f"{', '.join(sorted(options))}: loader options need 'filename'")
+    if "dataset" in props:
+        from . import datasets
+
+        volume = datasets.load(str(props["dataset"]))
+        return volume, volume.placed
+    if "filename" in props:
         from .loaders import load
 
-        if "dims" in options:  # "nx, ny, nz" or "nx ny nz"
-            parts = options["dims"].replace(",", " ").split()
-            if len(parts) != 3 or not all(p.isdigit() for p in parts):
-                raise _param_error(shape_id, f"'dims' must be three integers 'nx, ny, nz', got {options['dims']!r}")
-            options["dims"] = tuple(int(p) for p in parts)
+        if "dims" in options:
+            try:
+                options["dims"] = parse_dims(options["dims"])
+            except ValueError as exc:
+                raise _param_error(shape_id, str(exc)) from None
         name = str(props["filename"])
-        resolved = mi.file_resolver().resolve(name)
-        return load(str(resolved), **options)
-    if options:
-        raise _param_error(shape_id, f"{', '.join(sorted(options))}: loader options need 'filename'")
+        volume = load(str(mi.file_resolver().resolve(name)), **options)
+        return volume, volume.placed
     data = props["data"]
     if isinstance(data, Volume):
-        return data
+        return data, True
     array = np.array(data)
     if array.ndim == 4:  # Mitsuba grid convention [z, y, x, channels]
         if array.shape[3] != 1:
             raise _param_error(shape_id, f"'data' has {array.shape[3]} channels, expected 1 (a scalar volume)")
         array = array[..., 0]
-    return Volume(array, source=f"trilinear shape {shape_id!r} parameter 'data'")
+    return Volume(array, source=f"trilinear shape {shape_id!r} parameter 'data'"), False
+
+
+def _clip_from_props(props: mi.Properties, shape_id: str) -> dict | None:
+    """Cut regions given in object space: ``clip_point``/``clip_normal`` and ``clip_min``/``clip_max``."""
+    given = {name: props[name] for name in ("clip_point", "clip_normal", "clip_min", "clip_max") if name in props}
+    if not given:
+        return None
+    for a, b in (("clip_point", "clip_normal"), ("clip_min", "clip_max")):
+        if (a in given) != (b in given):
+            raise _param_error(shape_id, f"'{a}' and '{b}' go together (got only '{a if a in given else b}')")
+    plane = (given["clip_point"], given["clip_normal"]) if "clip_point" in given else None
+    box = (given["clip_min"], given["clip_max"]) if "clip_min" in given else None
+    return {"plane": plane, "box": box}
 
 
 class TrilinearShape(mi.Mesh):
@@ -82,13 +105,29 @@ class TrilinearShape(mi.Mesh):
            array, the 4-D NIfTI volume, and for raw files ``dims`` ("nx, ny,
            nz"), ``dtype``, ``byte_order``, ``header_bytes``.
        * - data
-         - |tensor| Python only: array ``[z, y, x]`` (or ``[z, y, x, 1]``).
+         - |tensor| Python only: array ``[z, y, x]`` (or ``[z, y, x, 1]``),
+           or a :class:`~mitsuba_trilinear.volume.Volume`.
+       * - dataset
+         - |string| A real scan that an installable package ships, by name
+           (see :mod:`mitsuba_trilinear.datasets`), instead of a file.
        * - iso
          - |float| Iso value (required).
+       * - placement
+         - |string| Object space of the grid: ``unit`` (the grid box is
+           ``[0, 1]^3``, like ``gridvolume`` / ``sdfgrid``; bounding boxes
+           stored in ``.vol`` files are ignored) or ``volume`` (the volume's
+           own coordinates: the NIfTI affine or DICOM patient coordinates in
+           millimetres, spacing and orientation included). Default:
+           ``volume`` for files and data sets that record a placement (NIfTI,
+           DICOM) and for Volume objects, ``unit`` otherwise.
        * - to_world
-         - |transform| Places the grid box; in object space the grid spans
-           ``[0, 1]^3`` like ``gridvolume`` / ``sdfgrid`` (bounding boxes
-           stored in ``.vol`` files are ignored).
+         - |transform| Places the object space in the scene.
+       * - clip_point, clip_normal
+         - |point|, |vector| Cut away the half-space through ``clip_point``
+           into which ``clip_normal`` points (object space). The surface
+           there is hidden, not capped: rays see what lies beyond.
+       * - clip_min, clip_max
+         - |point| Cut away the box between these corners (object space).
        * - normals
          - |string| ``analytic`` (gradient of the interpolant, default) or
            ``smooth`` (interpolated central differences).
@@ -113,8 +152,14 @@ class TrilinearShape(mi.Mesh):
        * - (nested bsdf)
          - |bsdf| Material of the surface.
 
+    Several shapes of one file (same options) or of one Volume object share
+    one copy of the samples; each has its own iso value, BSDF, normals and
+    cuts.
+
     Python: ``shape.iso``, ``shape.set_iso(value)`` (the next render uses
-    it; no scene reload), ``shape.isosurface`` (the :class:`Isosurface`).
+    it; no scene reload), ``shape.set_clip(plane=(point, normal),
+    box=(lo, hi))`` (object space; ``None`` removes), ``shape.isosurface``
+    (the :class:`Isosurface`).
     """
 
     def __init__(self, props: mi.Properties) -> None:
@@ -122,7 +167,11 @@ class TrilinearShape(mi.Mesh):
         for name in props.keys():
             if isinstance(props[name], mi.Emitter):
                 raise _param_error(shape_id, "cannot be an emitter (isosurfaces are not sampled as lights)")
-        volume = _volume_from_props(props, shape_id)
+        volume, placed = _volume_from_props(props, shape_id)
+        placement = str(props.get("placement", "volume" if placed else "unit"))
+        if placement not in _PLACEMENTS:
+            raise _param_error(shape_id, f"'placement' must be one of {', '.join(_PLACEMENTS)}, got {placement!r}")
+        clip = _clip_from_props(props, shape_id)
         if "iso" not in props:
             raise _param_error(shape_id, "parameter 'iso' is required")
         iso = validate_iso(props["iso"], f"trilinear shape {shape_id!r} parameter 'iso'")
@@ -148,20 +197,33 @@ class TrilinearShape(mi.Mesh):
         self.inside = inside
         self._orientation = -1.0 if inside == "above" else 1.0  # normal = orientation * grad f
 
+        self.placement = placement
         nx, ny, nz = self.isosurface.grid.res
-        grid_to_object = mi.ScalarTransform4f().scale([1.0 / (nx - 1), 1.0 / (ny - 1), 1.0 / (nz - 1)])
-        # Properties hand out a double-precision transform; the kernels run in float32.
-        self._to_world = mi.ScalarTransform4f(np.array(to_world.matrix, dtype=np.float32))
-        self._grid_to_world = mi.Transform4f(self._to_world @ grid_to_object)
-        self._world_to_grid = mi.Transform4f((self._to_world @ grid_to_object).inverse())
+        if placement == "unit":
+            grid_to_object = np.diag([1.0 / (nx - 1), 1.0 / (ny - 1), 1.0 / (nz - 1), 1.0])
+        else:
+            grid_to_object = volume.grid_to_world
+        self._grid_to_object = grid_to_object
+        if clip is not None:
+            try:
+                self.set_clip(**clip)
+            except ValueError as exc:
+                raise _param_error(shape_id, str(exc)) from None
+        # Composed in double precision, then handed to the float32 kernels.
+        grid_to_world = np.array(to_world.matrix, dtype=np.float64) @ grid_to_object
+        linear = np.eye(4)
+        linear[:3, :3] = grid_to_world[:3, :3]
+        self._grid_to_world = mi.Transform4f(linear.astype(np.float32))
+        self._world_to_grid = mi.Transform4f(np.linalg.inv(linear).astype(np.float32))
         # Rays are moved to the grid's corner before the linear map: for a volume
         # far from the world origin, subtracting nearby points is exact, whereas
         # the full matrix product would round the large translation (~ulp(1e5)).
-        self._grid_corner = mi.Point3f(self._to_world @ mi.ScalarPoint3f(0, 0, 0))
+        self._grid_corner = mi.Point3f(*(float(v) for v in grid_to_world[:3, 3]))
 
-        corners = [self._to_world @ mi.ScalarPoint3f(x, y, z) for z in (0, 1) for y in (0, 1) for x in (0, 1)]
+        corners = [grid_to_world @ np.array([x * (nx - 1), y * (ny - 1), z * (nz - 1), 1.0])
+                   for z in (0, 1) for y in (0, 1) for x in (0, 1)]
         params = mi.traverse(self)
-        params["vertex_positions"] = mi.Float(np.array(corners, dtype=np.float32).ravel())
+        params["vertex_positions"] = mi.Float(np.array([c[:3] for c in corners], dtype=np.float32).ravel())
         params["faces"] = mi.UInt32([0, 0, 0])
         params.update()
 
@@ -177,6 +239,10 @@ class TrilinearShape(mi.Mesh):
     def set_iso(self, iso: float) -> None:
         """Change the iso value; the next render of the scene shows it."""
         self.isosurface.set_iso(validate_iso(iso, f"trilinear shape {self.shape_id!r} parameter 'iso'"))
+
+    def set_clip(self, plane: tuple | None = None, box: tuple | None = None) -> None:
+        """Cut regions in object space (see ``clip_point`` / ``clip_min``); the next render shows them."""
+        self.isosurface.set_clip(plane, box, grid_to_space=self._grid_to_object)
 
     # -- intersection (called by the package's integrators) ----------------
     def intersect_preliminary(self, ray: mi.Ray3f, active: mi.Bool = True) -> PreliminaryHit:

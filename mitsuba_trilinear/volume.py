@@ -2,15 +2,16 @@
 
 Conventions (shared with Mitsuba's ``gridvolume`` and ``sdfgrid``): the array
 is indexed ``values[k, j, i]`` = ``[z, y, x]``. Sample ``values[k, j, i]`` sits
-at world position ``offset + (i*sx, j*sy, k*sz)`` with ``spacing=(sx, sy, sz)``.
-Non-finite samples (NaN, +-inf) are allowed: every cell that touches one is
-treated as empty and never produces a hit.
+at world position ``offset + R @ (i*sx, j*sy, k*sz)`` with
+``spacing=(sx, sy, sz)`` and ``R`` the ``orientation`` (identity unless the
+file's voxel axes are oblique). Non-finite samples (NaN, +-inf) are allowed:
+every cell that touches one is treated as empty and never produces a hit.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -61,6 +62,26 @@ def validate_values(values, source: str = "values") -> np.ndarray:
     return np.ascontiguousarray(arr, dtype=np.float64 if wide else np.float32)
 
 
+def _orientation(value) -> tuple[tuple[float, ...], ...]:
+    """Validate a 3x3 matrix whose columns are the world directions of the i, j, k axes."""
+    arr = np.asarray(np.eye(3) if value is None else value, dtype=np.float64)
+    if arr.shape != (3, 3) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"orientation: expected a finite 3x3 matrix (columns: directions of x, y, z), got {arr.shape}")
+    norms = np.linalg.norm(arr, axis=0)
+    if np.any(norms == 0):
+        raise ValueError("orientation: a column (axis direction) is zero")
+    arr = arr / norms
+    # nearly dependent columns would make the world-to-grid map blow up rounding errors
+    if abs(np.linalg.det(arr)) < 1e-6:
+        raise ValueError("orientation: the axis directions are (nearly) coplanar")
+    return tuple(tuple(float(v) for v in row) for row in arr)
+
+
+class EmptySurfaceWarning(UserWarning):
+    """The iso value cannot produce a surface: it lies outside the range of the
+    finite samples, or the volume is constant."""
+
+
 def validate_iso(iso, name: str = "iso") -> float:
     """Return ``iso`` as a finite float, or raise ``ValueError`` naming it."""
     try:
@@ -72,7 +93,7 @@ def validate_iso(iso, name: str = "iso") -> float:
     return value
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Volume:
     """A scalar grid with its placement.
 
@@ -85,19 +106,50 @@ class Volume:
         Distance between neighbouring samples along x, y, z (world units).
     offset : (ox, oy, oz)
         World position of sample ``values[0, 0, 0]``.
+    orientation : (3, 3) array_like, optional
+        Columns: world directions of the x, y, z sample axes (normalised on
+        input; identity by default). Oblique NIfTI and DICOM grids have one.
     source : str
         Where the data came from (file name or ``"values"``), for messages.
+    placed : bool
+        Whether the placement was recorded by the source (NIfTI affine, DICOM
+        positions) rather than defaulted; a scene shape then uses it.
+
+    Volumes compare by identity: shapes and isosurfaces built from one
+    Volume object share its device copy.
     """
 
     values: np.ndarray
     spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    source: str = field(default="values", compare=False)
+    orientation: tuple[tuple[float, ...], ...] | None = None
+    source: str = "values"
+    placed: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "values", validate_values(self.values, self.source))
         object.__setattr__(self, "spacing", _as_triple(self.spacing, "spacing", True))
         object.__setattr__(self, "offset", _as_triple(self.offset, "offset", False))
+        object.__setattr__(self, "orientation", _orientation(self.orientation))
+        object.__setattr__(self, "placed", bool(self.placed))
+
+    @property
+    def axis_aligned(self) -> bool:
+        """Whether the sample axes are the world axes (no rotation)."""
+        return bool(np.array_equal(np.asarray(self.orientation), np.eye(3)))
+
+    @property
+    def linear(self) -> np.ndarray:
+        """3x3 map from grid steps (i, j, k) to world vectors: ``orientation @ diag(spacing)``."""
+        return np.asarray(self.orientation) * np.asarray(self.spacing)[None, :]
+
+    @property
+    def grid_to_world(self) -> np.ndarray:
+        """4x4 affine from grid coordinates (i, j, k) to world positions."""
+        m = np.eye(4)
+        m[:3, :3] = self.linear
+        m[:3, 3] = self.offset
+        return m
 
     @property
     def shape(self) -> tuple[int, int, int]:

@@ -121,8 +121,14 @@ def test_smooth_normals_option():
 @pytest.mark.parametrize(
     "params, message",
     [
-        ({}, "give exactly one of 'filename' or 'data'"),
-        ({"data": "X", "filename": "a.npy", "iso": 0}, "give exactly one of 'filename' or 'data'"),
+        ({}, "give exactly one of 'filename', 'data' or 'dataset'"),
+        ({"data": "X", "filename": "a.npy", "iso": 0}, r"give exactly one of 'filename', 'data' or 'dataset' \(got filename, data\)"),
+        ({"data": "X", "iso": 0, "placement": "world"}, "'placement' must be one of unit, volume, got 'world'"),
+        ({"data": "X", "iso": 0, "clip_point": mi.ScalarPoint3f(0, 0, 0)}, "'clip_point' and 'clip_normal' go together"),
+        ({"data": "X", "iso": 0, "clip_point": mi.ScalarPoint3f(0, 0, 0), "clip_normal": mi.ScalarVector3f(0, 0, 0)},
+         "clip normal: must not be zero"),
+        ({"data": "X", "iso": 0, "clip_min": mi.ScalarPoint3f(0, 0, 0), "clip_max": mi.ScalarPoint3f(1, -1, 1)},
+         r"clip box: minimum \[0.0, 0.0, 0.0\] must be below maximum"),
         ({"data": "X"}, "parameter 'iso' is required"),
         ({"data": "X", "iso": 0, "normals": "flat"}, "'normals' must be one of analytic, smooth, got 'flat'"),
         ({"data": "X", "iso": 0, "inside": "out"}, "'inside' must be one of above, below"),
@@ -214,7 +220,7 @@ def test_xml_loader_options_raw_and_npz(tmp_path):
     bad = '<string name="filename" value="blobs.raw"/><string name="dims" value="16, 16"/><string name="dtype" value="float32"/>'
     (tmp_path / "bad.xml").write_text(f'<scene version="3.0.0"><shape type="trilinear" id="s">{bad}'
                                       '<float name="iso" value="0.4"/></shape></scene>')
-    with pytest.raises(Exception, match="'dims' must be three integers"):
+    with pytest.raises(Exception, match="trilinear shape .*dims: expected three integers 'nx, ny, nz', got '16, 16'"):
         mt.load_file(tmp_path / "bad.xml")
     with pytest.raises(Exception, match="key: loader options need 'filename'"):
         mt.load_dict({"type": "scene", "s": {"type": "trilinear", "data": mi.TensorXf(vol.values), "iso": 0.4,

@@ -275,6 +275,47 @@ def test_nifti_placement_reaches_the_isosurface(tmp_path):
     np.testing.assert_allclose(hits.t, [20.0, 15.0], atol=0.05)
 
 
+def _sphere_through(affine, n, centre, dtype=np.float32):
+    """Distances to ``centre`` at the world positions of voxels (i, j, k) under ``affine``."""
+    i, j, k = np.meshgrid(*(np.arange(n),) * 3, indexing="ij")
+    world = np.einsum("ab,bijk->aijk", affine[:3, :3], np.stack([i, j, k])) + affine[:3, 3, None, None, None]
+    return np.sqrt(((world - np.asarray(centre, float)[:, None, None, None]) ** 2).sum(axis=0)).astype(dtype)
+
+
+@pytest.mark.parametrize("shear", [0.0, 0.15])
+def test_nifti_oblique_affine_places_the_isosurface(tmp_path, rng, shear):
+    """Rotated (and sheared) voxel axes: the volume keeps its orientation, and the isosurface
+    of a sampled world sphere is hit where the sphere is, with the sphere's normals."""
+    a, b = 0.4, -0.3
+    rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+    affine = np.eye(4)
+    affine[:3, :3] = rz @ rx @ np.array([[0.5, shear, 0], [0, 0.6, 0], [0, 0, 0.7]])
+    affine[:3, 3] = (-5.0, 3.0, -6.0)
+    centre = affine[:3, :3] @ np.full(3, 13.0) + affine[:3, 3]
+    vol = mt.load_volume(_nifti(tmp_path, "tilted.nii", _sphere_through(affine, 28, centre), affine))
+    assert vol.placed and not vol.axis_aligned
+    np.testing.assert_allclose(vol.grid_to_world, affine, atol=1e-6)
+    dirs = rng.normal(size=(64, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    hits = mt.Isosurface(vol, 4.0).intersect(centre + 30.0 * dirs, -dirs)
+    assert hits.hit.all()
+    np.testing.assert_allclose(hits.t, 26.0, atol=0.03)
+    np.testing.assert_allclose(np.sum(hits.normal * dirs, axis=1), -1.0, atol=0.01)  # -grad: toward lower values
+    # A linear world field stays linear in grid coordinates: the plane's normal is exact.
+    grad = np.array([0.3, -0.5, 0.8])
+    i, j, k = np.meshgrid(*(np.arange(28),) * 3, indexing="ij")
+    world = np.einsum("ab,bijk->aijk", affine[:3, :3], np.stack([i, j, k])) + affine[:3, 3, None, None, None]
+    field = np.einsum("a,aijk->ijk", grad, world - centre[:, None, None, None]).astype(np.float32)
+    plane = mt.Isosurface(mt.load_volume(_nifti(tmp_path, "plane.nii", field, affine)), 0.0)
+    hits = plane.intersect(centre + 3.0 * dirs, -dirs)
+    hit = hits.hit
+    assert hit.sum() > 50
+    np.testing.assert_allclose(hits.normal[hit], np.tile(-grad / np.linalg.norm(grad), (hit.sum(), 1)), atol=1e-5)
+    points = centre + 3.0 * dirs[hit] - hits.t[hit, None] * dirs[hit]
+    np.testing.assert_allclose((points - centre) @ grad / np.linalg.norm(grad), 0.0, atol=1e-4)
+
+
 def test_nifti_4d_and_errors(tmp_path, monkeypatch):
     data = np.random.default_rng(3).random((4, 4, 4, 3)).astype(np.float32)
     path = _nifti(tmp_path, "fmri.nii.gz", data, np.eye(4))
@@ -286,10 +327,12 @@ def test_nifti_4d_and_errors(tmp_path, monkeypatch):
     single = _nifti(tmp_path, "one.nii", data[..., 0], np.eye(4))
     with pytest.raises(VolumeFileError, match="one.nii: volume=0 given, but the file holds a single 3-D volume"):
         mt.load_volume(single, volume=0)
-    oblique = np.eye(4)
-    oblique[:2, :2] = [[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]]
-    with pytest.raises(VolumeFileError, match="tilted.nii: oblique affine"):
-        mt.load_volume(_nifti(tmp_path, "tilted.nii", data[..., 0], oblique))
+    from pathlib import Path
+
+    from mitsuba_trilinear.loaders import _from_affine  # nibabel refuses to write such a file
+
+    with pytest.raises(VolumeFileError, match="flat.nii: degenerate voxel-to-world affine"):
+        _from_affine(Path("flat.nii"), data[..., 0], np.diag([1.0, 1.0, 0.0, 1.0]))
     cut = tmp_path / "cut.nii"
     cut.write_bytes(single.read_bytes()[:400])
     with pytest.raises(VolumeFileError, match="cut.nii: "):
@@ -301,7 +344,7 @@ def test_nifti_4d_and_errors(tmp_path, monkeypatch):
 
 def test_nifti_files_shipped_with_nibabel():
     """Real files: an axis-aligned anatomical scan loads and renders; a scanner file with an
-    oblique affine is refused with a clear message."""
+    oblique affine loads with its orientation."""
     nib = pytest.importorskip("nibabel")
     from pathlib import Path
 
@@ -315,8 +358,11 @@ def test_nifti_files_shipped_with_nibabel():
     centre = lo + 0.5 * np.array(vol.extent)
     hits = mt.Isosurface(vol, iso).intersect(np.tile(centre + [0, 0, 200.0], (1, 1)), [[0, 0, -1.0]])
     assert hits.hit.all()
-    with pytest.raises(VolumeFileError, match="example4d.nii.gz: oblique affine"):
-        mt.load_volume(data / "example4d.nii.gz", volume=0)
+    img = nib.load(str(data / "example4d.nii.gz"))
+    tilted = mt.load_volume(data / "example4d.nii.gz", volume=0)
+    assert not tilted.axis_aligned
+    np.testing.assert_allclose(tilted.grid_to_world, img.affine, atol=1e-4)
+    np.testing.assert_allclose(tilted.values, np.asarray(img.dataobj[..., 0]).transpose(2, 1, 0))
 
 
 def _ct_slice(path, z, pixels, series="1.2.3.4", orientation=(1, 0, 0, 0, 1, 0), position=None):
@@ -375,8 +421,9 @@ def test_dicom_series_errors(tmp_path, rng):
     c, s = np.cos(0.2), np.sin(0.2)
     for k in range(3):
         _ct_slice(tilted / f"t{k}.dcm", 0.0, px, orientation=(c, s, 0, -s, c, 0), position=(0.0, 0.0, 1.0 * k))
-    with pytest.raises(VolumeFileError, match="tilted: oblique affine"):
-        mt.load_volume(tilted)
+    vol = mt.load_volume(tilted)  # oblique slices keep their orientation
+    np.testing.assert_allclose(np.asarray(vol.orientation)[:, :2], [[c, -s], [s, c], [0, 0]], atol=1e-12)
+    assert vol.spacing == pytest.approx((0.8, 0.6, 1.0)) and vol.placed
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "x.txt").write_text("x")
