@@ -11,6 +11,8 @@ stays in :class:`~mitsuba_trilinear.isosurface.Isosurface`.
 
 from __future__ import annotations
 
+import weakref
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -35,9 +37,27 @@ def _param_error(shape_id: str, message: str) -> ValueError:
 _LOADER_OPTIONS = {"key": str, "volume": int, "dims": str, "dtype": str, "byte_order": str, "header_bytes": int}
 
 
+# Volumes handed to scene dicts as ``data`` (see scene.load_dict), by reference token.
+_VOLUME_REFS: "weakref.WeakValueDictionary[str, Volume]" = weakref.WeakValueDictionary()
+
+
+def volume_reference(volume: Volume) -> str:
+    """A token for ``volume`` that a shape's ``volume_ref`` property resolves (while it lives)."""
+    token = f"volume-{id(volume):x}"
+    _VOLUME_REFS[token] = volume
+    return token
+
+
 def _volume_from_props(props: mi.Properties, shape_id: str) -> tuple[Volume, bool]:
     """The shape's volume, and whether its placement is known (a file that records one,
     a named data set that has one, or a Volume object given as ``data``)."""
+    if "volume_ref" in props:
+        volume = _VOLUME_REFS.get(str(props["volume_ref"]))
+        if volume is None or "data" in props:
+            raise _param_error(shape_id, "'volume_ref' names no live Volume (use mitsuba_trilinear.load_dict)")
+        if "filename" in props or "dataset" in props:
+            raise _param_error(shape_id, "give exactly one of 'filename', 'data' or 'dataset' (got several)")
+        return volume, True
     sources = [name for name in ("filename", "data", "dataset") if name in props]
     if len(sources) != 1:
         raise _param_error(shape_id, "give exactly one of 'filename', 'data' or 'dataset'"
@@ -62,8 +82,6 @@ def _volume_from_props(props: mi.Properties, shape_id: str) -> tuple[Volume, boo
         volume = load(str(mi.file_resolver().resolve(name)), **options)
         return volume, volume.placed
     data = props["data"]
-    if isinstance(data, Volume):
-        return data, True
     array = np.array(data)
     if array.ndim == 4:  # Mitsuba grid convention [z, y, x, channels]
         if array.shape[3] != 1:
