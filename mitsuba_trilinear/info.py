@@ -76,6 +76,8 @@ def describe(volume: Volume) -> dict:
         "spacing": list(volume.spacing),
         "offset": list(volume.offset),
         "extent": list(volume.extent),
+        "orientation": [list(row) for row in volume.orientation],
+        "placed": volume.placed,
         "dtype": str(v.dtype),
         "finite_fraction": float(finite.mean()),
         "non_finite": int((~finite).sum()),
@@ -102,6 +104,12 @@ def format_description(info: dict) -> str:
         f"offset      {', '.join(f'{s:g}' for s in info['offset'])}",
         f"extent      {', '.join(f'{s:g}' for s in info['extent'])}",
     ]
+    axes = np.asarray(info["orientation"])
+    if not np.array_equal(axes, np.eye(3)):
+        lines.append("axes        oblique: x, y, z along " + "; ".join(
+            "(" + ", ".join(f"{c:.4g}" for c in axes[:, a]) + ")" for a in range(3)))
+    lines.append("placement   " + ("recorded in the file (a scene shape uses it: placement 'volume')" if info["placed"]
+                                   else "not recorded (a scene shape fills the unit box: placement 'unit')"))
     if "min" in info:
         pct = info["percentiles"]
         lines.append(f"values      min {info['min']:g}, max {info['max']:g}, mean {info['mean']:g}; "

@@ -68,3 +68,19 @@ def test_cli_info_errors_are_one_line(tmp_path, capsys, argv, expect):
     assert cli.main([a.format(dir=tmp_path) for a in argv]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and expect in err[0], err
+
+
+def test_info_shows_oblique_axes_and_recorded_placement(capsys):
+    nib = pytest.importorskip("nibabel")
+    from pathlib import Path
+
+    path = Path(nib.__file__).parent / "tests" / "data" / "example4d.nii.gz"
+    if not path.is_file():
+        pytest.skip("this nibabel wheel ships no test data")
+    from mitsuba_trilinear.info import describe, format_description
+
+    text = format_description(describe(mt.load_volume(path, volume=0)))
+    assert "axes        oblique: x, y, z along (-1, " in text
+    assert "placement   recorded in the file" in text
+    plain = format_description(describe(mt.Volume(np.arange(8.0).reshape(2, 2, 2))))
+    assert "axes" not in plain and "placement   not recorded" in plain
