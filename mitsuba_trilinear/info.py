@@ -120,5 +120,5 @@ def format_description(info: dict) -> str:
         lines.append("suggested   " + "; ".join(
             f"iso {s['iso']:g} ({100 * s['above_fraction']:.1f} % of samples above)" for s in info["suggested_iso"]))
     else:
-        lines.append("suggested   none: the volume is constant")
+        lines.append("suggested   none: " + ("the volume is constant" if "min" in info else "no finite samples"))
     return "\n".join(lines)
