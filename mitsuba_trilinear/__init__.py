@@ -32,7 +32,7 @@ register()
 from . import data  # noqa: E402
 from .volume import Volume, load_volume  # noqa: E402
 from .isosurface import Hits, Isosurface, intersect_rays  # noqa: E402
-from .scene import load_dict, load_file, render  # noqa: E402
+from .scene import load_dict, load_file, render, render_image  # noqa: E402
 
 __all__ = [
     "Hits",
@@ -45,4 +45,5 @@ __all__ = [
     "load_volume",
     "register",
     "render",
+    "render_image",
 ]

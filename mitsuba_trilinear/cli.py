@@ -1,8 +1,23 @@
 """The ``mitsuba-trilinear`` command.
 
-``mitsuba-trilinear render SCENE.xml -o OUT.exr [--spp N] [-D name=value ...] [--variant V]``
-    Render a Mitsuba XML scene (with ``trilinear`` shapes) to OUT.exr and a
-    PNG preview OUT.png.
+``mitsuba-trilinear render SCENE.xml -o OUT.exr [--spp N] [-D name=value ...] [--iso [NAME=]VALUE ...] [--res W[xH]] [--aovs depth,position,normal,cell] [--allow-empty] [--keep-partial] [--quiet] [--seed S] [--exposure EV] [--variant V]``
+    Render a Mitsuba XML scene (with ``trilinear`` shapes) to OUT.exr (float32
+    RGB(A) and AOV channels, metadata: iso values, method, spp, passes, render
+    time, versions) and a PNG preview OUT.png. The samples are rendered in
+    equal passes (at least 16 when spp allows, with the ``independent``
+    sampler) and averaged; on a terminal a progress bar with ETA is redrawn
+    on stderr (``--quiet``: none; when stderr is not a terminal nothing is
+    drawn). ``--iso VALUE`` sets every trilinear shape's iso value,
+    ``--iso NAME=VALUE`` the shape with that id; ``--res`` sets the first
+    sensor's film size and ``--aovs`` wraps the integrator in ``iso_aov``
+    (both edit the XML before loading). An iso value that gives an empty
+    surface is an error unless ``--allow-empty``.
+
+    Ctrl-C stops the render between passes and exits with status 130,
+    writing nothing; with ``--keep-partial`` the passes done so far are
+    written (metadata ``spp`` = samples rendered, ``interrupted = true``)
+    and the status is still 130, so scripts can tell the image is not the
+    one asked for.
 
 ``mitsuba-trilinear demo --out DIR [--spp N] [--res N]``
     Render the paper's blob scenes (built in, no data files) into DIR.
@@ -13,19 +28,22 @@
     accuracy_vs_speed.png and failures.png in DIR (needs the ``bench``
     extra).
 
+``mitsuba-trilinear info FILE [--json]``
+    Size, placement, value statistics and suggested iso values of a volume file.
+
 Every failure prints one line ``mitsuba-trilinear: error: ...`` to stderr and
-exits with status 1, leaving no output file; ``--debug`` shows the traceback.
-Notices (e.g. an integrator replaced by its isosurface-aware version) are
-printed as ``mitsuba-trilinear: note: ...``.
+exits with status 1 (130 when interrupted), leaving no output file;
+``--debug`` shows the traceback. Notices (e.g. an integrator replaced by its
+isosurface-aware version) are printed as ``mitsuba-trilinear: note: ...``.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import re
 import sys
-import time
 import traceback
 import warnings
 from pathlib import Path
@@ -37,8 +55,16 @@ _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _SOURCE_TAG = re.compile(r"\[[A-Za-z0-9_]+\.(?:cpp|h|py):\d+\] ")
 
 
+#: Exit status after Ctrl-C (128 + SIGINT, as shells report it).
+INTERRUPTED = 130
+
+
 class CliError(Exception):
-    """A failure reported to the user as one line."""
+    """A failure reported to the user as one line; ``status`` is the exit status."""
+
+    def __init__(self, message: str, status: int = 1) -> None:
+        super().__init__(message)
+        self.status = status
 
 
 class _Parser(argparse.ArgumentParser):
@@ -64,6 +90,31 @@ def _define(text: str) -> tuple[str, str]:
     return name, value
 
 
+def _iso_override(text: str) -> tuple[str | None, float]:
+    name, sep, value = text.rpartition("=")
+    name = name.strip()
+    if sep and not name:
+        raise argparse.ArgumentTypeError(f"expected VALUE or NAME=VALUE, got {text!r}")
+    try:
+        iso = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected VALUE or NAME=VALUE with a number, got {text!r}") from None
+    if not math.isfinite(iso):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return (name if sep else None), iso
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    parts = text.lower().split("x")
+    try:
+        sizes = [int(part) for part in parts]
+    except ValueError:
+        sizes = []
+    if len(sizes) not in (1, 2) or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"expected W or WxH with positive integers, got {text!r}")
+    return sizes[0], sizes[-1]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog=PROG,
@@ -87,7 +138,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     render.add_argument("--variant", metavar="V", help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
     render.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="PNG preview exposure in stops (default 0)")
-    render.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
+    render.add_argument("--seed", type=int, default=0, help="sampler seed (default 0; each pass derives its own)")
+    render.add_argument("--iso", type=_iso_override, action="append", default=[], metavar="[NAME=]VALUE",
+                        help="iso value of every trilinear shape, or of the shape with id NAME; repeatable, applied in order")
+    render.add_argument("--res", type=_resolution, metavar="W[xH]", help="film width and height (W alone: square)")
+    render.add_argument("--aovs", metavar="A,B",
+                        help="extra EXR channels: depth, position, normal, cell (or any iso_aov type, NAME:TYPE)")
+    render.add_argument("--allow-empty", action="store_true",
+                        help="render even if an iso value leaves a surface empty (a note instead of an error)")
+    render.add_argument("--keep-partial", action="store_true",
+                        help="on Ctrl-C, write the passes done so far (exit status still 130)")
+    render.add_argument("--quiet", action="store_true", help="no progress bar")
     render.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
 
     demo = sub.add_parser("demo", help="render the paper's blob scenes (built in)")
@@ -224,6 +285,84 @@ def _check_output(path: Path) -> None:
         raise CliError(f"{path}: is a directory")
 
 
+@contextlib.contextmanager
+def _held_warnings(category: type[Warning] | None) -> Iterator[list[str]]:
+    """Collect the messages of ``category`` warnings raised inside; pass the others on (to :func:`_notices`)."""
+    held: list[str] = []
+    if category is None:
+        yield held
+        return
+    caught: list = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            yield held
+    finally:
+        for w in caught:
+            if issubclass(w.category, category):
+                held.append(str(w.message))
+            else:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+
+
+def _apply_iso(scene, overrides: Sequence[tuple[str | None, float]]) -> list:
+    """Set the ``--iso`` values in order; return the shapes that got one."""
+    from .shape import iso_shapes
+
+    if not overrides:
+        return []
+    shapes = iso_shapes(scene)
+    if not shapes:
+        raise CliError("--iso: the scene has no trilinear shapes")
+    by_id = {s.shape_id: s for s in shapes}
+    changed = []
+    for name, value in overrides:
+        if name is not None and name not in by_id:
+            raise CliError(f"--iso: no trilinear shape {name!r}; the scene's trilinear shapes: {', '.join(by_id)}")
+        for shape in shapes if name is None else [by_id[name]]:
+            shape.set_iso(value)
+            if shape not in changed:
+                changed.append(shape)
+    return changed
+
+
+def _load(args, scene_path: Path, params: dict):
+    """Load the scene with the command's edits and iso values; refuse empty surfaces unless allowed."""
+    import mitsuba as mi
+
+    from . import volume
+    from .scene import aov_spec, load_file_with
+    from .shape import iso_shapes
+
+    if args.aovs is not None:
+        try:
+            aov_spec(args.aovs)
+        except ValueError as exc:  # "aovs: ..." becomes "--aovs: ..."
+            raise CliError(f"--{exc}") from None
+    empty = getattr(volume, "EmptySurfaceWarning", None)
+    with _held_warnings(empty) as at_load:
+        scene = load_file_with(scene_path, params, film_size=args.res, aovs=args.aovs)
+    if not isinstance(scene, mi.Scene):
+        raise CliError(f"{scene_path}: describes a {type(scene).__name__}, not a <scene>")
+    if not scene.sensors():
+        raise CliError(f"{scene_path}: the scene has no sensor")
+    with _held_warnings(empty) as at_override:
+        changed = _apply_iso(scene, args.iso)
+        if changed and at_load:
+            # the load-time warning may be about a shape whose iso value was
+            # just replaced; setting the others' again tells which are empty
+            for shape in iso_shapes(scene):
+                if shape not in changed:
+                    shape.set_iso(shape.iso)
+    problems = list(dict.fromkeys(at_override if changed else at_load))
+    if problems and not args.allow_empty:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise CliError(f"{problems[0]}{more}; --allow-empty renders it anyway")
+    for text in problems:
+        warnings.warn(text, empty)  # a note, through _notices
+    return scene
+
+
 def _render(args) -> int:
     scene_path = Path(args.scene)
     out = Path(args.output)
@@ -232,31 +371,30 @@ def _render(args) -> int:
         raise CliError(f"{scene_path}: no such scene file")
     _select_variant(args.variant)
 
-    import mitsuba as mi
-
-    from .image import film_channels, write_outputs
-    from .scene import load_file, render, render_metadata
+    from .scene import ProgressBar, render_image
 
     params = dict(args.defines)
-    scene = load_file(scene_path, **params)
-    if not isinstance(scene, mi.Scene):
-        raise CliError(f"{scene_path}: describes a {type(scene).__name__}, not a <scene>")
-    if not scene.sensors():
-        raise CliError(f"{scene_path}: the scene has no sensor")
-    sensor = scene.sensors()[0]
-    spp = args.spp or sensor.sampler().sample_count()
-    start = time.perf_counter()
-    render(scene, spp=args.spp, seed=args.seed)
-    seconds = time.perf_counter() - start
-    metadata = render_metadata(
-        scene,
-        spp,
-        seconds,
-        scene=scene_path,
-        parameters=" ".join(f"{k}={v}" for k, v in params.items()),
-        seed=args.seed,
-    )
-    exr, png = write_outputs(out, film_channels(sensor.film()), metadata=metadata, exposure=args.exposure)
+    scene = _load(args, scene_path, params)
+    bar = None if args.quiet or not sys.stderr.isatty() else ProgressBar(sys.stderr)
+    try:
+        image = render_image(
+            scene, spp=args.spp, seed=args.seed, progress=bar, keep_partial=args.keep_partial,
+            scene=scene_path, parameters=" ".join(f"{k}={v}" for k, v in params.items()),
+        )
+    except KeyboardInterrupt:
+        message = ("interrupted before the first pass was done; no file written" if args.keep_partial
+                   else "interrupted; no file written (--keep-partial writes the passes done)")
+        raise CliError(message, INTERRUPTED) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    exr, png = image.write(out, exposure=args.exposure)
+    meta = image.metadata
+    seconds, spp = float(meta["render_time_s"]), meta["spp"]
+    if meta.get("interrupted") == "true":
+        passes = f"{meta['passes']} pass" + ("" if meta["passes"] == "1" else "es")
+        print(f"wrote {exr} and {png} ({seconds:.1f} s, {spp} spp, {passes}, interrupted)")
+        raise CliError(f"interrupted after {passes}; {exr} holds their {spp} spp", INTERRUPTED)
     print(f"wrote {exr} and {png} ({seconds:.1f} s, {spp} spp)")
     return 0
 
@@ -354,14 +492,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _COMMANDS[args.command](args)
     except KeyboardInterrupt:
         _say("error", "interrupted")
-        return 1
+        return INTERRUPTED
     except SystemExit as exc:  # --help prints and exits 0
         return exc.code if isinstance(exc.code, int) else 0
     except Exception as exc:
         if debug:
             traceback.print_exc()
         _say("error", _one_line(exc))
-        return 1
+        return exc.status if isinstance(exc, CliError) else 1
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .output import atomic_path
+from .output import atomic_path, atomic_write_bytes
 
 #: Header attributes OpenEXR defines itself; metadata may not reuse these names.
 RESERVED_EXR_ATTRIBUTES = frozenset(
@@ -83,6 +83,11 @@ def _bitmap_channel_names(image) -> list[str] | None:
         return [field.name for field in struct()]
     except Exception:  # not a Mitsuba bitmap after all
         return None
+
+
+def film_channel_names(film) -> list[str]:
+    """Channel names of a Mitsuba film's developed image: ``R, G, B`` (``A``), then the AOVs."""
+    return _bitmap_channel_names(film.bitmap()) or []
 
 
 def film_channels(film) -> Channels:
@@ -181,21 +186,27 @@ def tonemap(rgb, exposure: float = 0.0) -> np.ndarray:
     return np.round(srgb_encode(scaled) * 255.0).astype(np.uint8)
 
 
+def encode_png(image, names: Sequence[str] | None = None, exposure: float = 0.0) -> bytes:
+    """A tone-mapped 8-bit sRGB PNG preview of ``image`` (see :func:`preview_rgb`), as file bytes."""
+    import mitsuba as mi
+
+    pixels = np.ascontiguousarray(tonemap(preview_rgb(image, names), exposure))
+    bitmap = mi.Bitmap(pixels, pixel_format=mi.Bitmap.PixelFormat.RGB)
+    bitmap.set_srgb_gamma(True)
+    stream = mi.MemoryStream()
+    bitmap.write(stream, mi.Bitmap.FileFormat.PNG)
+    return bytes(stream.raw_buffer())
+
+
 def write_png(
     path: str | os.PathLike,
     image,
     names: Sequence[str] | None = None,
     exposure: float = 0.0,
 ) -> Path:
-    """Write a tone-mapped 8-bit sRGB PNG preview of ``image`` (see :func:`preview_rgb`), atomically."""
-    import mitsuba as mi
-
-    pixels = np.ascontiguousarray(tonemap(preview_rgb(image, names), exposure))
-    bitmap = mi.Bitmap(pixels, pixel_format=mi.Bitmap.PixelFormat.RGB)
-    bitmap.set_srgb_gamma(True)
+    """Write :func:`encode_png`'s preview of ``image`` to ``path``, atomically."""
     path = Path(path)
-    with atomic_path(path) as tmp:
-        bitmap.write(str(tmp), mi.Bitmap.FileFormat.PNG)
+    atomic_write_bytes(path, encode_png(image, names, exposure))
     return path
 
 
@@ -236,3 +247,44 @@ def write_outputs(
             png_path.unlink(missing_ok=True)
         raise
     return exr_path, png_path
+
+
+class Image:
+    """A rendered image: named float32 channels and string metadata.
+
+    In Jupyter it shows its tone-mapped preview (``exposure`` stops, like
+    the PNG). :meth:`write` writes the EXR and the PNG.
+    """
+
+    def __init__(self, channels: Mapping[str, np.ndarray], metadata: Mapping | None = None, exposure: float = 0.0) -> None:
+        self.channels: Channels = _channel_map(channels, None)
+        self.metadata: dict[str, str] = _metadata_strings(metadata)
+        self.exposure = float(exposure)
+
+    @property
+    def rgb(self) -> np.ndarray:
+        """Linear ``(height, width, 3)`` colour (see :func:`preview_rgb`)."""
+        return preview_rgb(self.channels)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(height, width)``."""
+        return next(iter(self.channels.values())).shape
+
+    def png(self, exposure: float | None = None) -> bytes:
+        """The PNG preview as bytes (default: this image's ``exposure``)."""
+        return encode_png(self.channels, exposure=self.exposure if exposure is None else exposure)
+
+    def _repr_png_(self) -> bytes:
+        return self.png()
+
+    def write(self, exr_path: str | os.PathLike, png_path: str | os.PathLike | None = None,
+              exposure: float | None = None) -> tuple[Path, Path]:
+        """Write the EXR (every channel, the metadata) and its PNG preview; see :func:`write_outputs`."""
+        return write_outputs(exr_path, self.channels, metadata=self.metadata, png_path=png_path,
+                             exposure=self.exposure if exposure is None else exposure)
+
+    def __repr__(self) -> str:
+        height, width = self.shape
+        spp = self.metadata.get("spp")
+        return f"Image({width}x{height}, channels {', '.join(self.channels)}" + (f", {spp} spp)" if spp else ")")

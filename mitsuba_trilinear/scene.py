@@ -14,24 +14,38 @@ with a ``trilinear`` shape rendered by the built-in ``path``, ``direct`` or
   :class:`IsoIntegratorError`, since it cannot see isosurfaces.
 
 Scenes without trilinear shapes are passed to Mitsuba unchanged.
+:func:`load_file_with` also edits the file before loading: the film size,
+and AOV channels (the integrator wrapped in ``iso_aov``).
+
 :func:`render` refuses to render trilinear shapes with an integrator that is
-not one of this package's.
+not one of this package's. It is one ``mi.render`` call;
+:func:`render_passes` renders the samples in equal passes (progress,
+Ctrl-C keeps the passes done) and :func:`render_image` returns the result as
+an :class:`~mitsuba_trilinear.image.Image` with metadata (what the command
+line writes; it shows itself in Jupyter).
 """
 
 from __future__ import annotations
 
 import os
 import re
+import sys
+import time
 import warnings
 import xml.etree.ElementTree as ET
 import xml.parsers.expat
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence, TextIO
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from .shape import iso_shapes
+
+if TYPE_CHECKING:
+    from .image import Image
 
 #: Built-in integrators and the isosurface-aware integrator that replaces each.
 ISO_REPLACEMENTS = {"path": "iso_path", "direct": "iso_direct", "aov": "iso_aov"}
@@ -257,15 +271,110 @@ def _to_xml_text(root: ET.Element, root_line: int) -> str:
     return "\n" * (root_line - 1) + ET.tostring(root, encoding="unicode")
 
 
-def _prepare_xml(root: ET.Element, params: dict, folder: Path) -> tuple[bool, dict]:
+def _prepare_xml(root: ET.Element, params: dict, folder: Path, edits: Sequence[_Edit] = ()) -> tuple[bool, dict]:
+    """Rewrite the integrators, then apply ``edits``; return whether the tree changed, and the parameters to pass."""
     before = _referenced(root)
-    has_iso = rewrite_xml(root, params, folder)
-    if has_iso:
-        # a parameter used only as a rewritten integrator type is now unused,
-        # which Mitsuba would report; parameters unused from the start stay
+    changed = rewrite_xml(root, params, folder)
+    if edits:
+        values = {**_defaults(root), **_param_strings(params)}
+        included = root.tag == "scene" and bool(_includes(root, values, folder, [str(d) for d in mi.file_resolver()]))
+        for edit in edits:
+            edit(root, values, included)
+        changed = True
+    if changed:
+        # a parameter used only where the rewrite replaced a value (an
+        # integrator type, a film size) is now unused, which Mitsuba would
+        # report; parameters unused from the start stay
         dropped = before - _referenced(root)
         params = {k: v for k, v in params.items() if k not in dropped}
-    return has_iso, params
+    return changed, params
+
+
+#: An XML edit: ``edit(root, values, has_includes)`` changes the tree in place or raises ``SceneFileError``.
+_Edit = Callable[[ET.Element, Mapping[str, str], bool], None]
+
+
+def _film_size_edit(width: int, height: int, label: str) -> _Edit:
+    def edit(root: ET.Element, values: Mapping[str, str], included: bool) -> None:
+        sensor = root.find("sensor")
+        if sensor is None:
+            why = "it may be in an included file" if included else "Mitsuba's default sensor cannot be resized"
+            raise SceneFileError(f"{label}: cannot set the film size: the scene file has no <sensor> ({why})")
+        film = sensor.find("film")
+        if film is None:
+            raise SceneFileError(f"{label}: cannot set the film size: the first <sensor> has no <film> element")
+        for name, value in (("width", width), ("height", height)):
+            found = [el for el in film.findall("integer") if el.get("name") == name]
+            if not found:  # appended without whitespace, so Mitsuba's line numbers stay right
+                found = [ET.SubElement(film, "integer", {"name": name})]
+            for el in found:
+                el.set("value", str(value))
+
+    return edit
+
+
+#: ``aovs`` entries that are not ``iso_aov`` types: name -> type.
+AOV_ALIASES = {"normal": "sh_normal"}
+
+
+def aov_spec(aovs: str | Sequence[str]) -> str:
+    """An ``iso_aov`` ``aovs`` string for entries ``TYPE`` or ``NAME:TYPE`` (``"depth,normal"``).
+
+    A bare ``TYPE`` names its channels after itself (``depth.T``);
+    ``normal`` means the shading normal (``normal.X/Y/Z``). Raises
+    ``ValueError`` naming a bad entry.
+    """
+    from .integrators.iso_aov import AOV_TYPES
+
+    entries = [e.strip() for e in aovs.split(",")] if isinstance(aovs, str) else [str(e).strip() for e in aovs]
+    entries = [e for e in entries if e]
+    if not entries:
+        raise ValueError("aovs: expected a comma-separated list such as 'depth,normal,cell'")
+    known = [*AOV_TYPES, *AOV_ALIASES]
+    pairs: list[str] = []
+    seen: set[str] = set()
+    for entry in entries:
+        name, _, kind = entry.rpartition(":")
+        name = name or kind
+        kind = AOV_ALIASES.get(kind, kind)
+        if kind not in AOV_TYPES:
+            raise ValueError(f"aovs: unknown AOV {entry!r}; known: {', '.join(known)}")
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+            raise ValueError(f"aovs: {entry!r}: the channel name must be letters, digits and '_'")
+        if name in seen:
+            raise ValueError(f"aovs: the name {name!r} is used twice")
+        seen.add(name)
+        pairs.append(f"{name}:{kind}")
+    return ",".join(pairs)
+
+
+def _aovs_edit(spec: str, label: str) -> _Edit:
+    def edit(root: ET.Element, values: Mapping[str, str], included: bool) -> None:
+        integrators = root.findall("integrator")
+        if not integrators:
+            if included:
+                raise SceneFileError(f"{label}: cannot add AOVs: the scene file has no <integrator> (it may be in an included file)")
+            # Mitsuba's default integrator, made explicit so that it can be wrapped
+            integrators = [ET.SubElement(root, "integrator", {"type": "path"})]
+        el = integrators[0]
+        if _type_of(el, values) == "iso_aov":
+            strings = [s for s in el.findall("string") if s.get("name") == "aovs"]
+            if strings:
+                old = strings[0].get("value", "")
+                strings[0].set("value", f"{old},{spec}" if old.strip() else spec)
+            else:
+                el.insert(0, ET.Element("string", {"name": "aovs", "value": spec}))
+            return
+        # the existing integrator becomes the one nested in a new iso_aov, in
+        # its place and on its line
+        wrapper = ET.Element("integrator", {"type": "iso_aov"})
+        wrapper.tail, el.tail = el.tail, None
+        wrapper.append(ET.Element("string", {"name": "aovs", "value": spec}))
+        root.insert(list(root).index(el), wrapper)
+        root.remove(el)
+        wrapper.append(el)
+
+    return edit
 
 
 def _param_string(value: Any) -> str:
@@ -288,14 +397,42 @@ def load_file(path: str | os.PathLike, **params) -> mi.Scene:
     file's folder. A scene without trilinear shapes goes to ``mi.load_file``
     unchanged.
     """
+    return load_file_with(path, params)
+
+
+def load_file_with(
+    path: str | os.PathLike,
+    params: Mapping[str, Any] | None = None,
+    *,
+    film_size: tuple[int, int] | None = None,
+    aovs: str | Sequence[str] | None = None,
+) -> mi.Scene:
+    """:func:`load_file` with the scene file edited before loading.
+
+    ``film_size=(width, height)`` sets the first sensor's film size.
+    ``aovs`` (see :func:`aov_spec`) adds AOV channels: the scene's
+    integrator becomes the nested integrator of an ``iso_aov``, or, if it
+    is one already, gets the entries added to its ``aovs``. Both raise
+    :class:`SceneFileError` when the element to edit is in an included
+    file or missing. ``params`` are given separately from these so that
+    scene parameters may have any name.
+    """
     _register()
     path = Path(path)
+    edits: list[_Edit] = []
+    if film_size is not None:
+        width, height = (int(v) for v in film_size)
+        if width < 1 or height < 1:
+            raise ValueError(f"film_size: expected positive (width, height), got {tuple(film_size)}")
+        edits.append(_film_size_edit(width, height, str(path)))
+    if aovs is not None:
+        edits.append(_aovs_edit(aov_spec(aovs), str(path)))
     root, root_line = _parse_xml(_read_scene_file(path), str(path))
     folder = path.resolve().parent
-    has_iso, params = _prepare_xml(root, dict(params), folder)
+    changed, params = _prepare_xml(root, dict(params or {}), folder, edits)
     params = _param_strings(params)
     try:
-        if not has_iso:
+        if not changed:
             return mi.load_file(str(path), **params)
         resolver = mi.file_resolver()
         saved = list(resolver)
@@ -514,18 +651,264 @@ def check_renderable(scene: mi.Scene) -> None:
         raise _refusal(integrator_name(integrator))
 
 
-def render(scene: mi.Scene, spp: int | None = None, seed: int = 0, sensor: int | mi.Sensor = 0) -> mi.TensorXf:
-    """Render ``scene`` with its own integrator; refuse one that cannot see its isosurfaces.
-
-    ``spp=None`` keeps the sensor's sample count.
-    """
+def _render_arguments(scene: mi.Scene, spp, seed, sensor) -> mi.Sensor:
+    """Validate what :func:`render` and :func:`render_passes` are given; return the sensor."""
     _register()
     check_renderable(scene)
     if spp is not None and (isinstance(spp, bool) or int(spp) != spp or int(spp) < 1):
         raise ValueError(f"spp: expected a positive integer, got {spp!r}")
-    if isinstance(sensor, int) and not 0 <= sensor < len(scene.sensors()):
+    if isinstance(seed, bool) or int(seed) != seed or not 0 <= int(seed) < 2**32:
+        raise ValueError(f"seed: expected an integer in [0, 2**32), got {seed!r}")
+    if isinstance(sensor, mi.Sensor):
+        return sensor
+    if not isinstance(sensor, int) or not 0 <= sensor < len(scene.sensors()):
         raise ValueError(f"sensor: index {sensor} out of range; the scene has {len(scene.sensors())} sensor(s)")
-    image = mi.render(scene, spp=0 if spp is None else int(spp), seed=int(seed), sensor=sensor)
-    dr.eval(image)  # render now, not at the first use of the result
-    dr.sync_thread()
+    return scene.sensors()[sensor]
+
+
+def _render_once(scene: mi.Scene, spp: int, seed: int, sensor: mi.Sensor) -> mi.TensorXf:
+    try:
+        image = mi.render(scene, spp=spp, seed=seed, sensor=sensor)
+        dr.eval(image)  # render now, not at the first use of the result
+        dr.sync_thread()
+    except Exception as exc:
+        # Ctrl-C while Python integrator code runs inside mi.render reaches
+        # us wrapped by drjit.custom as a RuntimeError
+        if _caused_by_interrupt(exc):
+            raise KeyboardInterrupt from None
+        raise
     return image
+
+
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def render(scene: mi.Scene, spp: int | None = None, seed: int = 0, sensor: int | mi.Sensor = 0) -> mi.TensorXf:
+    """Render ``scene`` with its own integrator; refuse one that cannot see its isosurfaces.
+
+    ``spp=None`` keeps the sensor's sample count. One ``mi.render`` call;
+    :func:`render_passes` splits a render to report progress.
+    """
+    chosen = _render_arguments(scene, spp, seed, sensor)
+    return _render_once(scene, 0 if spp is None else int(spp), int(seed), chosen)
+
+
+#: A render is split into at least this many passes (fewer only if spp is smaller).
+MIN_PASSES = 16
+
+#: Seed stride between passes (odd, so distinct for 2**32 passes; pass 0 uses the seed itself).
+_SEED_STRIDE = 0x9E3779B9
+
+
+class SinglePassNote(UserWarning):
+    """A render could not be split into passes (its sampler constrains sample counts)."""
+
+
+def plan_passes(spp: int, independent: bool = True) -> tuple[int, int]:
+    """``(samples per pass, passes)`` for ``spp`` samples per pixel.
+
+    For the ``independent`` sampler: the largest pass size dividing ``spp``
+    that gives at least ``min(spp, MIN_PASSES)`` passes. Passes are all the
+    same size because each new sample count compiles new kernels. Other
+    samplers (stratified, multijitter, ...) tie their sample pattern to the
+    total count, so they render in one pass.
+    """
+    if isinstance(spp, bool) or int(spp) != spp or spp < 1:
+        raise ValueError(f"spp: expected a positive integer, got {spp!r}")
+    spp = int(spp)
+    if not independent:
+        return spp, 1
+    passes = min(spp, MIN_PASSES)
+    while spp % passes:
+        passes += 1
+    return spp // passes, passes
+
+
+@dataclass(frozen=True)
+class RenderProgress:
+    """What :func:`render_passes` reports before the first pass and after each one."""
+
+    passes_done: int
+    passes: int
+    spp_done: int
+    spp: int
+    elapsed_s: float
+    #: Seconds left, from the passes after the first (which includes JIT
+    #: compilation); ``None`` until such a pass is done.
+    eta_s: float | None
+
+
+@dataclass(frozen=True)
+class PassesResult:
+    """The mean of the passes :func:`render_passes` completed."""
+
+    #: ``(height, width, channels)`` float32: every channel the film develops, AOVs included.
+    image: np.ndarray
+    names: list[str]
+    spp: int
+    passes: int
+    seconds: float
+    #: True when a ``KeyboardInterrupt`` stopped the render early (``keep_partial=True``).
+    interrupted: bool = False
+
+
+def render_passes(
+    scene: mi.Scene,
+    spp: int | None = None,
+    seed: int = 0,
+    sensor: int | mi.Sensor = 0,
+    progress: Callable[[RenderProgress], None] | None = None,
+    keep_partial: bool = False,
+) -> PassesResult:
+    """Render ``spp`` samples per pixel as equal passes (see :func:`plan_passes`) and average them.
+
+    Pass ``i`` uses its own seed, derived from ``seed`` (pass 0 uses ``seed``
+    itself). ``progress`` is called before the first pass and after each.
+    A ``KeyboardInterrupt`` propagates, unless ``keep_partial`` is set and a
+    pass is done: then the mean of the finished passes comes back with
+    ``interrupted=True``. The sensor's sample count is restored afterwards.
+    Refuses what :func:`render` refuses.
+    """
+    chosen = _render_arguments(scene, spp, seed, sensor)
+    sampler = chosen.sampler()
+    saved_count = sampler.sample_count()
+    total = saved_count if spp is None else int(spp)
+    independent = sampler.class_name() == "IndependentSampler"
+    per_pass, passes = plan_passes(total, independent)
+    if not independent and total > 1:
+        warnings.warn(f"the {sampler.class_name()} constrains sample counts, so the render is one pass "
+                      "(progress shows only its end)", SinglePassNote, stacklevel=2)
+
+    start = time.perf_counter()
+    first_pass_s = 0.0
+    done = spp_done = 0
+    total_image = None
+    names: list[str] = []
+    interrupted = False
+
+    def report() -> None:
+        if progress is None:
+            return
+        elapsed = time.perf_counter() - start
+        eta = None
+        if done == passes:
+            eta = 0.0
+        elif done >= 2:
+            eta = (elapsed - first_pass_s) / (done - 1) * (passes - done)
+        progress(RenderProgress(done, passes, spp_done, total, elapsed, eta))
+
+    try:
+        report()
+        for index in range(passes):
+            pass_seed = (int(seed) + index * _SEED_STRIDE) % 2**32
+            image = _render_once(scene, per_pass, pass_seed, chosen)
+            total_image = image if total_image is None else total_image + image
+            dr.eval(total_image)
+            if index == 0:
+                first_pass_s = time.perf_counter() - start
+                names = _channel_names(chosen.film(), image.shape[2])
+            done += 1
+            spp_done += sampler.sample_count()  # what the sampler made of the request
+            report()
+    except KeyboardInterrupt:
+        if not keep_partial or done == 0:
+            raise
+        interrupted = True
+    finally:
+        sampler.set_sample_count(saved_count)
+    mean = np.array(total_image, dtype=np.float32) / np.float32(done)
+    return PassesResult(mean, names, spp_done, done, time.perf_counter() - start, interrupted)
+
+
+def _channel_names(film: mi.Film, count: int) -> list[str]:
+    from .image import film_channel_names
+
+    names = film_channel_names(film)
+    # iso_aov without a nested integrator returns only its AOV channels,
+    # which come last in the film
+    return names[len(names) - count:] if len(names) >= count else names
+
+
+def render_image(
+    scene: mi.Scene,
+    /,
+    spp: int | None = None,
+    seed: int = 0,
+    sensor: int | mi.Sensor = 0,
+    progress: bool | Callable[[RenderProgress], None] = False,
+    keep_partial: bool = False,
+    **metadata,
+) -> "Image":
+    """Render like :func:`render_passes` and return an :class:`~mitsuba_trilinear.image.Image`.
+
+    The image shows itself in Jupyter, and ``image.write("out.exr")`` writes
+    the EXR and PNG. ``progress=True`` draws a :class:`ProgressBar` on
+    stderr; a callable receives each :class:`RenderProgress`. ``metadata``
+    entries (e.g. ``scene="x.xml"``) join :func:`render_metadata`'s, with
+    ``seed`` and ``passes``, and ``interrupted="true"`` for a render that
+    ``keep_partial`` cut short.
+    """
+    from .image import Image, as_channels
+
+    callback = ProgressBar() if progress is True else (progress or None)
+    try:
+        result = render_passes(scene, spp, seed, sensor, callback, keep_partial)
+    finally:
+        if progress is True:
+            callback.close()
+    extra = {**metadata, "seed": int(seed), "passes": result.passes}
+    if result.interrupted:
+        extra["interrupted"] = True
+    info = render_metadata(scene, result.spp, result.seconds, **extra)
+    return Image(as_channels(result.image, result.names), info)
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    if minutes < 60:
+        return f"{minutes} min {secs:02d} s"
+    return f"{minutes // 60} h {minutes % 60:02d} min"
+
+
+class ProgressBar:
+    """Draws each :class:`RenderProgress` as one line, redrawn in place with ``\\r`` (a terminal, Jupyter)."""
+
+    def __init__(self, stream: TextIO | None = None, width: int = 24) -> None:
+        self.stream = stream
+        self.width = width
+        self._length = 0
+
+    def line(self, p: RenderProgress) -> str:
+        """The text drawn for ``p``."""
+        filled = self.width * p.passes_done // max(p.passes, 1)
+        bar = "#" * filled + "-" * (self.width - filled)
+        eta = "ETA --" if p.eta_s is None else f"ETA {_duration(p.eta_s)}"
+        if p.passes_done == p.passes:
+            eta = "done"
+        return (f"rendering [{bar}] {p.passes_done}/{p.passes} passes, {p.spp_done}/{p.spp} spp, "
+                f"{_duration(p.elapsed_s)}, {eta}")
+
+    def __call__(self, p: RenderProgress) -> None:
+        stream = self.stream or sys.stderr
+        text = self.line(p)
+        # spaces wipe the rest of a longer previous line
+        stream.write("\r" + text + " " * max(0, self._length - len(text)))
+        stream.flush()
+        self._length = len(text)
+
+    def close(self) -> None:
+        """End the line (if anything was drawn)."""
+        if self._length:
+            stream = self.stream or sys.stderr
+            stream.write("\n")
+            stream.flush()
+            self._length = 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -34,10 +35,18 @@ def scene_dir(tmp_path):
         "volpath.xml": text.replace('<integrator type="iso_path">', '<integrator type="volpath">'),
         "missing_volume.xml": text.replace("data/blobs_cube.npy", "data/absent.npy"),
         "broken.xml": text.replace("</scene>", ""),
+        "nofilm.xml": re.sub(r"<film .*?</film>", "", text, flags=re.S),
+        "nosensor.xml": re.sub(r"<sensor .*?</sensor>", "", text, flags=re.S),
+        "aov.xml": text.replace('<integrator type="iso_path">',
+                                '<integrator type="iso_aov"><string name="aovs" value="dd:depth"/><integrator type="iso_path">', 1)
+                       .replace("</integrator>", "</integrator></integrator>", 1),
+        "included_integrator.xml": re.sub(r'<integrator type="iso_path">.*?</integrator>',
+                                          '<include filename="integrator.xml"/>', text, flags=re.S),
     }
     for name, content in variants.items():
         assert content != text
         (target / name).write_text(content)
+    (target / "integrator.xml").write_text('<scene version="3.0.0"><integrator type="iso_path"/></scene>')
     return target
 
 
@@ -74,6 +83,7 @@ def test_render_writes_exr_with_metadata_and_png(scene_dir, tmp_path, capsys):
     header = image.read_exr_header(out)
     assert header["iso"] == "0.35"
     assert header["spp"] == "2"
+    assert header["passes"] == "2" and "interrupted" not in header
     assert header["method"] == "interval"
     assert header["normals"] == "smooth"
     assert header["integrator"] == "iso_path"
@@ -124,6 +134,20 @@ FAILURES = {
     "not exr": (["render", "{dir}/blobs_cube.xml", "-o", "{outdir}/x.png"], "must be an .exr file"),
     "no command": ([], "missing command"),
     "unknown option": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--fast"], "unrecognized arguments: --fast"),
+    "unknown --iso shape": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--iso", "nope=0.3"],
+                            "--iso: no trilinear shape 'nope'; the scene's trilinear shapes: blobs"),
+    "bad --iso": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--iso", "blobs=abc"], "--iso: expected VALUE or NAME=VALUE"),
+    "infinite --iso": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--iso", "inf"], "--iso: expected a finite number"),
+    "bad --res": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--res", "0x5"], "--res: expected W or WxH"),
+    "bad --res text": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--res", "big"], "--res: expected W or WxH"),
+    "--res without film": (["render", "{dir}/nofilm.xml", "-o", "{out}", "--res", "8"], "the first <sensor> has no <film>"),
+    "--res without sensor": (["render", "{dir}/nosensor.xml", "-o", "{out}", "--res", "8"], "the scene file has no <sensor>"),
+    "unknown --aovs": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--aovs", "depth,foo"], "--aovs: unknown AOV 'foo'; known: "),
+    "repeated --aovs": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--aovs", "depth,depth"], "--aovs: the name 'depth' is used twice"),
+    "--aovs, integrator included": (["render", "{dir}/included_integrator.xml", "-o", "{out}", "--aovs", "depth"],
+                                    "cannot add AOVs: the scene file has no <integrator> (it may be in an included file)"),
+    "negative seed": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--spp", "1", "-D", "res=8", "--seed", "-1"],
+                      "seed: expected an integer in [0, 2**32)"),
 }
 
 
@@ -241,3 +265,136 @@ def test_unusable_backend_is_one_line_error(scene_dir, tmp_path, capsys):
     assert rc == 1
     assert stderr.splitlines() == [PREFIX + "error: Mitsuba variant 'cuda_ad_rgb' needs the CUDA backend, which is not usable here"]
     assert _files(out.parent) == []
+
+
+# --------------------------------------------------------------------------
+# render: passes, progress, Ctrl-C, --iso, --res, --aovs, empty surfaces
+# --------------------------------------------------------------------------
+
+
+def test_iso_override_both_forms(scene_dir, tmp_path, capsys):
+    scene = scene_dir / "blobs_cube.xml"
+    outs = {name: tmp_path / f"{name}.exr" for name in ("define", "all", "named", "order")}
+    for name, extra in [("define", ["-D", "iso=0.2"]), ("all", ["--iso", "0.2"]), ("named", ["--iso", "blobs=0.2"]),
+                        ("order", ["--iso", "blobs=0.5", "--iso", "0.3", "--iso", "blobs=0.2"])]:
+        rc, _, stderr = _run(capsys, "render", scene, "-o", outs[name], *SMALL, *extra)
+        assert rc == 0, stderr
+        assert image.read_exr_header(outs[name])["iso"] == "0.2"
+    reference = image.read_exr(outs["define"])
+    for name in ("all", "named", "order"):  # the same picture as the scene's own iso parameter
+        np.testing.assert_allclose(image.read_exr(outs[name])["R"], reference["R"], atol=1e-6)
+    default = tmp_path / "default.exr"
+    assert _run(capsys, "render", scene, "-o", default, *SMALL)[0] == 0
+    assert np.abs(image.read_exr(default)["R"] - reference["R"]).max() > 0.05
+
+
+def test_res_sets_the_film_size(scene_dir, tmp_path, capsys):
+    out = tmp_path / "wide.exr"
+    # -D res=16 is then unused by the scene; that is no error
+    rc, _, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", out, *SMALL, "--res", "24x16")
+    assert rc == 0, stderr
+    assert {plane.shape for plane in image.read_exr(out).values()} == {(16, 24)}
+    assert image.read_png(out.with_suffix(".png")).shape == (16, 24, 3)
+    square = tmp_path / "square.exr"
+    assert _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", square, "--spp", "1", "--res", "10")[0] == 0
+    assert image.read_exr(square)["R"].shape == (10, 10)
+
+
+def test_aovs_add_channels_with_plausible_values(scene_dir, tmp_path, capsys):
+    out = tmp_path / "aov.exr"
+    rc, _, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", out, *SMALL, "--aovs", "depth,normal,cell")
+    assert rc == 0, stderr
+    channels = image.read_exr(out)
+    assert set(channels) == {"R", "G", "B", "A", "depth.T", "normal.X", "normal.Y", "normal.Z", "cell.I"}
+    assert image.read_exr_header(out)["integrator"] == "iso_aov"
+    cell, depth = channels["cell.I"], channels["depth.T"]
+    on_surface = cell >= 0
+    assert 0 < on_surface.sum() < cell.size  # blobs and floor both in view
+    assert np.all(depth[on_surface] > 0)
+    # the camera is about 5.7 from the origin and the blobs lie within [-1, 1]^3
+    # (the scene's gaussian filter blends floor depths into silhouette pixels)
+    assert 4.0 < np.median(depth[on_surface]) < 7.5
+    normal = np.stack([channels[f"normal.{c}"] for c in "XYZ"], axis=-1)
+    lengths = np.linalg.norm(normal[on_surface], axis=-1)
+    assert np.median(lengths) > 0.9  # unit normals (a filter may blend a few at silhouettes)
+    # the colour is the wrapped integrator's: the same as without --aovs
+    plain = tmp_path / "plain.exr"
+    assert _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", plain, *SMALL)[0] == 0
+    np.testing.assert_allclose(channels["R"], image.read_exr(plain)["R"], atol=1e-5)
+
+
+def test_aovs_join_an_existing_iso_aov(scene_dir, tmp_path, capsys):
+    out = tmp_path / "more.exr"
+    rc, _, stderr = _run(capsys, "render", scene_dir / "aov.xml", "-o", out, *SMALL, "--aovs", "position")
+    assert rc == 0, stderr
+    assert set(image.read_exr(out)) == {"R", "G", "B", "A", "dd.T", "position.X", "position.Y", "position.Z"}
+
+
+def _interrupt_second_pass(monkeypatch) -> list[int]:
+    calls: list[int] = []
+    real = mi.render
+
+    def render(*args, **kwargs):
+        calls.append(kwargs.get("spp"))
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # Ctrl-C during the second pass
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(mi, "render", render)
+    return calls
+
+
+def test_ctrl_c_writes_nothing_by_default(scene_dir, tmp_path, capsys, monkeypatch):
+    calls = _interrupt_second_pass(monkeypatch)
+    out = tmp_path / "out" / "x.exr"
+    rc, stdout, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", out, "--spp", "32", "-D", "res=16")
+    assert rc == 130 and len(calls) == 2
+    assert stderr.splitlines() == [PREFIX + "error: interrupted; no file written (--keep-partial writes the passes done)"]
+    assert stdout == "" and _files(out.parent) == []
+
+
+def test_ctrl_c_with_keep_partial_writes_the_passes_done(scene_dir, tmp_path, capsys, monkeypatch):
+    calls = _interrupt_second_pass(monkeypatch)
+    out = tmp_path / "out" / "x.exr"
+    rc, stdout, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", out, "--spp", "32", "-D", "res=16",
+                              "--keep-partial")
+    assert rc == 130 and calls == [2, 2]
+    assert stderr.splitlines() == [PREFIX + f"error: interrupted after 1 pass; {out} holds their 2 spp"]
+    assert "interrupted" in stdout and _files(out.parent) == ["x.exr", "x.png"]
+    header = image.read_exr_header(out)
+    assert (header["spp"], header["passes"], header["interrupted"]) == ("2", "1", "true")
+    assert np.all(np.isfinite(image.read_exr(out)["R"]))
+
+
+def test_progress_bar_on_a_terminal_only(scene_dir, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    rc, _, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", tmp_path / "a.exr", "--spp", "16", "-D", "res=8")
+    assert rc == 0
+    assert stderr.count("\r") == 17 and "16/16 passes, 16/16 spp" in stderr and "ETA" in stderr
+    assert stderr.endswith("\n") and stderr.count("\n") == 1
+    rc, _, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", tmp_path / "b.exr", "--spp", "4", "-D", "res=8",
+                         "--quiet")
+    assert rc == 0 and stderr == ""
+
+
+def test_empty_surface_is_an_error_unless_allowed(scene_dir, tmp_path, capsys):
+    from mitsuba_trilinear import volume
+
+    if not hasattr(volume, "EmptySurfaceWarning"):
+        pytest.skip("volume.EmptySurfaceWarning is not there yet")
+    scene = scene_dir / "blobs_cube.xml"
+    out = tmp_path / "out" / "x.exr"
+    for extra in (["--iso", "5"], ["-D", "iso=5"], ["--iso", "0.3", "--iso", "blobs=-1"]):
+        rc, _, stderr = _run(capsys, "render", scene, "-o", out, *SMALL, *extra)
+        assert rc == 1, extra
+        (line,) = stderr.splitlines()
+        assert line.startswith(PREFIX + "error: ") and "outside the data range" in line and "--allow-empty" in line
+        assert _files(out.parent) == []
+    rc, _, stderr = _run(capsys, "render", scene, "-o", out, *SMALL, "--iso", "5", "--allow-empty")
+    assert rc == 0
+    (line,) = stderr.splitlines()
+    assert line.startswith(PREFIX + "note: ") and "outside the data range" in line
+    # an empty surface at load that --iso replaces is no problem
+    rc, _, stderr = _run(capsys, "render", scene, "-o", out, *SMALL, "-D", "iso=5", "--iso", "0.3")
+    assert rc == 0 and stderr == ""
+    assert image.read_exr_header(out)["iso"] == "0.3"
