@@ -123,7 +123,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    render = sub.add_parser("render", help="render an XML scene to EXR + PNG")
+    render = sub.add_parser(
+        "render", help="render an XML scene to EXR + PNG",
+        epilog="The samples are rendered in equal passes and averaged; a progress bar with ETA is drawn when "
+               "stderr is a terminal. Ctrl-C: no file and exit status 130; with --keep-partial the passes done "
+               "are written (metadata spp = samples rendered, interrupted = true) and the status is still 130.",
+    )
     render.add_argument("scene", metavar="SCENE.xml", help="Mitsuba XML scene file")
     render.add_argument("-o", "--output", metavar="OUT.exr", required=True, help="output EXR (the PNG goes next to it)")
     render.add_argument("--spp", type=_positive_int, metavar="N", help="samples per pixel (default: the scene's sampler)")
