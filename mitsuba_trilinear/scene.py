@@ -42,7 +42,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .shape import iso_shapes
+from .shape import iso_shapes, volume_reference
+from .volume import Volume
 
 if TYPE_CHECKING:
     from .image import Image
@@ -502,9 +503,10 @@ def _dict_has_iso(d: Mapping) -> bool:
 
 
 def _convert_shape_data(d: Mapping) -> dict:
-    """Copies of the trilinear shape entries whose ``data`` is a numpy array, as a TensorXf.
+    """Copies of the trilinear shape entries whose ``data`` is a numpy array (as a TensorXf)
+    or a Volume (as a reference to it).
 
-    ``mi.load_dict`` accepts Dr.Jit tensors but not numpy arrays.
+    ``mi.load_dict`` accepts Dr.Jit tensors but neither numpy arrays nor Python objects.
     """
     import numpy as np
 
@@ -516,6 +518,10 @@ def _convert_shape_data(d: Mapping) -> dict:
         data = value.get("data")
         if kind == SHAPE_TYPE and isinstance(data, np.ndarray) and data.dtype.kind in "biuf":
             out[key] = {**value, "data": mi.TensorXf(np.ascontiguousarray(data, dtype=np.float32))}
+        elif kind == SHAPE_TYPE and isinstance(data, Volume):
+            # Properties cannot hold Python objects: pass a reference the shape resolves
+            out[key] = {k: v for k, v in value.items() if k != "data"}
+            out[key]["volume_ref"] = volume_reference(data)
         elif kind in _CONTAINERS:
             out[key] = _convert_shape_data(value)
     return out
