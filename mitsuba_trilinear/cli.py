@@ -207,13 +207,12 @@ def _sizes(text: str) -> list[int]:
 
 
 def _dims(text: str) -> tuple[int, int, int]:
+    from .loaders import parse_dims  # the scene XML's parser too
+
     try:
-        dims = tuple(int(part) for part in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected three integers NX,NY,NZ, got {text!r}") from None
-    if len(dims) != 3:
-        raise argparse.ArgumentTypeError(f"expected three integers NX,NY,NZ, got {text!r}")
-    return dims
+        return parse_dims(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _names(text: str) -> list[str]:

@@ -61,7 +61,7 @@ def test_cli_info_text_json_and_raw(tmp_path, capsys):
 @pytest.mark.parametrize("argv, expect", [
     (["info", "{dir}/missing.npy"], "missing.npy: no such file"),
     (["info", "{dir}/scan.raw"], "scan.raw: raw data needs dims=(nx, ny, nz) and dtype="),
-    (["info", "{dir}/scan.raw", "--dims", "6,5"], "expected three integers NX,NY,NZ"),
+    (["info", "{dir}/scan.raw", "--dims", "6,5"], "dims: expected three integers 'nx, ny, nz', got '6,5'"),
 ])
 def test_cli_info_errors_are_one_line(tmp_path, capsys, argv, expect):
     (tmp_path / "scan.raw").write_bytes(bytes(240))
