@@ -445,3 +445,164 @@ def test_dicom_multiframe_rt_dose_from_pydicom():
     assert vol.offset == pytest.approx([float(x) for x in ds.ImagePositionPatient])
     expected = ds.pixel_array.astype(np.float64) * float(ds.DoseGridScaling)
     np.testing.assert_allclose(vol.values, expected)
+
+
+def _enhanced_ct(path, stored, positions, slopes, intercepts, orientation=(1, 0, 0, 0, 1, 0), frame_orientations=None,
+                 drop_position=None, stacks=None, temporal=None, echoes=None):
+    """An Enhanced CT file: frames ``stored[f]`` at ``positions[f]``, rescaled per frame, with
+    orientation and pixel measures shared (or orientation per frame)."""
+    pydicom = pytest.importorskip("pydicom")
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.sequence import Sequence
+    from pydicom.uid import EnhancedCTImageStorage, ExplicitVRLittleEndian, generate_uid
+
+    def item(**attrs):
+        ds = Dataset()
+        for name, value in attrs.items():
+            setattr(ds, name, value)
+        return Sequence([ds])
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = EnhancedCTImageStorage
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = pydicom.Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID, ds.SOPInstanceUID = EnhancedCTImageStorage, meta.MediaStorageSOPInstanceUID
+    ds.SeriesInstanceUID, ds.Modality = "1.2.3.5", "CT"
+    ds.NumberOfFrames, (ds.Rows, ds.Columns) = len(stored), stored.shape[1:]
+    ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
+    shared = Dataset()
+    shared.PixelMeasuresSequence = item(PixelSpacing=[0.6, 0.8], SliceThickness=2.0)
+    if frame_orientations is None:
+        shared.PlaneOrientationSequence = item(ImageOrientationPatient=list(orientation))
+    ds.SharedFunctionalGroupsSequence = Sequence([shared])
+    pointers = [pydicom.tag.Tag("StackID"), pydicom.tag.Tag("InStackPositionNumber")]
+    if temporal is not None:
+        pointers.append(pydicom.tag.Tag("TemporalPositionIndex"))
+    if echoes is not None:
+        pointers.append(pydicom.tag.Tag("EffectiveEchoTime"))
+    ds.DimensionIndexSequence = Sequence([item(DimensionIndexPointer=p)[0] for p in pointers])
+    frames = []
+    for f in range(len(stored)):
+        groups = Dataset()
+        if f != drop_position:
+            groups.PlanePositionSequence = item(ImagePositionPatient=list(positions[f]))
+        if frame_orientations is not None:
+            groups.PlaneOrientationSequence = item(ImageOrientationPatient=list(frame_orientations[f]))
+        groups.PixelValueTransformationSequence = item(RescaleSlope=slopes[f], RescaleIntercept=intercepts[f],
+                                                       RescaleType="HU")
+        index = [1 if stacks is None else stacks[f], f + 1] + ([] if temporal is None else [temporal[f]])
+        index += [] if echoes is None else [echoes[f]]
+        groups.FrameContentSequence = item(DimensionIndexValues=index)
+        frames.append(groups)
+    ds.PerFrameFunctionalGroupsSequence = Sequence(frames)
+    ds.PixelData = stored.astype("<i2").tobytes()
+    ds.save_as(str(path), enforce_file_format=True)
+    return path
+
+
+def test_dicom_enhanced_ct_frames_out_of_order_rescaled_per_frame(tmp_path, rng):
+    n = 6
+    stored = rng.integers(0, 2000, size=(n, 5, 7)).astype(np.int16)  # [frame, row, column] in slice order
+    slopes, intercepts = 1.0 + 0.5 * np.arange(n), -1024.0 + 10.0 * np.arange(n)
+    order = rng.permutation(n)  # frame f of the file is slice order[f]
+    path = _enhanced_ct(tmp_path / "enhanced.dcm", stored[order], [(-50.0, -40.0, 7.5 + 1.25 * k) for k in order],
+                        slopes[order], intercepts[order])
+    vol = mt.load_volume(path)
+    assert vol.shape == (n, 5, 7) and vol.axis_aligned and vol.placed
+    assert vol.spacing == pytest.approx((0.8, 0.6, 1.25)) and vol.offset == pytest.approx((-50.0, -40.0, 7.5))
+    np.testing.assert_array_equal(vol.values, stored * slopes[:, None, None] + intercepts[:, None, None])
+    # a folder holding just this file loads it too
+    assert mt.load_volume(tmp_path).values.tolist() == vol.values.tolist()
+
+
+def test_dicom_enhanced_ct_oblique_frames_keep_their_orientation(tmp_path, rng):
+    c, s = np.cos(0.3), np.sin(0.3)
+    orientation = (1.0, 0.0, 0.0, 0.0, c, s)  # tilted about x: normal (0, -s, c)
+    normal = np.array([0.0, -s, c])
+    stored = rng.integers(0, 100, size=(5, 4, 6)).astype(np.int16)
+    order = [3, 0, 4, 1, 2]
+    positions = [tuple(np.array([1.0, 2.0, 3.0]) + 2.0 * k * normal) for k in order]
+    vol = mt.load_volume(_enhanced_ct(tmp_path / "tilted.dcm", stored[order], positions, [1.0] * 5, [0.0] * 5,
+                                      orientation=orientation))
+    assert not vol.axis_aligned and vol.spacing == pytest.approx((0.8, 0.6, 2.0))
+    np.testing.assert_allclose(vol.orientation, np.column_stack([[1, 0, 0], [0, c, s], normal]), atol=1e-9)
+    np.testing.assert_allclose(vol.offset, [1.0, 2.0, 3.0], atol=1e-9)
+    np.testing.assert_array_equal(vol.values, stored.astype(np.float64))
+
+
+def test_dicom_enhanced_ct_errors(tmp_path, rng):
+    stored = rng.integers(0, 100, size=(5, 4, 4)).astype(np.int16)
+    ones, zeros = [1.0] * 5, [0.0] * 5
+    z = [(0.0, 0.0, 2.0 * k) for k in range(5)]
+    gap = _enhanced_ct(tmp_path / "gap.dcm", stored, [(0.0, 0.0, 2.0 * k) for k in (0, 1, 2, 4, 5)], ones, zeros)
+    with pytest.raises(VolumeFileError, match=r"gap.dcm: uneven frame spacing \(2 to 4 mm\): missing frames\?"):
+        mt.load_volume(gap)
+    c, s = np.cos(0.2), np.sin(0.2)
+    two = _enhanced_ct(tmp_path / "two.dcm", stored, z, ones, zeros,
+                       frame_orientations=[(1, 0, 0, 0, 1, 0)] * 3 + [(c, s, 0, -s, c, 0)] * 2)
+    with pytest.raises(VolumeFileError, match=r"two.dcm: frames in 2 orientations \(ImageOrientationPatient\): "
+                                              "more than one stack"):
+        mt.load_volume(two)
+    lost = _enhanced_ct(tmp_path / "lost.dcm", stored, z, ones, zeros, drop_position=2)
+    with pytest.raises(VolumeFileError, match=r"lost.dcm: frame 3 of 5: no ImagePositionPatient "
+                                              r"\(PlanePositionSequence\)"):
+        mt.load_volume(lost)
+    stacks = _enhanced_ct(tmp_path / "stacks.dcm", stored, z, ones, zeros, stacks=[1, 1, 1, 2, 2])
+    with pytest.raises(VolumeFileError, match=r"stacks.dcm: holds 2 stacks of frames \(StackID\); .* one file "
+                                              "per stack"):
+        mt.load_volume(stacks)
+    times = _enhanced_ct(tmp_path / "times.dcm", stored, z[:3] + z[:2], ones, zeros, temporal=[1, 1, 1, 2, 2])
+    with pytest.raises(VolumeFileError, match="times.dcm: holds 2 temporal positions .* choose one with volume="):
+        mt.load_volume(times)
+    same = _enhanced_ct(tmp_path / "same.dcm", stored, z[:4] + z[1:2], ones, zeros)
+    with pytest.raises(VolumeFileError, match=r"same.dcm: frame 2 and frame 5 at the same position \(2 mm along "
+                                              r"the frame normal\)$"):
+        mt.load_volume(same)
+    echoes = _enhanced_ct(tmp_path / "echoes.dcm", stored, z[:3] + z[:2], ones, zeros, echoes=[1, 1, 1, 2, 2])
+    with pytest.raises(VolumeFileError, match="at the same position .*; its frames also vary along EffectiveEchoTime: "
+                                              "several volumes in one file"):
+        mt.load_volume(echoes)
+    pydicom = pytest.importorskip("pydicom")
+    ds = pydicom.dcmread(str(gap))
+    ds.SharedFunctionalGroupsSequence[0].PixelMeasuresSequence[0].PixelSpacing = [0.6]
+    ds.save_as(str(tmp_path / "spacing.dcm"))
+    with pytest.raises(VolumeFileError, match=r"spacing.dcm: frame 1 of 5: PixelSpacing \(PixelMeasuresSequence\): "
+                                              "expected 2 numbers, got"):
+        mt.load_volume(tmp_path / "spacing.dcm")
+    folder = tmp_path / "two_files"
+    folder.mkdir()
+    for name in ("a.dcm", "b.dcm"):
+        (folder / name).write_bytes(two.read_bytes())
+    with pytest.raises(VolumeFileError, match=r"two_files: holds 2 multi-frame file\(s\) among 2 images; give a "
+                                              "multi-frame file itself"):
+        mt.load_volume(folder)
+    (tmp_path / "junk.dcm").write_bytes(b"not DICOM")
+    with pytest.raises(VolumeFileError, match="junk.dcm: not a readable DICOM file"):
+        mt.load_volume(tmp_path / "junk.dcm")
+
+
+def test_dicom_series_with_gantry_tilt_is_sheared(tmp_path, rng):
+    """Slices that shift sideways along the stack (CT gantry tilt) give a sheared grid whose
+    voxels sit where the slices put them."""
+    stored = rng.integers(0, 100, size=(4, 5, 6)).astype(np.int16)
+    for k in range(4):
+        _ct_slice(tmp_path / f"t{k}.dcm", 0.0, stored[k], position=(-50.0, -40.0 + 0.5 * k, 3.0 * k))
+    vol = mt.load_volume(tmp_path)
+    expected = np.array([[0.8, 0, 0, -50.0], [0, 0.6, 0.5, -40.0], [0, 0, 3.0, 0.0], [0, 0, 0, 1]])
+    assert not vol.axis_aligned
+    np.testing.assert_allclose(vol.grid_to_world, expected, atol=1e-12)
+    np.testing.assert_array_equal(vol.values, stored - 1024.0)
+    (tmp_path / "t3.dcm").unlink()
+    _ct_slice(tmp_path / "t3.dcm", 0.0, stored[3], position=(-50.0, -40.0, 9.0))
+    with pytest.raises(VolumeFileError, match=r"slice positions do not lie on one line \(off by up to 1 mm\)"):
+        mt.load_volume(tmp_path)
+    # sideways jitter within rounding is no tilt: the grid stays axis-aligned
+    level = tmp_path / "level"
+    level.mkdir()
+    for k in range(4):
+        _ct_slice(level / f"l{k}.dcm", 0.0, stored[k], position=(-50.0 + 2e-5 * (k % 2), -40.0, 3.0 * k))
+    vol = mt.load_volume(level)
+    assert vol.axis_aligned and vol.spacing == pytest.approx((0.8, 0.6, 3.0)) and vol.offset == (-50.0, -40.0, 0.0)
