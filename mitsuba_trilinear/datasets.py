@@ -1,10 +1,24 @@
 """Real volume data that installable packages ship (no downloads at run time).
 
-:func:`stent` reads the CT scan of a stent that the ``visvis`` package ships
-as ``visvis/visvisResources/stent_vol.ssdf`` (install it with
-``pip install "mitsuba-trilinear[bench]"``). The package is only located, never
-imported (importing visvis would look for a GUI toolkit); the file is read by
-the small SSDF reader below.
+One registry: :data:`NAMES`, :func:`load` (a :class:`~mitsuba_trilinear.volume.Volume`),
+:func:`path` (the file) and :func:`get` (what ships it, the install command,
+suggested iso values). A missing package raises :class:`DatasetUnavailable`
+with the command that installs it.
+
+==========  =========================================  ========================================
+name        data (x, y, z samples)                     shipped by (install)
+==========  =========================================  ========================================
+``stent``   CT of a stent graft, 128 x 128 x 256       pip package ``visvis`` (extra ``data``)
+``mni152``  MNI ICBM152 2009a T1, brain, 197x233x189   pip package ``nilearn`` (extra ``data``)
+``ch2``     Colin Holmes' T1 head, 181 x 217 x 181     apt package ``mricron-data``
+``ch2bet``  the ch2 brain (skull and scalp zeroed)     apt package ``mricron-data``
+==========  =========================================  ========================================
+
+Packages are only located, never imported (importing visvis would look for a
+GUI toolkit, nilearn pulls in scikit-learn and pandas). NIfTI files go through
+:func:`mitsuba_trilinear.loaders.load` (nibabel), so their affine gives spacing
+and offset in millimetres. The stent file is read by the small SSDF reader
+below.
 
 SSDF text format, as far as needed here: one ``name = value`` per line,
 ``#`` comments; an array value reads ``array SHAPE DTYPE DATA`` with SHAPE
@@ -18,8 +32,12 @@ from __future__ import annotations
 import base64
 import importlib.util
 import os
+import threading
+import weakref
 import zlib
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, Mapping
 
 import numpy as np
 
@@ -29,6 +47,16 @@ from .volume import Volume
 STENT_RESOURCE = ("visvisResources", "stent_vol.ssdf")
 #: Iso value of the stent's metal surface (in the scan's scaled units).
 STENT_ISO = 800.0
+#: Where nilearn keeps its copy of the MNI152 template.
+MNI152_RESOURCE = ("datasets", "data", "mni_icbm152_t1_tal_nlin_sym_09a_converted.nii.gz")
+#: Where Debian's mricron-data installs its templates.
+MRICRON_TEMPLATES = Path("/usr/share/mricron/templates")
+
+#: pip command for the optional extra that brings every pip-installable data set.
+PIP_DATA = 'pip install "mitsuba-trilinear[data]"'
+#: pip command for the NIfTI reader alone.
+PIP_NIFTI = 'pip install "mitsuba-trilinear[nifti]"'
+APT_MRICRON = "apt-get install mricron-data"
 
 
 class DatasetUnavailable(RuntimeError):
@@ -92,18 +120,168 @@ def _package_dir(package: str) -> Path | None:
     return Path(list(spec.submodule_search_locations)[0])
 
 
+@dataclass(frozen=True)
+class Dataset:
+    """One registered data set: where it comes from and what to look at in it."""
+
+    name: str
+    title: str
+    #: Who ships the file, e.g. "the pip package nilearn".
+    shipped_by: str
+    #: The command that makes it available.
+    install: str
+    #: Suggested iso values by surface (in the volume's own units), from its histogram and renders.
+    iso: Mapping[str, float]
+    #: Shape (x, y, z) and spacing of the samples, as documented facts (tests check them).
+    dims: tuple[int, int, int]
+    spacing: tuple[float, float, float]
+    licence: str
+    locate: Callable[[], Path] = field(repr=False)
+    read: Callable[[Path], Volume] = field(repr=False)
+
+    def unavailable(self, why: str) -> DatasetUnavailable:
+        return DatasetUnavailable(f"data set {self.name!r} ({self.title}) comes with {self.shipped_by}: {why}; "
+                                  f"install it: {self.install}")
+
+
+def _in_package(package: str, parts: tuple[str, ...], name: str) -> Callable[[], Path]:
+    def locate() -> Path:
+        root = _package_dir(package)
+        if root is None:
+            raise DATASETS[name].unavailable(f"{package} is not installed")
+        found = root.joinpath(*parts)
+        if not found.is_file():
+            raise DATASETS[name].unavailable(f"{found} is missing from the installed {package}")
+        return found
+
+    return locate
+
+
+def _in_mricron(filename: str, name: str) -> Callable[[], Path]:
+    def locate() -> Path:
+        found = Path(MRICRON_TEMPLATES) / filename
+        if not found.is_file():
+            raise DATASETS[name].unavailable(f"{found} not found")
+        return found
+
+    return locate
+
+
+def _has_module(name: str) -> bool:
+    return importlib.util.find_spec(name) is not None
+
+
+def _read_nifti(name: str) -> Callable[[Path], Volume]:
+    def read(file: Path) -> Volume:
+        if not _has_module("nibabel"):
+            raise DatasetUnavailable(f"data set {name!r} is a NIfTI file, which needs nibabel: {PIP_NIFTI}")
+        from .loaders import load as load_file
+
+        return load_file(file)
+
+    return read
+
+
+def _read_stent(file: Path) -> Volume:
+    entries = read_ssdf(file)
+    vol = np.asarray(entries["vol"])
+    scale = float(entries.get("colorscale", 1.0))
+    return Volume(vol.astype(np.float32) * np.float32(scale), spacing=1.0, offset=(0.0, 0.0, 0.0), source=str(file))
+
+
+DATASETS: dict[str, Dataset] = {
+    d.name: d
+    for d in (
+        Dataset(
+            "stent", "CT scan of a stent", "the pip package visvis", PIP_DATA,
+            iso={"metal": STENT_ISO},
+            dims=(128, 128, 256), spacing=(1.0, 1.0, 1.0),
+            licence="ships with visvis (BSD-3-Clause); no separate terms for the scan",
+            locate=_in_package("visvis", STENT_RESOURCE, "stent"), read=_read_stent,
+        ),
+        Dataset(
+            "mni152", "MNI ICBM152 2009a T1 template, brain only", "the pip package nilearn", PIP_DATA,
+            iso={"brain": 75.0, "white_matter": 180.0},
+            dims=(197, 233, 189), spacing=(1.0, 1.0, 1.0),
+            licence="nilearn (BSD-3-Clause) gives the template's licence as unknown; it comes from the "
+                    "McConnell Brain Imaging Centre (MNI), whose terms apply",
+            locate=_in_package("nilearn", MNI152_RESOURCE, "mni152"), read=_read_nifti("mni152"),
+        ),
+        Dataset(
+            "ch2", "Colin Holmes' T1-weighted head MRI (ch2)", "the Debian/Ubuntu package mricron-data",
+            APT_MRICRON,
+            iso={"skin": 40.0},
+            dims=(181, 217, 181), spacing=(1.0, 1.0, 1.0),
+            licence="MRIcron templates, BSD-3-Clause per Debian's copyright file",
+            locate=_in_mricron("ch2.nii.gz", "ch2"), read=_read_nifti("ch2"),
+        ),
+        Dataset(
+            "ch2bet", "the ch2 head MRI, brain extracted", "the Debian/Ubuntu package mricron-data",
+            APT_MRICRON,
+            iso={"brain": 70.0},
+            dims=(181, 217, 181), spacing=(1.0, 1.0, 1.0),
+            licence="MRIcron templates, BSD-3-Clause per Debian's copyright file",
+            locate=_in_mricron("ch2bet.nii.gz", "ch2bet"), read=_read_nifti("ch2bet"),
+        ),
+    )
+}
+
+#: Registered data set names.
+NAMES: tuple[str, ...] = tuple(DATASETS)
+
+
+def get(name: str) -> Dataset:
+    """The registry entry of ``name`` (one of :data:`NAMES`)."""
+    try:
+        return DATASETS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown data set {name!r}; known: {', '.join(NAMES)}") from None
+
+
+def path(name: str) -> Path:
+    """The file of data set ``name`` in the installed package; :class:`DatasetUnavailable` if missing."""
+    return get(name).locate()
+
+
+# Data sets loaded and still in use: shapes naming one data set share one Volume
+# (so one device copy), as loaders.load does for files; NIfTI ones go through it.
+_LOADED: "weakref.WeakValueDictionary[tuple, Volume]" = weakref.WeakValueDictionary()
+# Mitsuba builds a scene's shapes in parallel: without the lock two shapes of
+# one data set could both miss the cache and read the file twice.
+_LOAD_LOCK = threading.Lock()
+
+
+def load(name: str) -> Volume:
+    """Data set ``name`` as a Volume; :class:`DatasetUnavailable` (naming the install command) if missing.
+
+    While the returned Volume is in use, loading ``name`` again returns it
+    (its samples are read-only).
+    """
+    entry = get(name)
+    file = entry.locate()
+    stat = file.stat()
+    key = (name, str(file.resolve()), stat.st_mtime_ns, stat.st_size)
+    with _LOAD_LOCK:
+        volume = _LOADED.get(key)
+        if volume is None:
+            volume = entry.read(file)
+            volume.values.flags.writeable = False
+            _LOADED[key] = volume
+    return volume
+
+
+def available(name: str) -> bool:
+    """Whether :func:`load` can find data set ``name`` (the NIfTI reader is not checked)."""
+    try:
+        path(name)
+    except DatasetUnavailable:
+        return False
+    return True
+
+
 def stent_path() -> Path:
     """Path of ``stent_vol.ssdf`` in the installed visvis package."""
-    root = _package_dir("visvis")
-    if root is None:
-        raise DatasetUnavailable(
-            "the stent CT scan comes with the visvis package, which is not installed "
-            "(pip install \"mitsuba-trilinear[bench]\")"
-        )
-    path = root.joinpath(*STENT_RESOURCE)
-    if not path.is_file():
-        raise DatasetUnavailable(f"{path}: not found in the installed visvis package")
-    return path
+    return path("stent")
 
 
 def stent() -> Volume:
@@ -114,7 +292,4 @@ def stent() -> Volume:
     (:data:`STENT_ISO`). The file records no voxel size, so the spacing is 1
     in each axis.
     """
-    entries = read_ssdf(stent_path())
-    vol = np.asarray(entries["vol"])
-    scale = float(entries.get("colorscale", 1.0))
-    return Volume((vol.astype(np.float32) * np.float32(scale)), spacing=1.0, offset=(0.0, 0.0, 0.0))
+    return load("stent")

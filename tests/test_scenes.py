@@ -365,3 +365,188 @@ def test_write_scene_data(tmp_path):
     assert sorted(p.name for p in paths) == ["blobs_cube.npy", "blobs_tetrahedron.npy"]
     np.testing.assert_array_equal(np.load(paths[0]), data.blobs("cube", 8).values)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in paths)  # no temp files
+
+
+# --------------------------------------------------------------------------
+# Scenes of real scans (data sets from installable packages)
+# --------------------------------------------------------------------------
+
+#: scene -> {shape id: (data set, its suggested surface, the XML default naming its iso value)}
+REAL_SCENES = {
+    "ct_stent": {"stent": ("stent", "metal", "iso")},
+    "mri_head": {"skin": ("ch2", "skin", "skin_iso"), "brain": ("ch2bet", "brain", "brain_iso")},
+    "mri_brain": {"cortex": ("mni152", "brain", "brain_iso"), "white_matter": ("mni152", "white_matter", "white_iso")},
+}
+
+
+def _need_datasets(*names: str) -> None:
+    from mitsuba_trilinear import datasets
+
+    for name in names:
+        try:
+            datasets.path(name)
+        except datasets.DatasetUnavailable as exc:
+            pytest.skip(str(exc))  # names the install command
+
+
+@pytest.mark.parametrize("stem", REAL_SCENES)
+def test_real_scan_scene_xml_names_its_data_sets_and_iso_values(stem):
+    from mitsuba_trilinear import datasets
+
+    root = ET.parse(SCENES / f"{stem}.xml").getroot()
+    defaults = {el.get("name"): el.get("value") for el in root.iter("default")}
+    assert int(defaults["res"]) == demo.DEFAULT_RES and int(defaults["spp"]) >= demo.DEFAULT_SPP
+    assert "max_depth" in defaults
+    shapes = {el.get("id"): el for el in root.iter("shape") if el.get("type") == "trilinear"}
+    assert sorted(shapes) == sorted(REAL_SCENES[stem])
+    for shape_id, (dataset, surface, default) in REAL_SCENES[stem].items():
+        props = {el.get("name"): el.get("value") for el in shapes[shape_id]}
+        assert props["dataset"] == dataset and "filename" not in props  # by name: no paths to install
+        assert props["iso"] == f"${default}"
+        assert float(defaults[default]) == datasets.get(dataset).iso[surface]
+
+
+def _without(scene, hidden: list, seed: int = 1) -> np.ndarray:
+    """Render with the isosurfaces of ``hidden`` shapes moved above every sample (none left)."""
+    from mitsuba_trilinear.volume import EmptySurfaceWarning
+
+    saved = {s.shape_id: s.iso for s in hidden}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", EmptySurfaceWarning)
+        for s in hidden:
+            s.set_iso(1e9)
+        image = np.asarray(mt.render(scene, seed=seed))
+        for s in hidden:
+            s.set_iso(saved[s.shape_id])
+    return image
+
+
+@pytest.mark.parametrize("stem", REAL_SCENES)
+def test_real_scan_scene_renders_every_isosurface(stem, monkeypatch, tmp_path):
+    _need_datasets(*{d for d, _, _ in REAL_SCENES[stem].values()})
+    monkeypatch.chdir(tmp_path)
+    scene = mt.load_file(SCENES / f"{stem}.xml", res=16, spp=2, max_depth=3)
+    shapes = {s.shape_id: s for s in iso_shapes(scene)}
+    assert sorted(shapes) == sorted(REAL_SCENES[stem])
+    full = np.asarray(mt.render(scene, seed=1))
+    assert full.shape == (16, 16, 4) and np.all(np.isfinite(full))
+    # same seed, same image (up to the film's scatter-add order): differences below are the shapes'
+    np.testing.assert_allclose(_without(scene, []), full, atol=1e-5)
+    # every isosurface is in the picture: hiding it changes a good part of the image
+    for shape_id, shape in shapes.items():
+        changed = np.abs(_without(scene, [shape]) - full)[..., :3].max(-1) > 0.02
+        assert changed.mean() > 0.05, f"{stem}: shape {shape_id!r} hardly visible ({changed.mean():.3f})"
+    assert (np.abs(_without(scene, list(shapes.values())) - full)[..., :3].max(-1) > 0.02).mean() > 0.15
+
+
+def test_mri_scenes_use_the_scans_millimetres_and_cut_the_glass():
+    _need_datasets("ch2", "ch2bet", "mni152")
+    head = {s.shape_id: s for s in iso_shapes(mt.load_file(SCENES / "mri_head.xml", res=4, spp=1))}
+    brain = {s.shape_id: s for s in iso_shapes(mt.load_file(SCENES / "mri_brain.xml", res=4, spp=1))}
+    for s in (*head.values(), *brain.values()):
+        assert s.placement == "volume"  # NIfTI data sets place themselves
+    # both MNI shapes keep one copy of the template
+    assert brain["cortex"].isosurface.volume is brain["white_matter"].isosurface.volume
+
+
+def test_ct_stent_xml_renders_like_demo_dict(monkeypatch, tmp_path):
+    _need_datasets("stent")
+    monkeypatch.chdir(tmp_path)
+    from_xml = mt.load_file(SCENES / "ct_stent.xml", res=24, spp=4)
+    from_dict = mt.load_dict(demo.stent_scene(res=24, spp=4))
+    a = np.asarray(mt.render(from_xml, seed=3))
+    b = np.asarray(mt.render(from_dict, seed=3))
+    # the wires are thinner than a pixel: float32 rounding of the two transforms
+    # may flip a sample at a wire's edge, hence the wider tolerance than the blobs'
+    np.testing.assert_allclose(a, b, atol=5e-3, rtol=1e-3)
+    other = mt.load_dict(demo.stent_scene(iso=1500.0, res=24, spp=4))
+    assert np.abs(np.asarray(mt.render(other, seed=3)) - a).max() > 0.05
+
+
+# --------------------------------------------------------------------------
+# The demo: contact sheet and the CT scan
+# --------------------------------------------------------------------------
+
+
+def test_text_mask_font():
+    one = demo.text_mask("1")
+    assert one.shape == (7, 6) and not one[:, 5].any()  # a blank column after each glyph
+    assert one[:, 2].all() and one[6, 1:4].all()  # the stem, the foot
+    assert demo.text_mask("ab\ncdef").shape == (16, 24)
+    np.testing.assert_array_equal(demo.text_mask("Cube"), demo.text_mask("cube"))
+    np.testing.assert_array_equal(demo.text_mask("x", 3), np.kron(demo.text_mask("x"), np.ones((3, 3), bool)))
+    assert demo.text_mask("#")[:, :5].sum() == 20  # unknown characters print as a box
+    assert not demo.text_mask(" ").any()
+    assert len({demo.text_mask(c).tobytes() for c in "abcdefghijklmnopqrstuvwxyz0123456789.,=-_:"}) == 42
+    with pytest.raises(ValueError, match="scale"):
+        demo.text_mask("a", 0)
+
+
+def test_contact_sheet_layout_and_labels():
+    rng = np.random.default_rng(0)
+    tiles = [[(rng.integers(0, 255, (40, 90, 3), dtype=np.uint8), demo.tile_label(a, iso)) for iso in (0.6, 0.25)]
+             for a in ("cube", "tetrahedron")]
+    tiles[1][1] = (None, "blank")
+    sheet = demo.contact_sheet(tiles)
+    scale = demo.label_scale(90, [label for row in tiles for _, label in row])
+    band = demo.label_band_height(scale, 2)
+    assert scale == 1 and band == 20
+    assert sheet.shape == (2 * (40 + band), 2 * 90, 3)
+    np.testing.assert_array_equal(sheet[:40, 90:], tiles[0][1][0])
+    np.testing.assert_array_equal(sheet[40 + band:80 + band, :90], tiles[1][0][0])
+    assert np.all(sheet[40 + band:80 + band, 90:] == demo.LABEL_PAPER)  # no image: blank
+    # each label is the text in the strip below its tile
+    for r, c in ((0, 0), (0, 1), (1, 0)):
+        strip = sheet[r * (40 + band) + 40:(r + 1) * (40 + band), c * 90:(c + 1) * 90]
+        ink = np.all(strip == demo.LABEL_INK, axis=-1)
+        mask = demo.text_mask(tiles[r][c][1], scale)
+        np.testing.assert_array_equal(ink[scale + 1:scale + 1 + mask.shape[0], scale:scale + mask.shape[1]], mask)
+        assert ink.sum() == mask.sum()
+    with pytest.raises(ValueError, match="same size"):
+        demo.contact_sheet([[(tiles[0][0][0], "a"), (tiles[0][0][0][:10], "b")]])
+
+
+def test_demo_writes_contact_sheet_of_its_images(tmp_path):
+    from mitsuba_trilinear.image import read_png
+
+    written = demo.run_demo(tmp_path, res=12, spp=1, scan=False)
+    jobs = demo.demo_jobs()
+    assert [p.name for p in written] == [f"{demo.output_stem(a, iso)}.exr" for a, iso in jobs]
+    sheet = read_png(tmp_path / demo.CONTACT_SHEET)
+    labels = [demo.tile_label(a, iso) for a, iso in jobs]
+    band = demo.label_band_height(demo.label_scale(12, labels), 2)
+    rows, cols = len(demo.ARRANGEMENTS), len(data.BLOB_ISO_VALUES["cube"])
+    assert sheet.shape == (rows * (12 + band), cols * 12, 3)
+    for r, arrangement in enumerate(demo.ARRANGEMENTS):
+        for c, iso in enumerate(data.BLOB_ISO_VALUES[arrangement]):
+            tile = sheet[r * (12 + band):r * (12 + band) + 12, c * 12:(c + 1) * 12]
+            png = read_png(tmp_path / f"{demo.output_stem(arrangement, iso)}.png")
+            np.testing.assert_array_equal(tile, png[..., :3])
+    # the tiles differ (the comparison above can fail), the strips hold labels
+    assert np.abs(sheet[:12, :12].astype(int) - sheet[:12, 12:24]).max() > 10
+    assert np.all(sheet[12:12 + band] == demo.LABEL_INK, axis=-1).any()
+    assert not (tmp_path / f"{demo.SCAN_STEM}.exr").exists()
+
+
+def test_demo_renders_the_ct_scan(tmp_path):
+    _need_datasets("stent")
+    from mitsuba_trilinear.image import read_exr, read_exr_header
+
+    lines = []
+    written = demo.run_demo(tmp_path, res=12, spp=1, jobs=[], report=lines.append)
+    assert written == [tmp_path / f"{demo.SCAN_STEM}.exr"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ct_stent.exr", "ct_stent.png"]
+    assert read_exr(written[0])["R"].shape == (12, 12)
+    assert read_exr_header(written[0])["iso"] == "800"
+    assert len(lines) == 1 and "stent" in lines[0]
+
+
+def test_demo_without_the_scan_package_says_what_to_install(tmp_path, monkeypatch):
+    from mitsuba_trilinear import datasets
+
+    monkeypatch.setattr(datasets, "_package_dir", lambda package: None)
+    with pytest.warns(demo.DemoNote, match=r'stent CT scan is left out.*pip install "mitsuba-trilinear\[data\]"'):
+        written = demo.run_demo(tmp_path, res=8, spp=1, jobs=[("cube", 0.6)])
+    assert [p.name for p in written] == ["blobs_cube_iso0.6.exr"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blobs_cube_iso0.6.exr", "blobs_cube_iso0.6.png",
+                                                           "contact_sheet.png"]
