@@ -412,7 +412,10 @@ def _demo(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"{out}: exists and is not a directory")
-    print(f"rendering {len(demo.demo_jobs())} images ({res}x{res}, {spp} spp) into {out}")
+    from .datasets import available
+
+    scan = " and the stent CT scan" if available("stent") else ""
+    print(f"rendering {len(demo.demo_jobs())} images ({res}x{res}, {spp} spp), their contact sheet{scan} into {out}")
     demo.run_demo(out, res=res, spp=spp, report=lambda line: print(f"wrote {line}", flush=True))
     return 0
 

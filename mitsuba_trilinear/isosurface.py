@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+import threading
 import warnings
 import weakref
 
@@ -297,12 +298,17 @@ class _SharedSamples:
 
     def brick_ranges(self, brick: int) -> tuple[np.ndarray, np.ndarray]:
         if brick not in self._ranges:
-            self._ranges[brick] = accel.brick_ranges(self.device_values, self._volume().resolution, brick)
+            ranges = accel.brick_ranges(self.device_values, self._volume().resolution, brick)
+            with _SHARING:
+                self._ranges.setdefault(brick, ranges)
         return self._ranges[brick]
 
     def gradients(self) -> mi.Float:
         if self._gradients is None:
-            self._gradients = mi.Float(accel.vertex_gradients(self._volume().values).ravel())
+            gradients = mi.Float(accel.vertex_gradients(self._volume().values).ravel())
+            with _SHARING:
+                if self._gradients is None:
+                    self._gradients = gradients
         return self._gradients
 
 
@@ -310,10 +316,19 @@ class _SharedSamples:
 _SHARED: "weakref.WeakKeyDictionary[Volume, _SharedSamples]" = weakref.WeakKeyDictionary()
 
 
+# Mitsuba builds shapes in parallel, and a thread waiting for a drjit kernel
+# may run another shape's constructor meanwhile: so nothing is computed while
+# the lock is held, and the first result stored is the one all share.
+_SHARING = threading.Lock()
+
+
 def _shared_samples(volume: Volume) -> _SharedSamples:
-    if volume not in _SHARED:
-        _SHARED[volume] = _SharedSamples(volume)
-    return _SHARED[volume]
+    shared = _SHARED.get(volume)
+    if shared is None:
+        made = _SharedSamples(volume)
+        with _SHARING:
+            shared = _SHARED.setdefault(volume, made)
+    return shared
 
 
 def _grid_gradient(grid, hit, active, normals: str) -> mi.Vector3f:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import struct
+import threading
 import weakref
 from pathlib import Path
 from typing import Callable
@@ -56,6 +57,7 @@ def supported_suffixes() -> list[str]:
 # Volumes loaded and still in use, by file identity and options: shapes that
 # name the same file share one Volume (and so one device copy of its samples).
 _LOADED: "weakref.WeakValueDictionary[tuple, Volume]" = weakref.WeakValueDictionary()
+_LOADING = threading.Lock()
 
 
 def _file_key(path: Path, options: dict) -> tuple | None:
@@ -76,13 +78,16 @@ def load(path: str | os.PathLike, **options) -> Volume:
     """
     path = Path(path)
     key = _file_key(path, options)
-    cached = _LOADED.get(key) if key is not None else None
-    if cached is not None:
-        return cached
-    volume = _load(path, **options)
-    volume.values.flags.writeable = False
-    if key is not None:
-        _LOADED[key] = volume
+    if key is None:
+        return _load(path, **options)
+    volume = _LOADED.get(key)
+    if volume is None:
+        # Mitsuba builds a scene's shapes in parallel: two of one file may both
+        # read it, but the first Volume stored is the one both get.
+        made = _load(path, **options)
+        made.values.flags.writeable = False
+        with _LOADING:
+            volume = _LOADED.setdefault(key, made)
     return volume
 
 

@@ -214,7 +214,12 @@ def test_demo_writes_every_paper_image(tmp_path, capsys):
     assert rc == 0, stderr
     expected = [demo.output_stem(a, iso) for a in demo.ARRANGEMENTS for iso in data.BLOB_ISO_VALUES[a]]
     assert len(expected) == 6
-    assert _files(out) == sorted([f"{s}.exr" for s in expected] + [f"{s}.png" for s in expected])
+    from mitsuba_trilinear import datasets
+
+    scan = ["ct_stent.exr", "ct_stent.png"] if datasets.available("stent") else []
+    assert _files(out) == sorted([f"{s}.exr" for s in expected] + [f"{s}.png" for s in expected]
+                                 + ["contact_sheet.png"] + scan)
+    assert f"{len(expected)} images" in stdout and "contact sheet" in stdout
     assert "blobs_cube_iso0.6.exr" in _files(out) and "blobs_tetrahedron_iso0.15.png" in _files(out)
     for stem in expected:
         assert str(out / f"{stem}.exr") in stdout

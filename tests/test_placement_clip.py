@@ -194,3 +194,18 @@ def test_empty_surfaces_warn_and_no_finite_samples_is_an_error():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         mt.Isosurface(values, 1.0)  # the range's end still counts as inside it
+
+
+def test_parallel_shape_construction_still_shares(tmp_path):
+    """Mitsuba builds shapes in parallel threads; every load of the scene gets one Volume."""
+    import gc
+
+    np.save(tmp_path / "v.npy", mt.data.blobs("cube", 16).values)
+    shape = f'<shape type="trilinear"><string name="filename" value="{tmp_path / "v.npy"}"/><float name="iso" value="0.3"/></shape>'
+    xml = f'<scene version="3.0.0">{shape * 4}</scene>'
+    for _ in range(6):
+        gc.collect()  # no Volume of the file survives from the previous round
+        shapes = mt.shape.iso_shapes(mt.scene.load_string(xml))
+        assert len({id(s.isosurface.volume) for s in shapes}) == 1
+        assert len({s.isosurface.grid.values.index for s in shapes}) == 1
+        del shapes
