@@ -29,6 +29,10 @@ def test_readme_commands_match_ci():
     text = README.read_text()
     ci = (README.parent / ".ci" / "run").read_text()
     assert "apt-get install -y libllvm19" in text and "apt-get install -y -qq libllvm19" in ci
+    # the same apt packages in the README's test command and in CI
+    readme_apt = re.search(r"apt-get install -y ([^&]+)&& python -m pip install \"\.\[test\]\"", text).group(1).split()
+    ci_apt = re.search(r"apt-get install -y -qq (.+)", ci).group(1).split()
+    assert readme_apt == ci_apt, (readme_apt, ci_apt)
     assert 'python -m pip install ".[test]" && python -m pytest -q' in text
     assert 'python -m pip install -q ".[test]"' in ci and "python -m pytest -q" in ci
 
