@@ -21,7 +21,9 @@ folder,    DICOM through pydicom (extra ``dicom``): a folder holding one
            units for CT), placed by position, orientation and spacing
 =========  ==========================================================
 
-Every loader without a placement of its own takes ``spacing`` and ``offset``.
+Every loader without a placement of its own takes ``spacing`` and ``offset``;
+given, they count as the volume's placement (``Volume.placed``), which a scene
+shape then uses.
 """
 
 from __future__ import annotations
@@ -118,7 +120,13 @@ def _load(path: Path, **options) -> Volume:
         raise VolumeFileError(f"{path}: {exc}") from None
 
 
-def _load_npy(path: Path, spacing=(1, 1, 1), offset=(0, 0, 0)) -> Volume:
+def _given(spacing, offset) -> dict:
+    """Volume arguments for a placement the caller gave (a file without one of its own)."""
+    return {"spacing": (1, 1, 1) if spacing is None else spacing, "offset": (0, 0, 0) if offset is None else offset,
+            "placed": spacing is not None or offset is not None}
+
+
+def _load_npy(path: Path, spacing=None, offset=None) -> Volume:
     try:
         values = np.load(path, allow_pickle=False)
     except ValueError as exc:
@@ -129,10 +137,10 @@ def _load_npy(path: Path, spacing=(1, 1, 1), offset=(0, 0, 0)) -> Volume:
     if isinstance(values, np.lib.npyio.NpzFile):  # np.load sniffs zip archives
         values.close()
         raise VolumeFileError(f"{path}: is an .npz archive, expected a single .npy array")
-    return Volume(values, spacing=spacing, offset=offset, source=str(path))
+    return Volume(values, source=str(path), **_given(spacing, offset))
 
 
-def _load_npz(path: Path, key: str | None = None, spacing=(1, 1, 1), offset=(0, 0, 0)) -> Volume:
+def _load_npz(path: Path, key: str | None = None, spacing=None, offset=None) -> Volume:
     try:
         archive = np.load(path, allow_pickle=False)
     except ValueError as exc:
@@ -155,7 +163,7 @@ def _load_npz(path: Path, key: str | None = None, spacing=(1, 1, 1), offset=(0, 
                 raise VolumeFileError(f"{path}: array {key!r} holds Python objects (pickled data), "
                                       "which are never loaded") from None
             raise
-    return Volume(values, spacing=spacing, offset=offset, source=f"{path}[{key}]")
+    return Volume(values, source=f"{path}[{key}]", **_given(spacing, offset))
 
 
 def parse_dims(text: str) -> tuple[int, int, int]:
@@ -168,7 +176,7 @@ def parse_dims(text: str) -> tuple[int, int, int]:
 
 
 def _load_raw(path: Path, dims=None, dtype=None, byte_order: str = "little", header_bytes: int = 0,
-              spacing=(1, 1, 1), offset=(0, 0, 0)) -> Volume:
+              spacing=None, offset=None) -> Volume:
     """Headerless samples, x fastest: ``dims = (nx, ny, nz)``, ``dtype`` a NumPy type name."""
     if dims is None or dtype is None:
         raise VolumeFileError(f"{path}: raw data needs dims=(nx, ny, nz) and dtype= (e.g. 'uint16')")
@@ -195,7 +203,7 @@ def _load_raw(path: Path, dims=None, dtype=None, byte_order: str = "little", hea
         raise VolumeFileError(f"{path}: {size} bytes, expected {expected} for {nx}x{ny}x{nz} {kind.name} "
                               f"samples after {int(header_bytes)} header bytes")
     values = np.fromfile(path, dtype=kind, count=nx * ny * nz, offset=int(header_bytes)).reshape(nz, ny, nx)
-    return Volume(values.astype(kind.newbyteorder("="), copy=False), spacing=spacing, offset=offset, source=str(path))
+    return Volume(values.astype(kind.newbyteorder("="), copy=False), source=str(path), **_given(spacing, offset))
 
 
 def _from_affine(path: Path, data: np.ndarray, affine: np.ndarray) -> Volume:

@@ -34,7 +34,9 @@ def _param_error(shape_id: str, message: str) -> ValueError:
 
 
 #: Loader options a scene may give with ``filename`` (see :mod:`mitsuba_trilinear.loaders`).
-_LOADER_OPTIONS = {"key": str, "volume": int, "dims": str, "dtype": str, "byte_order": str, "header_bytes": int}
+_LOADER_OPTIONS = {"key": str, "volume": int, "dims": str, "dtype": str, "byte_order": str, "header_bytes": int,
+                   "spacing": lambda v: tuple(float(x) for x in v) if hasattr(v, "__len__") else float(v),
+                   "offset": lambda v: tuple(float(x) for x in v)}
 
 
 # Volumes handed to scene dicts as ``data`` (see scene.load_dict), by reference token.
@@ -118,6 +120,11 @@ class TrilinearShape(mi.Mesh):
          - |string| Volume file (``.npy``, ``.npz``, ``.raw``, ``.vol``,
            ``.nii``, ``.nii.gz``, ``.dcm``) or DICOM series folder, resolved
            like other scene files. Give this or ``data``.
+       * - spacing, offset
+         - |vector| or |float|, |point| With ``filename`` for files that
+           record no placement (``.npy``, ``.npz``, raw): sample spacing and
+           the position of sample ``[0, 0, 0]``; given, they make
+           ``placement`` default to ``volume``.
        * - key, volume, dims, dtype, byte_order, header_bytes
          - |string|, |int| Loader options with ``filename``: the ``.npz``
            array, the 4-D NIfTI volume, and for raw files ``dims`` ("nx, ny,
@@ -137,7 +144,8 @@ class TrilinearShape(mi.Mesh):
            own coordinates: the NIfTI affine or DICOM patient coordinates in
            millimetres, spacing and orientation included). Default:
            ``volume`` for files and data sets that record a placement (NIfTI,
-           DICOM) and for Volume objects, ``unit`` otherwise.
+           DICOM), files given ``spacing`` or ``offset``, and Volume
+           objects; ``unit`` otherwise.
        * - to_world
          - |transform| Places the object space in the scene.
        * - clip_point, clip_normal

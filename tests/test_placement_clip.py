@@ -209,3 +209,21 @@ def test_parallel_shape_construction_still_shares(tmp_path):
         assert len({id(s.isosurface.volume) for s in shapes}) == 1
         assert len({s.isosurface.grid.values.index for s in shapes}) == 1
         del shapes
+
+
+def test_raw_file_with_spacing_in_xml_is_placed(tmp_path, rng):
+    """Anisotropic spacing for a raw file from the scene: the shape sits in its coordinates."""
+    vol = mt.data.blobs("cube", 20)
+    vol.values.astype("<f4").tofile(tmp_path / "b.raw")
+    xml = f"""<scene version="3.0.0"><shape type="trilinear">
+        <string name="filename" value="{tmp_path / 'b.raw'}"/><string name="dims" value="20 20 20"/>
+        <string name="dtype" value="float32"/><vector name="spacing" value="0.5, 1.0, 2.0"/>
+        <point name="offset" value="3, 0, -1"/><float name="iso" value="0.3"/></shape></scene>"""
+    (shape,) = mt.shape.iso_shapes(mt.scene.load_string(xml))
+    assert shape.placement == "volume"
+    box = shape.bbox()
+    np.testing.assert_allclose([box.min, box.max], [[3, 0, -1], [3 + 9.5, 19, -1 + 38]], atol=1e-5)
+    o, d = _rays(rng, 300, np.array([7.75, 9.5, 18.0]), 30.0, 0.2)
+    want = mt.Isosurface(vol.values, 0.3, spacing=(0.5, 1.0, 2.0), offset=(3, 0, -1)).intersect(o, d).t
+    assert np.isfinite(want).sum() > 50
+    np.testing.assert_allclose(_shape_hits(shape, o, d), want, atol=1e-3)
