@@ -15,25 +15,12 @@ SCENE = """<scene version="3.0.0">
 
 
 def _two_series(folder):
-    pydicom = pytest.importorskip("pydicom")
-    from pydicom.dataset import FileMetaDataset
-    from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
+    from test_volume import _ct_slice  # the DICOM writer of the loader tests
 
     folder.mkdir()
+    pixels = np.zeros((4, 4), np.int16)
     for k, series in enumerate(["1.2.3", "1.2.3", "4.5.6"]):
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID, meta.MediaStorageSOPInstanceUID = CTImageStorage, generate_uid()
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds = pydicom.Dataset()
-        ds.file_meta = meta
-        ds.SOPClassUID, ds.SOPInstanceUID, ds.SeriesInstanceUID = CTImageStorage, meta.MediaStorageSOPInstanceUID, series
-        ds.Rows = ds.Columns = 4
-        ds.PixelSpacing, ds.ImageOrientationPatient = [1, 1], [1, 0, 0, 0, 1, 0]
-        ds.ImagePositionPatient = [0, 0, float(k)]
-        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
-        ds.PixelData = np.zeros((4, 4), "<i2").tobytes()
-        ds.save_as(str(folder / f"s{k}.dcm"), enforce_file_format=True)
+        _ct_slice(folder / f"s{k}.dcm", float(k), pixels, series=series)
 
 
 @pytest.fixture
