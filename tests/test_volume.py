@@ -365,19 +365,28 @@ def test_nifti_files_shipped_with_nibabel():
     np.testing.assert_allclose(tilted.values, np.asarray(img.dataobj[..., 0]).transpose(2, 1, 0))
 
 
-def _ct_slice(path, z, pixels, series="1.2.3.4", orientation=(1, 0, 0, 0, 1, 0), position=None):
+def _dicom_dataset(sop_class, series):
+    """An empty CT dataset of ``sop_class`` in ``series``, with its file meta information."""
     pydicom = pytest.importorskip("pydicom")
     from pydicom.dataset import FileMetaDataset
-    from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
     meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = CTImageStorage
+    meta.MediaStorageSOPClassUID = sop_class
     meta.MediaStorageSOPInstanceUID = generate_uid()
     meta.TransferSyntaxUID = ExplicitVRLittleEndian
     ds = pydicom.Dataset()
     ds.file_meta = meta
-    ds.SOPClassUID, ds.SOPInstanceUID = CTImageStorage, meta.MediaStorageSOPInstanceUID
+    ds.SOPClassUID, ds.SOPInstanceUID = sop_class, meta.MediaStorageSOPInstanceUID
     ds.SeriesInstanceUID, ds.Modality = series, "CT"
+    return ds
+
+
+def _ct_slice(path, z, pixels, series="1.2.3.4", orientation=(1, 0, 0, 0, 1, 0), position=None):
+    pytest.importorskip("pydicom")
+    from pydicom.uid import CTImageStorage
+
+    ds = _dicom_dataset(CTImageStorage, series)
     ds.Rows, ds.Columns = pixels.shape
     ds.PixelSpacing = [0.6, 0.8]  # between rows, between columns
     ds.ImageOrientationPatient = list(orientation)
@@ -452,9 +461,9 @@ def _enhanced_ct(path, stored, positions, slopes, intercepts, orientation=(1, 0,
     """An Enhanced CT file: frames ``stored[f]`` at ``positions[f]``, rescaled per frame, with
     orientation and pixel measures shared (or orientation per frame)."""
     pydicom = pytest.importorskip("pydicom")
-    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.dataset import Dataset
     from pydicom.sequence import Sequence
-    from pydicom.uid import EnhancedCTImageStorage, ExplicitVRLittleEndian, generate_uid
+    from pydicom.uid import EnhancedCTImageStorage
 
     def item(**attrs):
         ds = Dataset()
@@ -462,14 +471,7 @@ def _enhanced_ct(path, stored, positions, slopes, intercepts, orientation=(1, 0,
             setattr(ds, name, value)
         return Sequence([ds])
 
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = EnhancedCTImageStorage
-    meta.MediaStorageSOPInstanceUID = generate_uid()
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds = pydicom.Dataset()
-    ds.file_meta = meta
-    ds.SOPClassUID, ds.SOPInstanceUID = EnhancedCTImageStorage, meta.MediaStorageSOPInstanceUID
-    ds.SeriesInstanceUID, ds.Modality = "1.2.3.5", "CT"
+    ds = _dicom_dataset(EnhancedCTImageStorage, "1.2.3.5")
     ds.NumberOfFrames, (ds.Rows, ds.Columns) = len(stored), stored.shape[1:]
     ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
     ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
