@@ -137,7 +137,7 @@ class Isosurface:
         self.options = {**self.solver.options, "normals": normals, "macrocell": int(macrocell)}
         brick = self.options["macrocell"]
         self._iso = validate_iso(iso)
-        shared = _shared_samples(self.volume)
+        shared = self._shared = _shared_samples(self.volume)
         self._centre = shared.centre
         self._finite_range = shared.finite_range
         gradients = shared.gradients() if self.options["normals"] == "smooth" else None
@@ -312,8 +312,9 @@ class _SharedSamples:
         return self._gradients
 
 
-# One entry per live Volume object (Volumes compare by identity).
-_SHARED: "weakref.WeakKeyDictionary[Volume, _SharedSamples]" = weakref.WeakKeyDictionary()
+# One entry per live Volume object (Volumes compare by identity), held weakly:
+# the device copy lives as long as an Isosurface uses it.
+_SHARED: "weakref.WeakKeyDictionary[Volume, weakref.ref[_SharedSamples]]" = weakref.WeakKeyDictionary()
 
 
 # Mitsuba builds shapes in parallel, and a thread waiting for a drjit kernel
@@ -323,11 +324,16 @@ _SHARING = threading.Lock()
 
 
 def _shared_samples(volume: Volume) -> _SharedSamples:
-    shared = _SHARED.get(volume)
+    ref = _SHARED.get(volume)
+    shared = ref() if ref is not None else None
     if shared is None:
         made = _SharedSamples(volume)
         with _SHARING:
-            shared = _SHARED.setdefault(volume, made)
+            ref = _SHARED.get(volume)
+            shared = ref() if ref is not None else None
+            if shared is None:
+                shared = made
+                _SHARED[volume] = weakref.ref(made)
     return shared
 
 

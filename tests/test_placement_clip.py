@@ -227,3 +227,19 @@ def test_raw_file_with_spacing_in_xml_is_placed(tmp_path, rng):
     want = mt.Isosurface(vol.values, 0.3, spacing=(0.5, 1.0, 2.0), offset=(3, 0, -1)).intersect(o, d).t
     assert np.isfinite(want).sum() > 50
     np.testing.assert_allclose(_shape_hits(shape, o, d), want, atol=1e-3)
+
+
+def test_device_copy_lives_as_long_as_an_isosurface_uses_it():
+    import gc
+
+    from mitsuba_trilinear import isosurface
+
+    vol = mt.data.blobs("cube", 12)
+    a = mt.Isosurface(vol, 0.3)
+    shared = isosurface._SHARED[vol]()
+    assert shared is a._shared
+    del a, shared
+    gc.collect()
+    assert isosurface._SHARED[vol]() is None  # the Volume lives on, its device copy does not
+    b = mt.Isosurface(vol, 0.3)
+    assert isosurface._SHARED[vol]() is b._shared
