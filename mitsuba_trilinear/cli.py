@@ -179,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="a smaller suite (a few minutes)")
     bench.add_argument("--perf", action="store_true",
                        help="speed only: ours vs sdfgrid vs a marching-cubes mesh, iso changes, a render (perf.json, perf.md)")
+    bench.add_argument("--tet", action="store_true",
+                       help="tetrahedral meshes: our walk vs a marching-tetrahedra mesh through Embree (tet.json, tet.md)")
     bench.add_argument("--sizes", type=_sizes, metavar="N,M", help="--perf: blob grid sizes (default 64,128,256,512)")
     bench.add_argument("--no-render", action="store_true", help="--perf: leave out the render comparison")
     bench.add_argument("--no-ct", action="store_true", help="--perf: leave out the CT volume")
@@ -427,8 +429,12 @@ def _bench(args) -> int:
     _select_variant(args.variant)
     from .bench import run as bench_run
 
+    if args.perf and args.tet:
+        raise CliError("--perf and --tet: choose one")
     if args.perf:
         return _bench_perf(args, out)
+    if args.tet:
+        return _bench_tet(args, out)
     for flag in ("sizes", "no_render", "no_ct"):
         if getattr(args, flag):
             raise CliError(f"--{flag.replace('_', '-')}: only with --perf")
@@ -467,6 +473,18 @@ def _bench_perf(args, out: Path) -> int:
         _say("note", note)
     print(perf.perf_markdown(results))
     print(f"wrote perf.json and perf.md into {out} ({results['settings']['elapsed_s']:.0f} s)")
+    return 0
+
+
+def _bench_tet(args, out: Path) -> int:
+    from .bench import tet
+
+    for flag in ("volumes", "methods", "baselines", "families", "rays", "camera_rays", "sizes"):
+        if getattr(args, flag) is not None:
+            raise CliError(f"--{flag.replace('_', '-')}: not used with --tet")
+    results = tet.run_tet(out, quick=args.quick, rounds=args.rounds, seed=args.seed)
+    print(tet.tet_markdown(results))
+    print(f"wrote tet.json and tet.md into {out} ({results['settings']['elapsed_s']:.0f} s)")
     return 0
 
 

@@ -52,13 +52,20 @@ def blobs(arrangement: str = "cube", n: int = 64, sharpness: float = 8.0) -> Vol
     sharpness : float
         Exponent scale (1 / length^2); larger gives smaller, more separate blobs.
     """
+    x, y, z = _grid(n)
+    return _placed(blob_function(arrangement, np.stack([x, y, z], axis=-1), sharpness), n)
+
+
+def blob_function(arrangement: str, points, sharpness: float = 8.0) -> np.ndarray:
+    """The blob field of :func:`blobs` at ``points`` (``(..., 3)`` array of x, y, z): for
+    scattered samples and tetrahedral meshes."""
     if arrangement not in BLOB_CENTRES:
         raise ValueError(f"arrangement: expected one of {sorted(BLOB_CENTRES)}, got {arrangement!r}")
-    x, y, z = _grid(n)
-    f = np.zeros_like(x)
-    for cx, cy, cz in BLOB_CENTRES[arrangement]:
-        f += np.exp(-sharpness * ((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2))
-    return _placed(f, n)
+    p = np.asarray(points, dtype=np.float64)
+    f = np.zeros(p.shape[:-1])
+    for c in BLOB_CENTRES[arrangement]:
+        f += np.exp(-sharpness * np.sum((p - np.asarray(c)) ** 2, axis=-1))
+    return f
 
 
 def marschner_lobb(n: int = 41, f_m: float = 6.0, alpha: float = 0.25) -> Volume:

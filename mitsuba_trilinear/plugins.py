@@ -25,6 +25,8 @@ def register_all() -> None:
     global _seen_variant
     shape = _fresh(".shape")
     mi.register_shape("trilinear", lambda props: shape.TrilinearShape(props))
+    tet_shape = _fresh(".tet_shape")
+    mi.register_shape("tetrahedral", lambda props: tet_shape.TetrahedralShape(props))
     integrators = _fresh(".integrators")
     integrators.register_all(_fresh)
     _seen_variant = mi.variant()

@@ -42,7 +42,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .shape import iso_shapes, volume_reference
+from .shape import iso_shapes, object_reference
 from .volume import Volume
 
 if TYPE_CHECKING:
@@ -64,6 +64,9 @@ _PYTHON_INTEGRATORS = frozenset(
 _CONTAINERS = frozenset({"shapegroup"})
 
 SHAPE_TYPE = "trilinear"
+TET_SHAPE_TYPE = "tetrahedral"
+#: Shape plugins that only this package's integrators can see.
+ISO_SHAPE_TYPES = frozenset({SHAPE_TYPE, TET_SHAPE_TYPE})
 
 
 class IntegratorSubstitution(UserWarning):
@@ -188,7 +191,7 @@ def _includes(root: ET.Element, values: Mapping[str, str], folder: Path, resolve
 
 def _scan_xml(root, values, folder, resolver_dirs, seen) -> tuple[bool, list[tuple[str, Path]]]:
     """Does the tree (with its includes) hold trilinear shapes? Integrators found in includes."""
-    has_iso = any(_type_of(el, values) == SHAPE_TYPE for el in root.iter("shape"))
+    has_iso = any(_type_of(el, values) in ISO_SHAPE_TYPES for el in root.iter("shape"))
     included_integrators: list[tuple[str, Path]] = []
     for inc in _includes(root, values, folder, resolver_dirs):
         key = inc.resolve()
@@ -493,7 +496,7 @@ def _dict_has_iso(d: Mapping) -> bool:
             continue
         if isinstance(value, Mapping):
             kind = value.get("type")
-            if kind == SHAPE_TYPE:
+            if kind in ISO_SHAPE_TYPES:
                 return True
             if kind in _CONTAINERS and _dict_has_iso(value):
                 return True
@@ -521,9 +524,28 @@ def _convert_shape_data(d: Mapping) -> dict:
         elif kind == SHAPE_TYPE and isinstance(data, Volume):
             # Properties cannot hold Python objects: pass a reference the shape resolves
             out[key] = {k: v for k, v in value.items() if k != "data"}
-            out[key]["volume_ref"] = volume_reference(data)
+            out[key]["volume_ref"] = object_reference(data)
+        elif kind == TET_SHAPE_TYPE:
+            out[key] = _tet_mesh_reference(value)
         elif kind in _CONTAINERS:
             out[key] = _convert_shape_data(value)
+    return out
+
+
+def _tet_mesh_reference(value: Mapping) -> dict:
+    """A tetrahedral shape entry whose ``mesh`` (a TetMesh) or ``points``/``tets``/``values``
+    arrays become a reference to one TetMesh."""
+    from .tetmesh import TetMesh, tet_mesh
+
+    out = dict(value)
+    if isinstance(value.get("mesh"), TetMesh):
+        out["mesh_ref"] = object_reference(out.pop("mesh"))
+    elif any(k in value for k in ("points", "tets")) and not isinstance(value.get("values"), str):
+        missing = [k for k in ("points", "tets", "values") if k not in value]
+        if missing:
+            raise ValueError(f"tetrahedral shape: give points, tets and values together (missing {', '.join(missing)})")
+        mesh = tet_mesh(out.pop("points"), out.pop("tets"), out.pop("values"))
+        out["mesh_ref"] = object_reference(mesh, hold=True)  # nothing else holds it
     return out
 
 
@@ -551,7 +573,7 @@ def rewrite_dict(d: Mapping) -> tuple[dict, bool]:
     """
     if not isinstance(d, Mapping):
         raise TypeError(f"scene: expected a dict, got {type(d).__name__}")
-    if d.get("type") == SHAPE_TYPE:  # a lone shape: no integrator to look at
+    if d.get("type") in ISO_SHAPE_TYPES:  # a lone shape: no integrator to look at
         return _convert_shape_data({"shape": d})["shape"], False
     if d.get("type") != "scene" or not _dict_has_iso(d):
         return dict(d), False

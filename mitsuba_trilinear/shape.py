@@ -39,25 +39,40 @@ _LOADER_OPTIONS = {"key": str, "volume": int, "dims": str, "dtype": str, "byte_o
                    "offset": lambda v: tuple(float(x) for x in v)}
 
 
-# Volumes handed to scene dicts as ``data`` (see scene.load_dict), by reference token.
-_VOLUME_REFS: "weakref.WeakValueDictionary[str, Volume]" = weakref.WeakValueDictionary()
+# Python objects (a Volume, a TetMesh) handed to scene dicts, by reference token:
+# Mitsuba properties cannot hold them (see scene.load_dict).
+_REFS: "weakref.WeakValueDictionary[str, object]" = weakref.WeakValueDictionary()
 
 
-def volume_reference(volume: Volume) -> str:
-    """A token for ``volume`` that a shape's ``volume_ref`` property resolves (while it lives)."""
-    token = f"volume-{id(volume):x}"
-    _VOLUME_REFS[token] = volume
+_HELD: dict[str, object] = {}  # objects made while rewriting a scene dict, until a shape takes them
+
+
+def object_reference(obj, hold: bool = False) -> str:
+    """A token for ``obj`` that a shape's ``*_ref`` property resolves while ``obj`` lives;
+    ``hold=True`` keeps ``obj`` alive until a shape has resolved the token."""
+    token = f"{type(obj).__name__}-{id(obj):x}"
+    _REFS[token] = obj
+    if hold:
+        _HELD[token] = obj
     return token
+
+
+def resolve_reference(props: mi.Properties, name: str, kind: type, describe: str):
+    """The live object of type ``kind`` that property ``name`` refers to, or raise."""
+    token = str(props[name])
+    obj = _REFS.get(token)
+    _HELD.pop(token, None)
+    if not isinstance(obj, kind):
+        raise ValueError(f"{describe}: '{name}' names no live {kind.__name__} (use mitsuba_trilinear.load_dict)")
+    return obj
 
 
 def _volume_from_props(props: mi.Properties, shape_id: str) -> tuple[Volume, bool]:
     """The shape's volume, and whether its placement is known (a file that records one,
     a named data set that has one, or a Volume object given as ``data``)."""
     if "volume_ref" in props:
-        volume = _VOLUME_REFS.get(str(props["volume_ref"]))
-        if volume is None or "data" in props:
-            raise _param_error(shape_id, "'volume_ref' names no live Volume (use mitsuba_trilinear.load_dict)")
-        if "filename" in props or "dataset" in props:
+        volume = resolve_reference(props, "volume_ref", Volume, f"trilinear shape {shape_id!r}")
+        if any(name in props for name in ("data", "filename", "dataset")):
             raise _param_error(shape_id, "give exactly one of 'filename', 'data' or 'dataset' (got several)")
         return volume, True
     sources = [name for name in ("filename", "data", "dataset") if name in props]
@@ -188,6 +203,8 @@ class TrilinearShape(mi.Mesh):
     (the :class:`Isosurface`).
     """
 
+    IS_ISOSURFACE = True  # found by iso_shapes(); intersected by the package's integrators
+
     def __init__(self, props: mi.Properties) -> None:
         shape_id = props.id() or "<unnamed>"
         for name in props.keys():
@@ -296,21 +313,28 @@ class TrilinearShape(mi.Mesh):
         # Gradients transform with the inverse transpose of grid -> world.
         n = dr.normalize(self._grid_to_world @ mi.Normal3f(grad)) * self._orientation
 
-        si = dr.zeros(mi.SurfaceInteraction3f)
-        si.t = dr.select(valid, hit.t, dr.inf)
-        si.p = self._grid_to_world @ mi.Vector3f(p_grid) + self._grid_corner
-        si.n = n
-        si.sh_frame = mi.Frame3f(n)
-        si.dp_du = si.sh_frame.s
-        si.dp_dv = si.sh_frame.t
-        si.wi = dr.select(valid, si.to_local(-dr.normalize(ray.d)), 0.0)
-        si.time = ray.time
-        si.wavelengths = ray.wavelengths
-        si.prim_index = dr.select(valid, hit.cell, 0)
-        si.shape = dr.select(valid, mi.ShapePtr(self), dr.zeros(mi.ShapePtr))
-        return si
+        p = self._grid_to_world @ mi.Vector3f(p_grid) + self._grid_corner
+        return surface_interaction(self, ray, hit.t, p, n, hit.cell, valid)
 
 
-def iso_shapes(scene: mi.Scene) -> list[TrilinearShape]:
-    """The trilinear shapes of ``scene``, as Python objects."""
-    return [s for s in scene.shapes() if isinstance(s, TrilinearShape)]
+def surface_interaction(shape: mi.Shape, ray: mi.Ray3f, t, p, n, prim_index, valid) -> mi.SurfaceInteraction3f:
+    """The interaction of an isosurface hit: position ``p``, unit normal ``n`` (world),
+    frames from the normal (isosurfaces have no UV parameterisation), ``shape``."""
+    si = dr.zeros(mi.SurfaceInteraction3f)
+    si.t = dr.select(valid, t, dr.inf)
+    si.p = p
+    si.n = n
+    si.sh_frame = mi.Frame3f(n)
+    si.dp_du = si.sh_frame.s
+    si.dp_dv = si.sh_frame.t
+    si.wi = dr.select(valid, si.to_local(-dr.normalize(ray.d)), 0.0)
+    si.time = ray.time
+    si.wavelengths = ray.wavelengths
+    si.prim_index = dr.select(valid, prim_index, 0)
+    si.shape = dr.select(valid, mi.ShapePtr(shape), dr.zeros(mi.ShapePtr))
+    return si
+
+
+def iso_shapes(scene: mi.Scene) -> list:
+    """The isosurface shapes of ``scene`` (``trilinear`` and ``tetrahedral``), as Python objects."""
+    return [s for s in scene.shapes() if getattr(s, "IS_ISOSURFACE", False)]

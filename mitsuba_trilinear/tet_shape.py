@@ -1,0 +1,146 @@
+"""Mitsuba adapter: the ``tetrahedral`` shape plugin.
+
+Like ``trilinear`` (see :mod:`mitsuba_trilinear.shape`): a mesh of 8 vertices
+at the corners of the mesh's bounding box with one degenerate face, so that
+the shape counts in the scene's bounds and Embree never hits it; the
+isosurface is intersected by :mod:`mitsuba_trilinear.tet_kernel` through the
+methods below, which the package's integrators call.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .isosurface import NORMALS
+from .shape import _INSIDE, resolve_reference, surface_interaction
+from .tetmesh import TetMesh, load_tet_mesh
+from .tetrahedral import TetIsosurface
+from .volume import validate_iso
+
+
+def _error(shape_id: str, message: str) -> ValueError:
+    return ValueError(f"tetrahedral shape {shape_id!r}: {message}")
+
+
+class TetrahedralShape(mi.Mesh):
+    """Tetrahedral-mesh isosurface (``tetrahedral``)
+    ----------------------------------------------
+
+    The surface where the piecewise-linear interpolant of values at the
+    vertices of a tetrahedral mesh crosses an iso value, ray traced directly.
+    Render it with ``iso_path``, ``iso_direct`` or ``iso_aov``, next to
+    ``trilinear`` and ordinary shapes.
+
+    .. list-table::
+       :widths: 20 80
+
+       * - filename
+         - |string| A mesh file meshio reads (``.vtu``, ``.vtk``, ``.msh``,
+           ...; extra ``tet``): its tetrahedral cells.
+       * - values
+         - |string| With ``filename``: the point-data array (default: the
+           only one).
+       * - mesh, points / tets / values
+         - Python (``mitsuba_trilinear.load_dict``): a
+           :class:`~mitsuba_trilinear.tetmesh.TetMesh`, or its three arrays.
+       * - iso
+         - |float| Iso value (required).
+       * - normals
+         - |string| ``analytic`` (the tetrahedron's constant gradient,
+           default) or ``smooth`` (barycentric interpolation of vertex
+           gradients).
+       * - inside
+         - |string| ``above`` (default) or ``below``: which side faces away
+           from the normal.
+       * - to_world
+         - |transform| Places the mesh (object space: the mesh's coordinates).
+       * - (nested bsdf)
+         - |bsdf| Material of the surface.
+
+    Python: ``shape.iso``, ``shape.set_iso(value)``, ``shape.isosurface``
+    (the :class:`~mitsuba_trilinear.tetrahedral.TetIsosurface`).
+    """
+
+    IS_ISOSURFACE = True  # found by iso_shapes(); intersected by the package's integrators
+
+    def __init__(self, props: mi.Properties) -> None:
+        shape_id = props.id() or "<unnamed>"
+        for name in props.keys():
+            if isinstance(props[name], mi.Emitter):
+                raise _error(shape_id, "cannot be an emitter (isosurfaces are not sampled as lights)")
+        has_file, has_ref = "filename" in props, "mesh_ref" in props
+        if has_file == has_ref:
+            raise _error(shape_id, "give exactly one of 'filename' or (from Python) a mesh / points, tets and values")
+        try:
+            if has_file:
+                values = str(props["values"]) if "values" in props else None
+                mesh = load_tet_mesh(str(mi.file_resolver().resolve(str(props["filename"]))), values=values)
+            else:
+                mesh = resolve_reference(props, "mesh_ref", TetMesh, f"tetrahedral shape {shape_id!r}")
+        except ValueError as exc:
+            raise _error(shape_id, str(exc)) from None
+        if "iso" not in props:
+            raise _error(shape_id, "parameter 'iso' is required")
+        iso = validate_iso(props["iso"], f"tetrahedral shape {shape_id!r} parameter 'iso'")
+        inside = str(props.get("inside", "above"))
+        if inside not in _INSIDE:
+            raise _error(shape_id, f"'inside' must be one of {', '.join(_INSIDE)}, got {inside!r}")
+        normals = str(props.get("normals", "analytic"))
+        if normals not in NORMALS:
+            raise _error(shape_id, f"'normals' must be one of {', '.join(NORMALS)}, got {normals!r}")
+        to_world = np.array(props.get("to_world", mi.ScalarTransform4f()).matrix, dtype=np.float64)
+
+        super().__init__("tetrahedral", 8, 1, props)
+        try:
+            self.isosurface = TetIsosurface(mesh, iso=iso, normals=normals)
+        except ValueError as exc:
+            raise _error(shape_id, str(exc)) from None
+        self.shape_id = shape_id
+        self.inside = inside
+        self._orientation = -1.0 if inside == "above" else 1.0  # normal = orientation * grad f
+        self._to_world = mi.Transform4f(to_world.astype(np.float32))
+        self._to_object = mi.Transform4f(np.linalg.inv(to_world).astype(np.float32))
+
+        lo, hi = mesh.points.min(axis=0), mesh.points.max(axis=0)
+        corners = [to_world @ np.array([(lo, hi)[x][0], (lo, hi)[y][1], (lo, hi)[z][2], 1.0])
+                   for z in (0, 1) for y in (0, 1) for x in (0, 1)]
+        params = mi.traverse(self)
+        params["vertex_positions"] = mi.Float(np.array([c[:3] for c in corners], dtype=np.float32).ravel())
+        params["faces"] = mi.UInt32([0, 0, 0])
+        params.update()
+
+    def to_string(self) -> str:
+        m = self.isosurface.mesh
+        return f"TetrahedralShape[id={self.shape_id!r}, tets={len(m.tets)}, iso={self.iso}, inside={self.inside}]"
+
+    @property
+    def iso(self) -> float:
+        return self.isosurface.iso
+
+    def set_iso(self, iso: float) -> None:
+        """Change the iso value; the next render of the scene shows it."""
+        self.isosurface.set_iso(validate_iso(iso, f"tetrahedral shape {self.shape_id!r} parameter 'iso'"))
+
+    # -- intersection (called by the package's integrators) ----------------
+    def _mesh_ray(self, ray: mi.Ray3f) -> tuple[mi.Point3f, mi.Vector3f]:
+        return self._to_object @ ray.o, self._to_object @ ray.d
+
+    def intersect_preliminary(self, ray: mi.Ray3f, active: mi.Bool = True):
+        """First crossing with ``0 <= t <= ray.maxt`` (``t`` in units of ``ray.d``; inf on a miss)."""
+        return self.isosurface.intersect_mesh(*self._mesh_ray(ray), 0.0, ray.maxt, active)
+
+    def ray_test(self, ray: mi.Ray3f, active: mi.Bool = True) -> mi.Bool:
+        """Does the ray cross the surface with ``0 <= t <= ray.maxt``?"""
+        return self.isosurface.intersect_mesh(*self._mesh_ray(ray), 0.0, ray.maxt, active, any_hit=True).is_valid()
+
+    def compute_interaction(self, ray: mi.Ray3f, hit, active: mi.Bool = True) -> mi.SurfaceInteraction3f:
+        """Surface interaction at ``hit``: position, oriented normal, frames, this shape."""
+        valid = mi.Bool(active) & hit.is_valid()
+        o, d = self._mesh_ray(ray)
+        grad = self.isosurface.gradient(o, d, hit, valid)
+        # gradients transform with the inverse transpose of object -> world
+        n = dr.normalize(self._to_world @ mi.Normal3f(grad)) * self._orientation
+        p = ray.o + dr.select(valid, hit.t, 0.0) * ray.d
+        return surface_interaction(self, ray, hit.t, p, n, hit.tet, valid)
