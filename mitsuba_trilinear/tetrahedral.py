@@ -51,6 +51,8 @@ class TetIsosurface:
         if normals not in NORMALS:
             raise ValueError(f"normals: expected one of {', '.join(NORMALS)}, got {normals!r}")
         self.normals = normals
+        self.method = "tet_walk"  # for image metadata, like Isosurface.method
+        self.options = {"normals": normals}
         mesh = self.mesh
         finite = mesh.values[np.isfinite(mesh.values)]
         if finite.size == 0:

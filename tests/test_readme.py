@@ -23,6 +23,8 @@ def test_readme_python_examples_run():
     hits, image = namespace["hits"], namespace["image"]
     assert np.isinf(hits.t[0]) and abs(hits.t[1] - 4.08) < 0.01 and hits.normal.shape == (2, 3)
     assert image.shape == (256, 256, 3) and float(np.array(image).mean()) > 0
+    ball = namespace["ball"]  # the tetrahedral example
+    assert abs(float(ball.intersect([[0.0, 0.0, 3.0]], [[0.0, 0.0, -1.0]]).t[0]) - 2.4) < 0.02
 
 
 def test_readme_commands_match_ci():
@@ -55,3 +57,9 @@ def test_readme_perf_tables_are_the_generated_ones():
         assert table in text, table.splitlines()[0]
     machine = next(line for line in perf.splitlines() if line.startswith("Machine: "))
     assert machine in text
+
+
+def test_readme_tet_table_is_the_generated_one():
+    """The README's tetrahedral table is copied from the committed ``bench --tet`` output."""
+    table = (README.parent / "docs" / "tet" / "tet.md").read_text().split("\n\n")[0].strip()
+    assert table.count("\n") >= 3 and table in README.read_text()

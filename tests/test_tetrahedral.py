@@ -197,3 +197,24 @@ def test_tetrahedral_shape_from_a_mesh_file_in_xml(tmp_path, rng):
     np.testing.assert_allclose(got, want, atol=1e-4)
     with pytest.raises(Exception, match="values"):  # two point-data arrays and none named
         mt.scene.load_string(xml.replace('<string name="values" value="r"/>', ""))
+
+
+def test_cube_grid_hits_equal_the_marching_tetrahedra_mesh(rng):
+    """The isosurface of the split grid is exactly the marching-tetrahedra mesh: the same rays
+    traced through that mesh by Embree hit where the walk does."""
+    from mitsuba_trilinear.bench.baselines import Baseline
+    from mitsuba_trilinear.tetmesh import marching_tetrahedra
+    from mitsuba_trilinear.tetrahedral import triangle_scene
+
+    blob = mt.data.blobs("tetrahedron", 20)
+    mesh = cube_grid_tets(blob.values, blob.spacing, blob.offset)
+    surf = TetIsosurface(mesh, iso=0.3)
+    o, d = _sphere_rays(rng, 3000, np.zeros(3), 3.0, 0.8)
+    ours = surf.intersect(o, d).t
+    verts, faces = marching_tetrahedra(mesh, 0.3)
+    ray, shift = Baseline.make_rays(o, d, 0.0, np.inf)
+    mt_t = Baseline.hit_t(triangle_scene(verts, faces).ray_intersect_preliminary(ray), shift)
+    same = np.isfinite(ours) == np.isfinite(mt_t)
+    assert same.mean() > 0.999 and np.isfinite(ours).sum() > 1000  # a ray may graze an edge of the mesh
+    both = np.isfinite(ours) & np.isfinite(mt_t)
+    np.testing.assert_allclose(ours[both], mt_t[both], atol=1e-4)
