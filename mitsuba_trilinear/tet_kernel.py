@@ -220,8 +220,9 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
         if querying:
             # Embree is not watertight at edges and vertices: query with a ray moved by a
             # tiny jitter (the walk then checks that its triangle is the right one)
+            # unbounded: an origin inside the active region is only recognised by the
+            # triangle it meets from behind, which may lie beyond tmax
             ray = mi.Ray3f(o + t_query * d + jitter_o, d)
-            ray.maxt = tmax - t_query
             pi = data.boundary.ray_intersect_preliminary(ray, coherent=False, active=querying)
             found = querying & pi.is_valid()
             code = dr.gather(mi.UInt32, data.face_tet, pi.prim_index, found)
@@ -232,6 +233,9 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
             hit = found & ~again
             from_behind = _faces_away(data, code, d, hit)
             t_face = t_query + pi.t
+            # entering beyond tmax: nothing in range
+            active[hit & ~from_behind & (t_face > tmax)] = False
+            hit &= active
             tet[hit] = mi.Int32(code >> 2)
             entry[hit] = code & 3
             fresh[hit] = True

@@ -218,3 +218,21 @@ def test_cube_grid_hits_equal_the_marching_tetrahedra_mesh(rng):
     assert same.mean() > 0.999 and np.isfinite(ours).sum() > 1000  # a ray may graze an edge of the mesh
     both = np.isfinite(ours) & np.isfinite(mt_t)
     np.testing.assert_allclose(ours[both], mt_t[both], atol=1e-4)
+
+
+def test_ray_ranges_and_nan_values_against_the_reference(scattered, rng):
+    """tmin/tmax windows (also ones that start inside the active region and end before
+    leaving it), and tetrahedra touching NaN values, which never produce hits."""
+    u = rng.normal(size=(600, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    o, d = 2 * u, rng.uniform(-0.3, 0.3, (600, 3)) - 2 * u
+    tmin = rng.uniform(0, 1.5, 600)
+    tmax = tmin + rng.uniform(0, 1.0, 600)
+    surf = TetIsosurface(scattered, iso=0.5)
+    want, _ = reference_first_hits(scattered, 0.5, o, d, tmin, tmax)
+    assert _agree(surf.intersect(o, d, tmin, tmax).t, want, 1e-4) > 100
+    values = scattered.values.copy()
+    values[rng.choice(values.size, 200, replace=False)] = np.nan
+    holes = tet_mesh(scattered.points, scattered.tets, values)
+    want, _ = reference_first_hits(holes, 0.5, o, d)
+    assert _agree(TetIsosurface(holes, iso=0.5).intersect(o, d).t, want, 1e-4) > 100
