@@ -65,6 +65,7 @@ _NONE = 0xFFFFFFFF
 # Directions of the symbolic perturbation (generic, so that no mesh edge lines up with them).
 _E1 = mi.ScalarVector3f(0.5870, 0.6914, 0.4212)
 _E2 = mi.ScalarVector3f(0.3129, -0.5917, 0.7430)
+_E2_E1 = dr.cross(_E2, _E1)
 
 #: Walk steps per ray before giving up (a safeguard against cycling at degenerate contacts).
 MAX_STEPS = 1 << 20
@@ -118,51 +119,57 @@ def _tet_step(data: TetData, o: mi.Point3f, d: mi.Vector3f, tet, entry, sigma, a
     # det[d + delta E2, A - eps E1, B - eps E1], consistent across tetrahedra too,
     # so that rays along faces, edges and through vertices cross each face or not.
     side, key = [], []
+    d_e1 = dr.cross(d, _E1)  # the perturbation terms as dot products with per-ray vectors
     for a, b in EDGES:
         lo_first = ids[a] < ids[b]
         p_lo = dr.select(lo_first, rel[a], rel[b])
         p_hi = dr.select(lo_first, rel[b], rel[a])
         edge = p_hi - p_lo
-        s0 = dr.dot(d, dr.cross(p_lo, p_hi))
-        s1 = -dr.dot(d, dr.cross(_E1, edge))
-        s2 = dr.dot(_E2, dr.cross(p_lo, p_hi))
-        s3 = -dr.dot(_E2, dr.cross(_E1, edge))
+        moment = dr.cross(p_lo, p_hi)
+        s0 = dr.dot(d, moment)
+        s1 = -dr.dot(edge, d_e1)  # -det[d, E1, edge]
+        s2 = dr.dot(_E2, moment)  # det[E2, A, B]
+        s3 = -dr.dot(edge, _E2_E1)  # -det[E2, E1, edge]
         k = dr.select(s0 != 0, s0, dr.select(s1 != 0, s1, dr.select(s2 != 0, s2, s3)))
         orient = dr.select(lo_first, sigma, -sigma)
         side.append(s0 * orient)
         key.append(k * orient)
     slope = dr.dot(mi.Vector3f(*(dr.gather(mi.Float, data.grads, 3 * tet + a, active) for a in range(3))), d)
 
-    def face(f):
-        """(pierced from inside, exact weights of the face's vertices) for face ``f``."""
-        k = [key[e] * sgn for e, sgn in FACE_EDGES[f]]  # a->b, b->c, c->a
-        s = [side[e] * sgn for e, sgn in FACE_EDGES[f]]
-        pierced = (k[0] > 0) & (k[1] > 0) & (k[2] > 0)
-        return pierced, (s[1], s[2], s[0])  # weight of a: side b->c, of b: c->a, of c: a->b
-
-    def point_on(f, w):
-        """t and field value where the ray meets face ``f``; None-like (nan) if the ray lies in it."""
-        a, b, c = FACES[f]
-        total = w[0] + w[1] + w[2]
-        p = (rel[a] * w[0] + rel[b] * w[1] + rel[c] * w[2]) / total
-        value = (vals[a] * w[0] + vals[b] * w[1] + vals[c] * w[2]) / total
-        return dr.dot(p, d) / dr.squared_norm(d), value, total != 0
-
+    # the exit face: the first pierced from inside that is not the entry; the entry face
+    # must be pierced from outside (else Embree's triangle was not the ray's)
     exit_face = mi.UInt32(4)
-    t_exit, f_exit, exit_ok = mi.Float(dr.inf), mi.Float(0.0), mi.Bool(False)
-    t_entry, f_entry, entry_ok = mi.Float(dr.inf), mi.Float(0.0), mi.Bool(False)
+    entry_ok = mi.Bool(False)
     for f in range(4):
-        pierced, w = face(f)
-        k = [key[e] * sgn for e, sgn in FACE_EDGES[f]]
+        k = [key[e] * sgn for e, sgn in FACE_EDGES[f]]  # sides a->b, b->c, c->a
+        pierced = (k[0] > 0) & (k[1] > 0) & (k[2] > 0)
+        exit_face = dr.select(pierced & (entry != f) & (exit_face == 4), f, exit_face)
         entry_ok = dr.select(entry == f, (k[0] < 0) & (k[1] < 0) & (k[2] < 0), entry_ok)
-        t_f, v_f, ok = point_on(f, w)  # the entry face's weights all have the other sign: same point
-        take = pierced & (entry != f) & (exit_face == 4)
-        exit_face = dr.select(take, f, exit_face)
-        t_exit = dr.select(take, t_f, t_exit)
-        f_exit = dr.select(take, v_f, f_exit)
-        exit_ok = dr.select(take, ok, exit_ok)
-        t_entry = dr.select(entry == f, t_f, t_entry)
-        f_entry = dr.select(entry == f, v_f, f_entry)
+
+    def point_on(face):
+        """t and field value where the ray meets ``face`` (exact barycentric weights from the
+        sides), and whether the weights are usable (not so when the ray lies in the face)."""
+        corner = [[rel[v] for v in FACES[f]] for f in range(4)]
+        value = [[vals[v] for v in FACES[f]] for f in range(4)]
+        weight = [[side[e] * sgn for e, sgn in FACE_EDGES[f]] for f in range(4)]
+        pick = [[None] * 3 for _ in range(3)]
+        for slot in range(3):
+            # weight of a: side b->c, of b: c->a, of c: a->b
+            w = weight[3][(slot + 1) % 3]
+            p, v = corner[3][slot], value[3][slot]
+            for f in (2, 1, 0):
+                take = face == f
+                w = dr.select(take, weight[f][(slot + 1) % 3], w)
+                p = dr.select(take, corner[f][slot], p)
+                v = dr.select(take, value[f][slot], v)
+            pick[slot] = (w, p, v)
+        total = pick[0][0] + pick[1][0] + pick[2][0]
+        q = (pick[0][1] * pick[0][0] + pick[1][1] * pick[1][0] + pick[2][1] * pick[2][0]) / total
+        f_q = (pick[0][2] * pick[0][0] + pick[1][2] * pick[1][0] + pick[2][2] * pick[2][0]) / total
+        return dr.dot(q, d) / dr.squared_norm(d), f_q, total != 0
+
+    t_exit, f_exit, exit_ok = point_on(exit_face)
+    t_entry, f_entry, _ = point_on(entry)  # all its weights have the other sign: the same point
     return exit_face, t_exit, f_exit, exit_ok, t_entry, f_entry, entry_ok, slope
 
 
