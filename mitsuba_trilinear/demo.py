@@ -360,7 +360,8 @@ def write_contact_sheet(path: str | os.PathLike, pngs: Sequence[tuple[str, float
 
 
 def write_scene_data(folder: str | os.PathLike, n: int = GRID_SIZE) -> list[Path]:
-    """Write ``blobs_<arrangement>.npy`` for each arrangement into ``folder`` (atomically)."""
+    """Write ``blobs_<arrangement>.npy`` for each arrangement into ``folder`` (atomically),
+    and ``blobs_scattered.vtu`` (see :func:`scattered_blobs`; needs meshio and scipy)."""
     from .output import atomic_path
 
     written = []
@@ -370,7 +371,30 @@ def write_scene_data(folder: str | os.PathLike, n: int = GRID_SIZE) -> list[Path
             with open(tmp, "wb") as f:
                 np.save(f, blob_volume(arrangement, n), allow_pickle=False)
         written.append(target)
+    import meshio
+
+    mesh = scattered_blobs()
+    target = Path(folder) / "blobs_scattered.vtu"
+    with atomic_path(target) as tmp:
+        meshio.write(str(tmp), meshio.Mesh(mesh.points, [("tetra", mesh.tets)], point_data={"f": mesh.values}),
+                     file_format="vtu")
+    written.append(target)
     return written
+
+
+#: Samples of the tetrahedral scene's mesh (random points plus the box corners).
+SCATTERED_POINTS = 3000
+
+
+def scattered_blobs(seed: int = 5):
+    """The mesh of ``scenes/tet_blobs.xml``: the tetrahedron blob function at random points of
+    ``[-1, 1]^3`` and the box corners, Delaunay-tetrahedralised (a TetMesh)."""
+    from .tetmesh import from_scattered
+
+    rng = np.random.default_rng(seed)
+    corners = np.array([[x, y, z] for z in (-1, 1) for y in (-1, 1) for x in (-1, 1)], dtype=float)
+    points = np.vstack([corners, rng.uniform(-1, 1, (SCATTERED_POINTS, 3))])
+    return from_scattered(points, data.blob_function("tetrahedron", points))
 
 
 def demo_jobs(isos: dict | None = None) -> list[tuple[str, float]]:

@@ -362,9 +362,34 @@ def test_paper_scene_checks_arguments():
 
 def test_write_scene_data(tmp_path):
     paths = demo.write_scene_data(tmp_path, n=8)
-    assert sorted(p.name for p in paths) == ["blobs_cube.npy", "blobs_tetrahedron.npy"]
+    assert sorted(p.name for p in paths) == ["blobs_cube.npy", "blobs_scattered.vtu", "blobs_tetrahedron.npy"]
     np.testing.assert_array_equal(np.load(paths[0]), data.blobs("cube", 8).values)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in paths)  # no temp files
+
+
+def test_committed_tet_mesh_equals_generator():
+    from mitsuba_trilinear.tetmesh import load_tet_mesh
+
+    committed = load_tet_mesh(SCENES / "data" / "blobs_scattered.vtu", values="f")
+    fresh = demo.scattered_blobs()
+    np.testing.assert_array_equal(committed.points, fresh.points)
+    np.testing.assert_array_equal(committed.tets, fresh.tets)
+    np.testing.assert_array_equal(committed.values, fresh.values)
+
+
+def test_tet_scene_renders_its_isosurface(tmp_path):
+    """scenes/tet_blobs.xml at 16x16: the tetrahedral surface covers the middle of the image
+    (iso_aov's cell channel), and is gone with the iso value above every sample."""
+    from mitsuba_trilinear.scene import load_file_with
+
+    scene = load_file_with(SCENES / "tet_blobs.xml", {"spp": 1}, film_size=(16, 16), aovs=["cell"])
+    (shape,) = mt.shape.iso_shapes(scene)
+    assert type(shape).__name__ == "TetrahedralShape"
+    cell = np.array(mt.render(scene, spp=1))[..., -1]
+    assert (cell[6:10, 6:10] >= 0).all()
+    with pytest.warns(mt.volume.EmptySurfaceWarning):
+        shape.set_iso(10.0)
+    assert (np.array(mt.render(scene, spp=1))[..., -1] < 0).all()
 
 
 # --------------------------------------------------------------------------
