@@ -371,8 +371,10 @@ def write_scene_data(folder: str | os.PathLike, n: int = GRID_SIZE) -> list[Path
             with open(tmp, "wb") as f:
                 np.save(f, blob_volume(arrangement, n), allow_pickle=False)
         written.append(target)
-    import meshio
-
+    try:
+        import meshio
+    except ImportError:
+        raise RuntimeError('writing blobs_scattered.vtu needs meshio: pip install "mitsuba-trilinear[tet]"') from None
     mesh = scattered_blobs()
     target = Path(folder) / "blobs_scattered.vtu"
     with atomic_path(target) as tmp:
