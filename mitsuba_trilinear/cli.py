@@ -1,7 +1,7 @@
 """The ``mitsuba-trilinear`` command.
 
 ``mitsuba-trilinear render SCENE.xml -o OUT.exr [--spp N] [-D name=value ...] [--iso [NAME=]VALUE ...] [--res W[xH]] [--aovs depth,position,normal,cell] [--allow-empty] [--keep-partial] [--quiet] [--seed S] [--exposure EV] [--variant V]``
-    Render a Mitsuba XML scene (with ``trilinear`` shapes) to OUT.exr (float32
+    Render a Mitsuba XML scene (with ``trilinear`` / ``tetrahedral`` shapes) to OUT.exr (float32
     RGB(A) and AOV channels, metadata: iso values, method, spp, passes, render
     time, versions) and a PNG preview OUT.png. The samples are rendered in
     equal passes (at least 16 when spp allows, with the ``independent``
@@ -20,13 +20,16 @@
     one asked for.
 
 ``mitsuba-trilinear demo --out DIR [--spp N] [--res N]``
-    Render the paper's blob scenes (built in, no data files) into DIR.
+    Render the paper's blob scenes (built in, no data files) into DIR, their
+    contact sheet, and the stent CT scan when visvis is installed.
 
 ``mitsuba-trilinear bench [--quick] --out DIR [--volumes A,B] [--methods M,M:opt=v] [--families F,G]``
     Speed against accuracy of the intersection methods and the sdfgrid /
     marching-cubes baselines: results.json, results.md,
     accuracy_vs_speed.png and failures.png in DIR (needs the ``bench``
-    extra).
+    extra). ``--perf``: speed only, ours vs sdfgrid vs a marching-cubes mesh
+    (perf.json, perf.md). ``--tet``: tetrahedral meshes, our walk vs a
+    marching-tetrahedra mesh (tet.json, tet.md).
 
 ``mitsuba-trilinear info FILE [--json]``
     Size, placement, value statistics and suggested iso values of a volume file.
