@@ -57,6 +57,12 @@ class Hits:
         """(N,) bool: which rays hit."""
         return np.isfinite(self.t)
 
+    @staticmethod
+    def empty() -> "Hits":
+        """The result for no rays."""
+        z = np.zeros((0, 3), np.float32)
+        return Hits(np.zeros(0, np.float32), z, np.zeros(0, np.int64), z.copy())
+
 
 def _rays(name: str, array) -> np.ndarray:
     a = np.asarray(array, dtype=np.float64)
@@ -67,6 +73,16 @@ def _rays(name: str, array) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name}: contains non-finite values")
     return a
+
+
+def validated_rays(origins, directions, tmin, tmax) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) origins and directions and (N,) tmin, tmax as float64, or ``ValueError`` naming the argument."""
+    o = _rays("origins", origins)
+    d = _rays("directions", directions)
+    if o.shape != d.shape:
+        raise ValueError(f"origins and directions: shapes differ, {o.shape} vs {d.shape}")
+    n = o.shape[0]
+    return o, d, _ray_bound("tmin", tmin, n, 0.0), _ray_bound("tmax", tmax, n, np.inf)
 
 
 def _ray_bound(name: str, value, n: int, default: float) -> np.ndarray:
@@ -243,16 +259,9 @@ class Isosurface:
         ``origins``/``directions`` are (N, 3) arrays; ``tmin``/``tmax`` numbers
         or (N,) arrays. Computation is in float32.
         """
-        o = _rays("origins", origins)
-        d = _rays("directions", directions)
-        if o.shape != d.shape:
-            raise ValueError(f"origins and directions: shapes differ, {o.shape} vs {d.shape}")
-        n = o.shape[0]
-        lo = _ray_bound("tmin", tmin, n, 0.0)
-        hi = _ray_bound("tmax", tmax, n, np.inf)
-        if n == 0:
-            z = np.zeros((0, 3), np.float32)
-            return Hits(np.zeros(0, np.float32), z, np.zeros(0, np.int64), z.copy())
+        o, d, lo, hi = validated_rays(origins, directions, tmin, tmax)
+        if o.shape[0] == 0:
+            return Hits.empty()
 
         # World -> grid: x_grid = L^-1 (x - offset); normals take L^-T (gradients are covectors).
         inv_linear = np.linalg.inv(self.volume.linear)

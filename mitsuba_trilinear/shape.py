@@ -107,6 +107,26 @@ def _volume_from_props(props: mi.Properties, shape_id: str) -> tuple[Volume, boo
     return Volume(array, source=f"trilinear shape {shape_id!r} parameter 'data'"), False
 
 
+def refuse_emitter(props: mi.Properties, describe: str) -> None:
+    for name in props.keys():
+        if isinstance(props[name], mi.Emitter):
+            raise ValueError(f"{describe}: cannot be an emitter (isosurfaces are not sampled as lights)")
+
+
+def surface_props(props: mi.Properties, describe: str) -> tuple[float, str, str]:
+    """The ``iso`` (required), ``inside`` and ``normals`` properties every isosurface shape has."""
+    if "iso" not in props:
+        raise ValueError(f"{describe}: parameter 'iso' is required")
+    iso = validate_iso(props["iso"], f"{describe} parameter 'iso'")
+    inside = str(props.get("inside", "above"))
+    if inside not in _INSIDE:
+        raise ValueError(f"{describe}: 'inside' must be one of {', '.join(_INSIDE)}, got {inside!r}")
+    normals = str(props.get("normals", "analytic"))
+    if normals not in NORMALS:
+        raise ValueError(f"{describe}: 'normals' must be one of {', '.join(NORMALS)}, got {normals!r}")
+    return iso, inside, normals
+
+
 def _clip_from_props(props: mi.Properties, shape_id: str) -> dict | None:
     """Cut regions given in object space: ``clip_point``/``clip_normal`` and ``clip_min``/``clip_max``."""
     given = {name: props[name] for name in ("clip_point", "clip_normal", "clip_min", "clip_max") if name in props}
@@ -207,23 +227,13 @@ class TrilinearShape(mi.Mesh):
 
     def __init__(self, props: mi.Properties) -> None:
         shape_id = props.id() or "<unnamed>"
-        for name in props.keys():
-            if isinstance(props[name], mi.Emitter):
-                raise _param_error(shape_id, "cannot be an emitter (isosurfaces are not sampled as lights)")
+        refuse_emitter(props, f"trilinear shape {shape_id!r}")
         volume, placed = _volume_from_props(props, shape_id)
         placement = str(props.get("placement", "volume" if placed else "unit"))
         if placement not in _PLACEMENTS:
             raise _param_error(shape_id, f"'placement' must be one of {', '.join(_PLACEMENTS)}, got {placement!r}")
         clip = _clip_from_props(props, shape_id)
-        if "iso" not in props:
-            raise _param_error(shape_id, "parameter 'iso' is required")
-        iso = validate_iso(props["iso"], f"trilinear shape {shape_id!r} parameter 'iso'")
-        inside = str(props.get("inside", "above"))
-        if inside not in _INSIDE:
-            raise _param_error(shape_id, f"'inside' must be one of {', '.join(_INSIDE)}, got {inside!r}")
-        normals = str(props.get("normals", "analytic"))
-        if normals not in NORMALS:
-            raise _param_error(shape_id, f"'normals' must be one of {', '.join(NORMALS)}, got {normals!r}")
+        iso, inside, normals = surface_props(props, f"trilinear shape {shape_id!r}")
         options = {"normals": normals}
         for name in sorted({opt for defaults in METHODS.values() for opt in defaults} | {"macrocell"}):
             if name in props:

@@ -13,8 +13,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .isosurface import NORMALS
-from .shape import _INSIDE, resolve_reference, surface_interaction
+from .shape import refuse_emitter, resolve_reference, surface_interaction, surface_props
 from .tetmesh import TetMesh, load_tet_mesh
 from .tetrahedral import TetIsosurface
 from .volume import validate_iso
@@ -67,9 +66,7 @@ class TetrahedralShape(mi.Mesh):
 
     def __init__(self, props: mi.Properties) -> None:
         shape_id = props.id() or "<unnamed>"
-        for name in props.keys():
-            if isinstance(props[name], mi.Emitter):
-                raise _error(shape_id, "cannot be an emitter (isosurfaces are not sampled as lights)")
+        refuse_emitter(props, f"tetrahedral shape {shape_id!r}")
         has_file, has_ref = "filename" in props, "mesh_ref" in props
         if has_file == has_ref:
             raise _error(shape_id, "give exactly one of 'filename' or (from Python) a mesh / points, tets and values")
@@ -81,15 +78,7 @@ class TetrahedralShape(mi.Mesh):
                 mesh = resolve_reference(props, "mesh_ref", TetMesh, f"tetrahedral shape {shape_id!r}")
         except ValueError as exc:
             raise _error(shape_id, str(exc)) from None
-        if "iso" not in props:
-            raise _error(shape_id, "parameter 'iso' is required")
-        iso = validate_iso(props["iso"], f"tetrahedral shape {shape_id!r} parameter 'iso'")
-        inside = str(props.get("inside", "above"))
-        if inside not in _INSIDE:
-            raise _error(shape_id, f"'inside' must be one of {', '.join(_INSIDE)}, got {inside!r}")
-        normals = str(props.get("normals", "analytic"))
-        if normals not in NORMALS:
-            raise _error(shape_id, f"'normals' must be one of {', '.join(NORMALS)}, got {normals!r}")
+        iso, inside, normals = surface_props(props, f"tetrahedral shape {shape_id!r}")
         to_world = np.array(props.get("to_world", mi.ScalarTransform4f()).matrix, dtype=np.float64)
 
         super().__init__("tetrahedral", 8, 1, props)

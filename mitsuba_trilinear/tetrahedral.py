@@ -12,7 +12,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import tet_kernel
-from .isosurface import NORMALS, Hits, _ray_bound, _rays
+from .isosurface import NORMALS, Hits, validated_rays
 from .tetmesh import TetMesh, tet_mesh
 from .volume import EmptySurfaceWarning, validate_iso
 
@@ -156,16 +156,9 @@ class TetIsosurface:
         Returns :class:`~mitsuba_trilinear.isosurface.Hits` with ``cell`` the
         hit tetrahedron and ``local`` its barycentric coordinates 1..3.
         """
-        o = _rays("origins", origins)
-        d = _rays("directions", directions)
-        if o.shape != d.shape:
-            raise ValueError(f"origins and directions: shapes differ, {o.shape} vs {d.shape}")
-        n = o.shape[0]
-        lo = _ray_bound("tmin", tmin, n, 0.0)
-        hi = _ray_bound("tmax", tmax, n, np.inf)
-        if n == 0:
-            z = np.zeros((0, 3), np.float32)
-            return Hits(np.zeros(0, np.float32), z, np.zeros(0, np.int64), z.copy())
+        o, d, lo, hi = validated_rays(origins, directions, tmin, tmax)
+        if o.shape[0] == 0:
+            return Hits.empty()
         o_mi = mi.Point3f(*(mi.Float(o[:, a].astype(np.float32)) for a in range(3)))
         d_mi = mi.Vector3f(*(mi.Float(d[:, a].astype(np.float32)) for a in range(3)))
         hit = self.intersect_mesh(o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)))
