@@ -90,7 +90,10 @@ class TetrahedralShape(mi.Mesh):
         self.inside = inside
         self._orientation = -1.0 if inside == "above" else 1.0  # normal = orientation * grad f
         self._to_world = mi.Transform4f(to_world.astype(np.float32))
-        self._to_object = mi.Transform4f(np.linalg.inv(to_world).astype(np.float32))
+        # world -> the kernel's local coordinates (mesh coordinates minus its origin), in double precision
+        to_local = np.eye(4)
+        to_local[:3, 3] = -self.isosurface.origin
+        self._to_local = mi.Transform4f((to_local @ np.linalg.inv(to_world)).astype(np.float32))
 
         lo, hi = mesh.points.min(axis=0), mesh.points.max(axis=0)
         corners = [to_world @ np.array([(lo, hi)[x][0], (lo, hi)[y][1], (lo, hi)[z][2], 1.0])
@@ -113,21 +116,21 @@ class TetrahedralShape(mi.Mesh):
         self.isosurface.set_iso(validate_iso(iso, f"tetrahedral shape {self.shape_id!r} parameter 'iso'"))
 
     # -- intersection (called by the package's integrators) ----------------
-    def _mesh_ray(self, ray: mi.Ray3f) -> tuple[mi.Point3f, mi.Vector3f]:
-        return self._to_object @ ray.o, self._to_object @ ray.d
+    def _local_ray(self, ray: mi.Ray3f) -> tuple[mi.Point3f, mi.Vector3f]:
+        return self._to_local @ ray.o, self._to_local @ ray.d
 
     def intersect_preliminary(self, ray: mi.Ray3f, active: mi.Bool = True):
         """First crossing with ``0 <= t <= ray.maxt`` (``t`` in units of ``ray.d``; inf on a miss)."""
-        return self.isosurface.intersect_mesh(*self._mesh_ray(ray), 0.0, ray.maxt, active)
+        return self.isosurface.intersect_local(*self._local_ray(ray), 0.0, ray.maxt, active)
 
     def ray_test(self, ray: mi.Ray3f, active: mi.Bool = True) -> mi.Bool:
         """Does the ray cross the surface with ``0 <= t <= ray.maxt``?"""
-        return self.isosurface.intersect_mesh(*self._mesh_ray(ray), 0.0, ray.maxt, active, any_hit=True).is_valid()
+        return self.isosurface.intersect_local(*self._local_ray(ray), 0.0, ray.maxt, active, any_hit=True).is_valid()
 
     def compute_interaction(self, ray: mi.Ray3f, hit, active: mi.Bool = True) -> mi.SurfaceInteraction3f:
         """Surface interaction at ``hit``: position, oriented normal, frames, this shape."""
         valid = mi.Bool(active) & hit.is_valid()
-        o, d = self._mesh_ray(ray)
+        o, d = self._local_ray(ray)
         grad = self.isosurface.gradient(o, d, hit, valid)
         # gradients transform with the inverse transpose of object -> world
         n = dr.normalize(self._to_world @ mi.Normal3f(grad)) * self._orientation

@@ -68,8 +68,11 @@ class TetIsosurface:
         self._tet_max = np.where(finite_tet, v32.max(axis=1), -np.inf)
         neighbors = np.where(mesh.neighbors >= 0, 4 * mesh.neighbors.astype(np.int64) + mesh.neighbor_face, -1)
         lo, hi = mesh.points.min(axis=0), mesh.points.max(axis=0)
+        #: The kernel works in local coordinates, mesh coordinates minus this point (the
+        #: bounding box centre), so that meshes far from the origin keep float32 precision.
+        self.origin = 0.5 * (lo + hi)
         self.data = tet_kernel.TetData(
-            points=mi.Float(mesh.points.astype(np.float32).ravel()),
+            points=mi.Float((mesh.points - self.origin).astype(np.float32).ravel()),
             values=mi.Float((mesh.values - self._centre).astype(np.float32)),
             iso=dr.opaque(mi.Float, 0.0, 1),
             tets=mi.UInt32(mesh.tets.astype(np.uint32).ravel()),
@@ -117,18 +120,19 @@ class TetIsosurface:
             return
         local = np.array(tet_kernel.FACES)[face]  # (F, 3) local vertex indices, outward
         triangles = np.take_along_axis(mesh.tets[owner], local, axis=1)
-        self.data.boundary = triangle_scene(mesh.points, triangles)
+        self.data.boundary = triangle_scene(mesh.points - self.origin, triangles)  # local coordinates
         self.data.face_tet = mi.UInt32((4 * owner + face).astype(np.uint32))
 
     # -- drjit level -------------------------------------------------------
-    def intersect_mesh(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True,
-                       any_hit: bool = False) -> tet_kernel.TetHit:
-        """Kernel call on rays in mesh coordinates (see :func:`tet_kernel.intersect_tets`)."""
+    def intersect_local(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True,
+                        any_hit: bool = False) -> tet_kernel.TetHit:
+        """Kernel call on rays in local coordinates, mesh coordinates minus :attr:`origin`
+        (see :func:`tet_kernel.intersect_tets`); ``t`` is the same as in mesh coordinates."""
         return tet_kernel.intersect_tets(self.data, mi.Point3f(o), mi.Vector3f(d), mi.Float(tmin), mi.Float(tmax),
                                          mi.Bool(active), any_hit)
 
     def gradient(self, o: mi.Point3f, d: mi.Vector3f, hit: tet_kernel.TetHit, active=True) -> mi.Vector3f:
-        """Field gradient at ``hit`` (per the ``normals`` option), mesh coordinates."""
+        """Field gradient at ``hit`` of the local-coordinate ray ``o + t d`` (per the ``normals`` option)."""
         active = mi.Bool(active) & hit.is_valid()
         if self._vertex_gradients is None:
             return mi.Vector3f(*(dr.gather(mi.Float, self._tet_gradients, 3 * hit.tet + a, active) for a in range(3)))
@@ -141,7 +145,7 @@ class TetIsosurface:
         return g
 
     def barycentric(self, p: mi.Point3f, tet, active=True) -> list:
-        """Barycentric coordinates of ``p`` in tetrahedron ``tet`` (four weights)."""
+        """Barycentric coordinates of the local-coordinate point ``p`` in tetrahedron ``tet`` (four weights)."""
         ids = [dr.gather(mi.UInt32, self.data.tets, 4 * tet + k, active) for k in range(4)]
         q = [tet_kernel._point(self.data, ids[k], active) for k in range(4)]
         e1, e2, e3 = q[1] - q[0], q[2] - q[0], q[3] - q[0]
@@ -159,9 +163,10 @@ class TetIsosurface:
         o, d, lo, hi = validated_rays(origins, directions, tmin, tmax)
         if o.shape[0] == 0:
             return Hits.empty()
-        o_mi = mi.Point3f(*(mi.Float(o[:, a].astype(np.float32)) for a in range(3)))
+        local = (o - self.origin).astype(np.float32)  # in float64 first
+        o_mi = mi.Point3f(*(mi.Float(local[:, a]) for a in range(3)))
         d_mi = mi.Vector3f(*(mi.Float(d[:, a].astype(np.float32)) for a in range(3)))
-        hit = self.intersect_mesh(o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)))
+        hit = self.intersect_local(o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)))
         valid = hit.is_valid()
         g = self.gradient(o_mi, d_mi, hit, valid)
         normal = dr.select(valid, -dr.normalize(g), 0.0)

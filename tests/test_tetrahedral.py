@@ -236,3 +236,11 @@ def test_ray_ranges_and_nan_values_against_the_reference(scattered, rng):
     holes = tet_mesh(scattered.points, scattered.tets, values)
     want, _ = reference_first_hits(holes, 0.5, o, d)
     assert _agree(TetIsosurface(holes, iso=0.5).intersect(o, d).t, want, 1e-4) > 100
+
+
+@pytest.mark.parametrize("offset", [1e3, 1e5])
+def test_mesh_far_from_the_origin_keeps_its_precision(scattered, rng, offset):
+    far = tet_mesh(scattered.points + offset, scattered.tets, scattered.values)
+    o, d = _sphere_rays(rng, 300, np.full(3, offset), 3.0, 0.5)
+    want, _ = reference_first_hits(far, 0.6, o, d)
+    assert _agree(TetIsosurface(far, iso=0.6).intersect(o, d).t, want, 2e-6) > 150

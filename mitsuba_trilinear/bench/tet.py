@@ -99,13 +99,13 @@ def run_tet(out=None, quick: bool = False, rounds: int | None = None, seed: int 
         set_iso_mt = _median_s(lambda: _mt_scene(mesh, other), rounds)
 
         o, d = camera_rays(n_rays, rng)
-        o32, d32 = o.astype(np.float32), d.astype(np.float32)
+        o32, d32 = (o - ours.origin).astype(np.float32), d.astype(np.float32)
         o_mi = mi.Point3f(*(mi.Float(o32[:, a]) for a in range(3)))
         d_mi = mi.Vector3f(*(mi.Float(d32[:, a]) for a in range(3)))
         ray, shift = Baseline.make_rays(o, d, 0.0, np.inf)
 
         def trace_ours():
-            hit = ours.intersect_mesh(o_mi, d_mi, 0.0, dr.inf)
+            hit = ours.intersect_local(o_mi, d_mi, 0.0, dr.inf)
             dr.eval(hit.t)
             dr.sync_thread()
             return hit
