@@ -2,7 +2,7 @@
 
 Importing the package selects a JIT variant when none is set (``cuda_ad_rgb``
 with a GPU, else ``llvm_ad_rgb``), checks it, and registers the plugins
-``trilinear`` (shape), ``iso_path``, ``iso_direct`` and ``iso_aov``
+``trilinear`` and ``tetrahedral`` (shapes), ``iso_path``, ``iso_direct`` and ``iso_aov``
 (integrators). After switching variants with ``mi.set_variant``, call
 :func:`register` again.
 """
@@ -32,7 +32,7 @@ register()
 from . import data  # noqa: E402
 from .volume import Volume, load_volume  # noqa: E402
 from .isosurface import Hits, Isosurface, intersect_rays  # noqa: E402
-from .scene import load_dict, load_file, render, render_image  # noqa: E402
+from .scene import load_dict, load_file, load_string, render, render_image  # noqa: E402
 
 __all__ = [
     "Hits",
@@ -42,6 +42,7 @@ __all__ = [
     "intersect_rays",
     "load_dict",
     "load_file",
+    "load_string",
     "load_volume",
     "register",
     "render",

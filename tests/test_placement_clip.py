@@ -160,7 +160,7 @@ def test_shapes_of_one_file_share_one_copy(tmp_path, rng):
         <shape type="trilinear" id="other"><string name="filename" value="{tmp_path / 'v.npy'}"/>
             <float name="iso" value="0.6"/><integer name="macrocell" value="2"/></shape>
     </scene>"""
-    scene = mt.scene.load_string(xml)
+    scene = mt.load_string(xml)
     outer, inner, other = sorted(mt.shape.iso_shapes(scene), key=lambda s: ["outer", "inner", "other"].index(s.shape_id))
     assert outer.isosurface.volume is inner.isosurface.volume is other.isosurface.volume
     assert outer.isosurface.grid.values.index == inner.isosurface.grid.values.index == other.isosurface.grid.values.index
@@ -205,7 +205,7 @@ def test_parallel_shape_construction_still_shares(tmp_path):
     xml = f'<scene version="3.0.0">{shape * 4}</scene>'
     for _ in range(6):
         gc.collect()  # no Volume of the file survives from the previous round
-        shapes = mt.shape.iso_shapes(mt.scene.load_string(xml))
+        shapes = mt.shape.iso_shapes(mt.load_string(xml))
         assert len({id(s.isosurface.volume) for s in shapes}) == 1
         assert len({s.isosurface.grid.values.index for s in shapes}) == 1
         del shapes
@@ -219,7 +219,7 @@ def test_raw_file_with_spacing_in_xml_is_placed(tmp_path, rng):
         <string name="filename" value="{tmp_path / 'b.raw'}"/><string name="dims" value="20 20 20"/>
         <string name="dtype" value="float32"/><vector name="spacing" value="0.5, 1.0, 2.0"/>
         <point name="offset" value="3, 0, -1"/><float name="iso" value="0.3"/></shape></scene>"""
-    (shape,) = mt.shape.iso_shapes(mt.scene.load_string(xml))
+    (shape,) = mt.shape.iso_shapes(mt.load_string(xml))
     assert shape.placement == "volume"
     box = shape.bbox()
     np.testing.assert_allclose([box.min, box.max], [[3, 0, -1], [3 + 9.5, 19, -1 + 38]], atol=1e-5)
