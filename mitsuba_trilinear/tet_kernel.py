@@ -134,7 +134,12 @@ def _tet_step(data: TetData, o: mi.Point3f, d: mi.Vector3f, tet, entry, sigma, a
         orient = dr.select(lo_first, sigma, -sigma)
         side.append(s0 * orient)
         key.append(k * orient)
-    slope = dr.dot(mi.Vector3f(*(dr.gather(mi.Float, data.grads, 3 * tet + a, active) for a in range(3))), d)
+    grad = mi.Vector3f(*(dr.gather(mi.Float, data.grads, 3 * tet + a, active) for a in range(3)))
+    slope = dr.dot(grad, d)
+    # the tetrahedron's linear field along the ray, f = slope * t - lift: its root lift / slope
+    # does not depend on how well the ray meets the faces (a face nearly parallel to the
+    # ray makes its crossing point, and so the end values, ill-conditioned)
+    lift = dr.dot(grad, rel[0]) - vals[0]
 
     # the exit face: the first pierced from inside that is not the entry; the entry face
     # must be pierced from outside (else Embree's triangle was not the ray's)
@@ -170,7 +175,7 @@ def _tet_step(data: TetData, o: mi.Point3f, d: mi.Vector3f, tet, entry, sigma, a
 
     t_exit, f_exit, exit_ok = point_on(exit_face)
     t_entry, f_entry, _ = point_on(entry)  # all its weights have the other sign: the same point
-    return exit_face, t_exit, f_exit, exit_ok, t_entry, f_entry, entry_ok, slope
+    return exit_face, t_exit, f_exit, exit_ok, t_entry, f_entry, entry_ok, slope, lift
 
 
 def _crossing(t_a, f_a, t_b, f_b, lo, hi):
@@ -255,7 +260,7 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
         walking = active & (tet >= 0) & ~querying
         if walking:
             current = mi.UInt32(tet)
-            exit_face, t_x, f_x, exit_ok, t_e, f_e, entry_ok, slope = _tet_step(data, o, d, current, entry, sigma,
+            exit_face, t_x, f_x, exit_ok, t_e, f_e, entry_ok, slope, lift = _tet_step(data, o, d, current, entry, sigma,
                                                                                  walking)
             # Embree's triangle at an edge or vertex need not be the one the (perturbed)
             # ray enters by: then the ray is moved by a tiny jitter, which makes it
@@ -282,6 +287,12 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
             stuck = walking & (exit_face == 4)  # no face pierced (cannot happen with the perturbation)
             ok, root = _crossing(t_in, f_in, t_x, f_x, tmin, tmax)
             ok &= walking & ~stuck
+            # where the end values say there is a crossing, place it by the field itself,
+            # within the segment (and the ray's range)
+            direct = lift / slope
+            seg_lo = fmax(fmin(t_in, t_x), tmin)
+            seg_hi = fmin(fmax(t_in, t_x), tmax)
+            root = dr.select(dr.isfinite(direct), fmin(fmax(direct, seg_lo), seg_hi), root)
             forward = sigma > 0
             # forwards the first crossing ends the ray; backwards, the one nearest the origin is kept
             take = ok & (forward | (root < best_t))
