@@ -51,7 +51,7 @@ def test_scattered_samples_against_the_reference(scattered, rng, where):
         d = rng.normal(size=(n, 3))
     hits = surf.intersect(o, d)
     want, tet = reference_first_hits(scattered, 0.6, o, d)
-    assert _agree(hits.t, want, 1e-4) > 0.5 * n
+    assert _agree(hits.t, want, 1e-5) > 0.5 * n
     ok = np.isfinite(want)
     # the hit tetrahedron is the reference's unless the crossing lies on a shared face
     assert np.mean(hits.cell[ok] == tet[ok]) > 0.97
