@@ -209,8 +209,8 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
     if dr.hint(data.boundary is None, mode="scalar"):  # no active tetrahedron: nothing to hit
         return TetHit(dr.full(mi.Float, dr.inf, dr.width(active)), dr.zeros(mi.UInt32, dr.width(active)))
     nudge = 2.0**-20 * (data.extent * dr.rcp(dr.norm(d)))  # a step past a face met at its own point
-    # Embree is queried with the origin moved along E1, the first-order term of the
-    # walk's symbolic perturbation, so that its triangle is mostly the one the walk expects
+    # the query's jitter is along E1, the first-order term of the walk's symbolic
+    # perturbation, so that Embree's triangle is mostly the one the walk expects
     jitter_o = (data.extent * 2.0**-22) * _E1
 
     # ---------------- Loop state ----------------
@@ -230,10 +230,10 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
         # -- Stage 1: entry query against the active region's boundary --------
         querying = active & (tet < 0)
         if querying:
-            # Embree is not watertight at edges and vertices: query with a ray moved by a
-            # tiny jitter (the walk then checks that its triangle is the right one)
+            # Embree is not watertight at edges and vertices: the query ray is moved by a
+            # tiny jitter (the walk then checks that its triangle is the right one). It is
             # unbounded: an origin inside the active region is only recognised by the
-            # triangle it meets from behind, which may lie beyond tmax
+            # triangle it meets from behind, which may lie beyond tmax.
             ray = mi.Ray3f(o + t_query * d + jitter_o, d)
             pi = data.boundary.ray_intersect_preliminary(ray, coherent=False, active=querying)
             found = querying & pi.is_valid()
@@ -260,8 +260,8 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
         walking = active & (tet >= 0) & ~querying
         if walking:
             current = mi.UInt32(tet)
-            exit_face, t_x, f_x, exit_ok, t_e, f_e, entry_ok, slope, lift = _tet_step(data, o, d, current, entry, sigma,
-                                                                                 walking)
+            step = _tet_step(data, o, d, current, entry, sigma, walking)
+            exit_face, t_x, f_x, exit_ok, t_e, f_e, entry_ok, slope, lift = step
             # Embree's triangle at an edge or vertex need not be the one the (perturbed)
             # ray enters by: then the ray is moved by a tiny jitter, which makes it
             # generic, and traced again from the start
