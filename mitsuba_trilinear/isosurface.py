@@ -11,7 +11,6 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import threading
-import warnings
 import weakref
 
 import drjit as dr
@@ -19,7 +18,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import accel, clipping, kernel, layout, solvers
-from .volume import EmptySurfaceWarning, Volume, as_volume, validate_iso
+from .volume import Volume, as_volume, validate_iso, warn_if_empty
 
 #: Macrocell (brick) side in cells for empty-space skipping.
 DEFAULT_MACROCELL = 4
@@ -178,13 +177,7 @@ class Isosurface:
         self._update_acceleration()
 
     def _warn_if_empty(self) -> None:
-        lo, hi = self._finite_range
-        if lo == hi:
-            warnings.warn(f"{self.volume.source}: constant volume (every finite sample is {lo:g}): "
-                          "no isosurface", EmptySurfaceWarning, stacklevel=3)
-        elif not lo <= self._iso <= hi:
-            warnings.warn(f"{self.volume.source}: iso value {self._iso:g} is outside the data range "
-                          f"[{lo:g}, {hi:g}]: the surface is empty", EmptySurfaceWarning, stacklevel=3)
+        warn_if_empty(self.volume.source, self._finite_range, self._iso, stacklevel=3)
 
     def _kernel_iso(self, iso: float) -> float:
         """The iso value in the samples' precision, centred by the same arithmetic as

@@ -14,7 +14,7 @@ import numpy as np
 from . import tet_kernel
 from .isosurface import NORMALS, Hits, validated_rays
 from .tetmesh import TetMesh, tet_mesh
-from .volume import EmptySurfaceWarning, validate_iso
+from .volume import validate_iso, warn_if_empty
 
 
 class TetIsosurface:
@@ -81,7 +81,6 @@ class TetIsosurface:
             extent=float(np.linalg.norm(hi - lo)) or 1.0,
             grads=mi.Float(mesh.tet_gradients().astype(np.float32).ravel()),
         )
-        self._tet_gradients = self.data.grads
         self._vertex_gradients = None
         if normals == "smooth":
             self._vertex_gradients = mi.Float(mesh.vertex_gradients().astype(np.float32).ravel())
@@ -95,17 +94,7 @@ class TetIsosurface:
     def set_iso(self, iso: float) -> None:
         """Change the iso value: the active set and the boundary of the active region are rebuilt."""
         self._iso = validate_iso(iso)
-        lo, hi = self._range
-        if lo == hi:
-            import warnings
-
-            warnings.warn(f"{self.mesh.source}: constant values ({lo:g}): no isosurface", EmptySurfaceWarning,
-                          stacklevel=2)
-        elif not lo <= self._iso <= hi:
-            import warnings
-
-            warnings.warn(f"{self.mesh.source}: iso value {self._iso:g} is outside the data range [{lo:g}, {hi:g}]: "
-                          "the surface is empty", EmptySurfaceWarning, stacklevel=2)
+        warn_if_empty(self.mesh.source, self._range, self._iso, kind="mesh")
         iso_k = float(np.float32(self._iso - self._centre))
         self.data.iso = dr.opaque(mi.Float, iso_k, 1)
         active = (self._tet_min <= np.float32(iso_k)) & (self._tet_max >= np.float32(iso_k))
@@ -135,7 +124,7 @@ class TetIsosurface:
         """Field gradient at ``hit`` of the local-coordinate ray ``o + t d`` (per the ``normals`` option)."""
         active = mi.Bool(active) & hit.is_valid()
         if self._vertex_gradients is None:
-            return mi.Vector3f(*(dr.gather(mi.Float, self._tet_gradients, 3 * hit.tet + a, active) for a in range(3)))
+            return mi.Vector3f(*(dr.gather(mi.Float, self.data.grads, 3 * hit.tet + a, active) for a in range(3)))
         bary = self.barycentric(o + hit.t * d, hit.tet, active)
         ids = [dr.gather(mi.UInt32, self.data.tets, 4 * hit.tet + k, active) for k in range(4)]
         g = mi.Vector3f(0.0)

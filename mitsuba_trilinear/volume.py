@@ -11,6 +11,7 @@ every cell that touches one is treated as empty and never produces a hit.
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -80,6 +81,19 @@ def _orientation(value) -> tuple[tuple[float, ...], ...]:
 class EmptySurfaceWarning(UserWarning):
     """The iso value cannot produce a surface: it lies outside the range of the
     finite samples, or the volume is constant."""
+
+
+def warn_if_empty(source: str, value_range: tuple[float, float], iso: float, kind: str = "volume",
+                  stacklevel: int = 2) -> None:
+    """Raise :class:`EmptySurfaceWarning` if ``iso`` cannot give a surface for finite values in
+    ``value_range`` (constant data, or ``iso`` outside the range)."""
+    lo, hi = value_range
+    if lo == hi:
+        warnings.warn(f"{source}: constant {kind} (every finite sample is {lo:g}): no isosurface",
+                      EmptySurfaceWarning, stacklevel=stacklevel + 1)
+    elif not lo <= iso <= hi:
+        warnings.warn(f"{source}: iso value {iso:g} is outside the data range [{lo:g}, {hi:g}]: the surface is empty",
+                      EmptySurfaceWarning, stacklevel=stacklevel + 1)
 
 
 def validate_iso(iso, name: str = "iso") -> float:
