@@ -30,21 +30,42 @@ def register(variant: str | None = None) -> str:
 register()
 
 from . import data  # noqa: E402
-from .volume import Volume, load_volume  # noqa: E402
-from .isosurface import Hits, Isosurface, intersect_rays  # noqa: E402
+from .volume import EmptySurfaceWarning, Volume, load_volume  # noqa: E402
+from .hits import Hits  # noqa: E402
+from .grid.isosurface import Isosurface, intersect_rays  # noqa: E402
+from .io.volumes import VolumeFileError  # noqa: E402
+from .tet.mesh import TetMesh, TetMeshError, tet_mesh  # noqa: E402
+from .tet.build import cube_grid_tets, from_scattered  # noqa: E402
+from .tet.marching import marching_tetrahedra  # noqa: E402
+from .tet.isosurface import TetIsosurface  # noqa: E402
+from .io.meshes import TetMeshFileError, load_tet_mesh  # noqa: E402
+from .plugins.base import iso_shapes  # noqa: E402
 from .scene import load_dict, load_file, load_string, render, render_image  # noqa: E402
 
 __all__ = [
+    "EmptySurfaceWarning",
     "Hits",
     "Isosurface",
+    "TetIsosurface",
+    "TetMesh",
+    "TetMeshError",
+    "TetMeshFileError",
     "Volume",
+    "VolumeFileError",
     "VariantError",
+    "cube_grid_tets",
+    "data",
+    "from_scattered",
     "intersect_rays",
+    "iso_shapes",
     "load_dict",
     "load_file",
     "load_string",
+    "load_tet_mesh",
     "load_volume",
+    "marching_tetrahedra",
     "register",
     "render",
     "render_image",
+    "tet_mesh",
 ]

@@ -17,18 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
-
-def _as_triple(value, name: str, positive: bool) -> tuple[float, float, float]:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim == 0:
-        arr = np.repeat(arr, 3)
-    if arr.shape != (3,):
-        raise ValueError(f"{name}: expected 3 numbers (x, y, z), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: expected finite numbers, got {tuple(arr)}")
-    if positive and not np.all(arr > 0):
-        raise ValueError(f"{name}: expected positive numbers, got {tuple(arr)}")
-    return tuple(float(v) for v in arr)
+from .checks import as_triple
 
 
 def validate_values(values, source: str = "values") -> np.ndarray:
@@ -142,8 +131,8 @@ class Volume:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "values", validate_values(self.values, self.source))
-        object.__setattr__(self, "spacing", _as_triple(self.spacing, "spacing", True))
-        object.__setattr__(self, "offset", _as_triple(self.offset, "offset", False))
+        object.__setattr__(self, "spacing", as_triple(self.spacing, "spacing", True))
+        object.__setattr__(self, "offset", as_triple(self.offset, "offset", False))
         object.__setattr__(self, "orientation", _orientation(self.orientation))
         object.__setattr__(self, "placed", bool(self.placed))
 
@@ -185,9 +174,9 @@ class Volume:
 def load_volume(path: str | os.PathLike, **options) -> Volume:
     """Load a volume file; the format follows the file name's suffix.
 
-    See :mod:`mitsuba_trilinear.loaders` for the formats and their options.
+    See :mod:`mitsuba_trilinear.io.volumes` for the formats and their options.
     """
-    from .loaders import load
+    from .io.volumes import load
 
     return load(path, **options)
 

@@ -1,7 +1,7 @@
 <?xml version="1.0" encoding="utf-8"?>
 <!--
   Fig. 2: eight exponential blobs at the corners of a cube
-  (the same scene as mitsuba_trilinear.demo.paper_scene("cube", iso)).
+  (the same scene as mitsuba_trilinear.examples.demo.paper_scene("cube", iso)).
 
   The volume data/blobs_cube.npy (64^3 float32, [z, y, x]) is
   mitsuba_trilinear.data.blobs("cube", 64): it samples the blob function on

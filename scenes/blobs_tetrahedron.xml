@@ -1,7 +1,7 @@
 <?xml version="1.0" encoding="utf-8"?>
 <!--
   Fig. 3: four exponential blobs at the vertices of a regular tetrahedron
-  (the same scene as mitsuba_trilinear.demo.paper_scene("tetrahedron", iso)).
+  (the same scene as mitsuba_trilinear.examples.demo.paper_scene("tetrahedron", iso)).
 
   The volume data/blobs_tetrahedron.npy (64^3 float32, [z, y, x]) is
   mitsuba_trilinear.data.blobs("tetrahedron", 64): it samples the blob function on

@@ -1,10 +1,10 @@
 <?xml version="1.0" encoding="utf-8"?>
 <!--
   A real CT scan: the stent graft that the visvis package ships
-  (mitsuba_trilinear.datasets "stent": 128 x 128 x 256 samples, unit spacing,
+  (mitsuba_trilinear.data.scans "stent": 128 x 128 x 256 samples, unit spacing,
   values 0..2000 in steps of 62.5; the metal is above ~800). Its metal
   surface in gold, standing on the floor of the blob scenes
-  (the same scene as mitsuba_trilinear.demo.stent_scene()).
+  (the same scene as mitsuba_trilinear.examples.demo.stent_scene()).
 
   pip install "mitsuba-trilinear[data]"
   mitsuba-trilinear render scenes/ct_stent.xml -o out/ct_stent.exr

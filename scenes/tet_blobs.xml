@@ -1,7 +1,7 @@
 <?xml version="1.0" encoding="utf-8"?>
 <!--
   Section 5 of the paper: the four tetrahedron blobs from scattered samples. The mesh
-  data/blobs_scattered.vtu is mitsuba_trilinear.demo.scattered_blobs(): the blob function
+  data/blobs_scattered.vtu is mitsuba_trilinear.examples.demo.scattered_blobs(): the blob function
   at 3000 random points of [-1, 1]^3 and the box corners, Delaunay-tetrahedralised; the
   isosurface of its piecewise-linear interpolant is ray traced tetrahedron by tetrahedron.
   Needs meshio (pip install ".[tet]").

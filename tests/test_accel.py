@@ -1,4 +1,4 @@
-"""Acceleration data (mitsuba_trilinear.accel) against brute-force definitions."""
+"""Acceleration data (mitsuba_trilinear.grid.accel) against brute-force definitions."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
-from mitsuba_trilinear import accel, layout
+from mitsuba_trilinear.grid import accel, layout
 
 
 def _random_volume(rng, shape=(7, 9, 11), nan_fraction=0.02):

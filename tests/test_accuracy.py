@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from mitsuba_trilinear.reference import (
+from mitsuba_trilinear.grid.reference import (
     EPS32,
     f32,
     field_stats,

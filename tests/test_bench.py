@@ -7,7 +7,7 @@
   to a bad parameter (``march`` with step 4 on a thin sheet) misses hits
   where ``interval`` misses none;
 * one definition of near-tangent rays: the accuracy tests' exclusion equals
-  :func:`mitsuba_trilinear.reference.near_tangent`;
+  :func:`mitsuba_trilinear.grid.reference.near_tangent`;
 * the CLI reports bad arguments in one line and writes nothing;
 * the progress bar works with and without a terminal; the SSDF reader.
 """
@@ -26,7 +26,7 @@ pytest.importorskip("matplotlib")
 
 from mitsuba_trilinear import cli  # noqa: E402
 from mitsuba_trilinear.bench import metrics, rays, run as bench_run, volumes  # noqa: E402
-from mitsuba_trilinear.reference import iso32, near_tangent, reference_crossings  # noqa: E402
+from mitsuba_trilinear.grid.reference import iso32, near_tangent, reference_crossings  # noqa: E402
 
 FAMILIES = ["camera", "inside", "axis"]
 METHODS = ["interval:depth=14", "march:step=4"]
@@ -280,7 +280,7 @@ def test_progress_bar():
 
 
 def test_ssdf_reader(tmp_path):
-    from mitsuba_trilinear import datasets
+    from mitsuba_trilinear.data import scans as datasets
 
     rng = np.random.default_rng(0)
     vol = rng.integers(0, 255, size=(5, 4, 3), dtype=np.uint8)
@@ -301,7 +301,7 @@ def test_ssdf_reader(tmp_path):
 
 
 def test_stent_volume():
-    from mitsuba_trilinear import datasets
+    from mitsuba_trilinear.data import scans as datasets
 
     try:
         vol = datasets.stent()

@@ -15,7 +15,9 @@ import pytest
 mi = pytest.importorskip("mitsuba")
 mt = pytest.importorskip("mitsuba_trilinear")
 
-from mitsuba_trilinear import cli, data, demo, image  # noqa: E402
+from mitsuba_trilinear import cli, data  # noqa: E402
+from mitsuba_trilinear.examples import demo  # noqa: E402
+from mitsuba_trilinear.io import images as image  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "scenes"
@@ -167,7 +169,7 @@ def test_failures_print_one_line_and_leave_no_file(case, scene_dir, tmp_path, ca
 
 
 def test_failed_png_write_leaves_neither_file(scene_dir, tmp_path, capsys, monkeypatch):
-    from mitsuba_trilinear.output import atomic_path
+    from mitsuba_trilinear.io.atomic import atomic_path
 
     def broken_png(path, *args, **kwargs):  # fails half-way, like a full disk
         with atomic_path(path) as tmp:
@@ -214,7 +216,7 @@ def test_demo_writes_every_paper_image(tmp_path, capsys):
     assert rc == 0, stderr
     expected = [demo.output_stem(a, iso) for a in demo.ARRANGEMENTS for iso in data.BLOB_ISO_VALUES[a]]
     assert len(expected) == 6
-    from mitsuba_trilinear import datasets
+    from mitsuba_trilinear.data import scans as datasets
 
     scan = ["ct_stent.exr", "ct_stent.png"] if datasets.available("stent") else []
     assert _files(out) == sorted([f"{s}.exr" for s in expected] + [f"{s}.png" for s in expected]

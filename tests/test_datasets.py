@@ -1,4 +1,4 @@
-"""The data set registry: real scans that installable packages ship (mitsuba_trilinear.datasets)."""
+"""The data set registry: real scans that installable packages ship (mitsuba_trilinear.data.scans)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 pytest.importorskip("mitsuba")
 pytest.importorskip("mitsuba_trilinear")
 
-from mitsuba_trilinear import datasets  # noqa: E402
-from mitsuba_trilinear.info import suggest_iso_values  # noqa: E402
+from mitsuba_trilinear.data import scans as datasets  # noqa: E402
+from mitsuba_trilinear.cli.info import suggest_iso_values  # noqa: E402
 
 
 def _load_or_skip(name: str):

@@ -26,10 +26,10 @@ import pytest
 
 import mitsuba_trilinear as mt
 from mitsuba_trilinear import data
-from mitsuba_trilinear.integrators import common
-from mitsuba_trilinear.integrators.iso_aov import AOV_TYPES, parse_aovs
-from mitsuba_trilinear.shape import iso_shapes
-from mitsuba_trilinear.reference import reference_crossings
+from mitsuba_trilinear.plugins.integrators import common
+from mitsuba_trilinear.plugins.integrators.iso_aov import AOV_TYPES, parse_aovs
+from mitsuba_trilinear.plugins.base import iso_shapes
+from mitsuba_trilinear.grid.reference import reference_crossings
 
 T = mi.ScalarTransform4f
 

@@ -54,7 +54,7 @@ def test_outputs_and_schema(tiny):
 
 def test_secondary_rays_leave_the_surface(rng):
     import mitsuba_trilinear as mt
-    from mitsuba_trilinear.reference import to_grid, trilinear, trilinear_gradient
+    from mitsuba_trilinear.grid.reference import to_grid, trilinear, trilinear_gradient
 
     vol = perf.blob_volume(33)
     surf = mt.Isosurface(vol.values, vol.iso, spacing=vol.spacing, offset=vol.offset)

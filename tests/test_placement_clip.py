@@ -8,7 +8,7 @@ import pytest
 
 import mitsuba as mi
 import mitsuba_trilinear as mt
-from mitsuba_trilinear.reference import reference_crossings
+from mitsuba_trilinear.grid.reference import reference_crossings
 from mitsuba_trilinear.volume import EmptySurfaceWarning
 
 
@@ -113,7 +113,7 @@ def test_shape_placement_follows_the_file(tmp_path, rng):
     path, centre = _oblique_sphere(tmp_path)
     scene = mt.load_dict({"type": "scene", "s": {"type": "trilinear", "filename": str(path), "iso": 4.0},
                           "u": {"type": "trilinear", "filename": str(path), "iso": 4.0, "placement": "unit"}})
-    shapes = {s.shape_id: s for s in mt.shape.iso_shapes(scene)}
+    shapes = {s.shape_id: s for s in mt.iso_shapes(scene)}
     assert shapes["s"].placement == "volume" and shapes["u"].placement == "unit"
     o, d = _rays(rng, 400, centre, 12.0, spread=0.25)
     t = _shape_hits(shapes["s"], o, d)
@@ -135,7 +135,7 @@ def test_shape_cut_regions_in_object_space(rng):
         "type": "trilinear", "data": vol.values, "iso": 0.3,
         "clip_point": mi.ScalarPoint3f(*p_u), "clip_normal": mi.ScalarVector3f(*n_u),
         "clip_min": mi.ScalarPoint3f(*lo_u), "clip_max": mi.ScalarPoint3f(*hi_u)}})
-    (shape,) = mt.shape.iso_shapes(scene)
+    (shape,) = mt.iso_shapes(scene)
     o_u, d_u = _rays(rng, 2000, np.full(3, 0.5), 1.5)
     surf = mt.Isosurface(vol, 0.3)
     surf.set_clip(plane=(2 * p_u - 1, n_u), box=(2 * lo_u - 1, 2 * hi_u - 1))
@@ -161,7 +161,7 @@ def test_shapes_of_one_file_share_one_copy(tmp_path, rng):
             <float name="iso" value="0.6"/><integer name="macrocell" value="2"/></shape>
     </scene>"""
     scene = mt.load_string(xml)
-    outer, inner, other = sorted(mt.shape.iso_shapes(scene), key=lambda s: ["outer", "inner", "other"].index(s.shape_id))
+    outer, inner, other = sorted(mt.iso_shapes(scene), key=lambda s: ["outer", "inner", "other"].index(s.shape_id))
     assert outer.isosurface.volume is inner.isosurface.volume is other.isosurface.volume
     assert outer.isosurface.grid.values.index == inner.isosurface.grid.values.index == other.isosurface.grid.values.index
     assert not outer.isosurface.volume.values.flags.writeable
@@ -205,7 +205,7 @@ def test_parallel_shape_construction_still_shares(tmp_path):
     xml = f'<scene version="3.0.0">{shape * 4}</scene>'
     for _ in range(6):
         gc.collect()  # no Volume of the file survives from the previous round
-        shapes = mt.shape.iso_shapes(mt.load_string(xml))
+        shapes = mt.iso_shapes(mt.load_string(xml))
         assert len({id(s.isosurface.volume) for s in shapes}) == 1
         assert len({s.isosurface.grid.values.index for s in shapes}) == 1
         del shapes
@@ -219,7 +219,7 @@ def test_raw_file_with_spacing_in_xml_is_placed(tmp_path, rng):
         <string name="filename" value="{tmp_path / 'b.raw'}"/><string name="dims" value="20 20 20"/>
         <string name="dtype" value="float32"/><vector name="spacing" value="0.5, 1.0, 2.0"/>
         <point name="offset" value="3, 0, -1"/><float name="iso" value="0.3"/></shape></scene>"""
-    (shape,) = mt.shape.iso_shapes(mt.load_string(xml))
+    (shape,) = mt.iso_shapes(mt.load_string(xml))
     assert shape.placement == "volume"
     box = shape.bbox()
     np.testing.assert_allclose([box.min, box.max], [[3, 0, -1], [3 + 9.5, 19, -1 + 38]], atol=1e-5)
@@ -232,14 +232,14 @@ def test_raw_file_with_spacing_in_xml_is_placed(tmp_path, rng):
 def test_device_copy_lives_as_long_as_an_isosurface_uses_it():
     import gc
 
-    from mitsuba_trilinear import isosurface
+    from mitsuba_trilinear.grid import samples
 
     vol = mt.data.blobs("cube", 12)
     a = mt.Isosurface(vol, 0.3)
-    shared = isosurface._SHARED[vol]()
+    shared = samples._SHARED[vol]()
     assert shared is a._shared
     del a, shared
     gc.collect()
-    assert isosurface._SHARED[vol]() is None  # the Volume lives on, its device copy does not
+    assert samples._SHARED[vol]() is None  # the Volume lives on, its device copy does not
     b = mt.Isosurface(vol, 0.3)
-    assert isosurface._SHARED[vol]() is b._shared
+    assert samples._SHARED[vol]() is b._shared

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
-from mitsuba_trilinear import data, image, scene as scene_module
+from mitsuba_trilinear import data, scene as scene_module
+from mitsuba_trilinear.io import images as image
 from mitsuba_trilinear.scene import (
     MIN_PASSES,
     IsoIntegratorError,

@@ -12,10 +12,11 @@ import pytest
 mi = pytest.importorskip("mitsuba")
 mt = pytest.importorskip("mitsuba_trilinear")
 
-from mitsuba_trilinear import data, demo  # noqa: E402
+from mitsuba_trilinear import data  # noqa: E402
+from mitsuba_trilinear.examples import demo  # noqa: E402
 from mitsuba_trilinear import scene as msc  # noqa: E402
-from mitsuba_trilinear.image import film_channels  # noqa: E402
-from mitsuba_trilinear.shape import iso_shapes  # noqa: E402
+from mitsuba_trilinear.io.images import film_channels  # noqa: E402
+from mitsuba_trilinear.plugins.base import iso_shapes  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
@@ -368,7 +369,7 @@ def test_write_scene_data(tmp_path):
 
 
 def test_committed_tet_mesh_equals_generator():
-    from mitsuba_trilinear.tetmesh import load_tet_mesh
+    from mitsuba_trilinear.io.meshes import load_tet_mesh
 
     committed = load_tet_mesh(SCENES / "data" / "blobs_scattered.vtu", values="f")
     fresh = demo.scattered_blobs()
@@ -383,11 +384,11 @@ def test_tet_scene_renders_its_isosurface(tmp_path):
     from mitsuba_trilinear.scene import load_file_with
 
     scene = load_file_with(SCENES / "tet_blobs.xml", {"spp": 1}, film_size=(16, 16), aovs=["cell"])
-    (shape,) = mt.shape.iso_shapes(scene)
+    (shape,) = mt.iso_shapes(scene)
     assert type(shape).__name__ == "TetrahedralShape"
     cell = np.array(mt.render(scene, spp=1))[..., -1]
     assert (cell[6:10, 6:10] >= 0).all()
-    with pytest.warns(mt.volume.EmptySurfaceWarning):
+    with pytest.warns(mt.EmptySurfaceWarning):
         shape.set_iso(10.0)
     assert (np.array(mt.render(scene, spp=1))[..., -1] < 0).all()
 
@@ -405,7 +406,7 @@ REAL_SCENES = {
 
 
 def _need_datasets(*names: str) -> None:
-    from mitsuba_trilinear import datasets
+    from mitsuba_trilinear.data import scans as datasets
 
     for name in names:
         try:
@@ -416,7 +417,7 @@ def _need_datasets(*names: str) -> None:
 
 @pytest.mark.parametrize("stem", REAL_SCENES)
 def test_real_scan_scene_xml_names_its_data_sets_and_iso_values(stem):
-    from mitsuba_trilinear import datasets
+    from mitsuba_trilinear.data import scans as datasets
 
     root = ET.parse(SCENES / f"{stem}.xml").getroot()
     defaults = {el.get("name"): el.get("value") for el in root.iter("default")}
@@ -532,7 +533,7 @@ def test_contact_sheet_layout_and_labels():
 
 
 def test_demo_writes_contact_sheet_of_its_images(tmp_path):
-    from mitsuba_trilinear.image import read_png
+    from mitsuba_trilinear.io.images import read_png
 
     written = demo.run_demo(tmp_path, res=12, spp=1, scan=False)
     jobs = demo.demo_jobs()
@@ -555,7 +556,7 @@ def test_demo_writes_contact_sheet_of_its_images(tmp_path):
 
 def test_demo_renders_the_ct_scan(tmp_path):
     _need_datasets("stent")
-    from mitsuba_trilinear.image import read_exr, read_exr_header
+    from mitsuba_trilinear.io.images import read_exr, read_exr_header
 
     lines = []
     written = demo.run_demo(tmp_path, res=12, spp=1, jobs=[], report=lines.append)
@@ -567,7 +568,7 @@ def test_demo_renders_the_ct_scan(tmp_path):
 
 
 def test_demo_without_the_scan_package_says_what_to_install(tmp_path, monkeypatch):
-    from mitsuba_trilinear import datasets
+    from mitsuba_trilinear.data import scans as datasets
 
     monkeypatch.setattr(datasets, "_package_dir", lambda package: None)
     with pytest.warns(demo.DemoNote, match=r'stent CT scan is left out.*pip install "mitsuba-trilinear\[data\]"'):

@@ -9,8 +9,10 @@ import pytest
 
 import mitsuba_trilinear as mt
 from mitsuba_trilinear import data
-from mitsuba_trilinear.loaders import write_vol
-from mitsuba_trilinear.shape import TrilinearShape, iso_shapes
+from mitsuba_trilinear.io.volumes import write_vol
+from mitsuba_trilinear.plugins.base import iso_shapes
+from mitsuba_trilinear.plugins.trilinear import TrilinearShape
+
 
 
 def _to_world(vol: mt.Volume) -> mi.ScalarTransform4f:
@@ -148,7 +150,7 @@ def test_shape_errors(params, message):
 
 
 def test_set_iso_rerenders_without_reload_or_recompile():
-    from mitsuba_trilinear import demo
+    from mitsuba_trilinear.examples import demo
 
     scene = mt.load_dict(demo.paper_scene("cube", 0.6, res=32, spp=2))
     (shape,) = iso_shapes(scene)

@@ -22,7 +22,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from mitsuba_trilinear.reference import f32, near_tangent, reference_crossings, ulp32
+from mitsuba_trilinear.grid.reference import f32, near_tangent, reference_crossings, ulp32
 
 # ---------------------------------------------------------------------------
 # helpers
@@ -435,7 +435,7 @@ def test_trilinear_shape_far_from_the_origin(mt, blobs17):
     scene = mt.load_dict({"type": "scene", "vol": {
         "type": "trilinear", "data": v, "iso": iso,
         "to_world": mi.ScalarTransform4f().translate(list(offset)).scale(2.0)}})
-    (shape,) = mt.shape.iso_shapes(scene)
+    (shape,) = mt.iso_shapes(scene)
     ray = mi.Ray3f(mi.Point3f(*(mi.Float(o[:, a]) for a in range(3))),
                    mi.Vector3f(*(mi.Float(d[:, a]) for a in range(3))))
     t = np.array(shape.intersect_preliminary(ray).t, np.float64)

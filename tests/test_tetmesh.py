@@ -8,18 +8,12 @@ import sys
 import numpy as np
 import pytest
 
-from mitsuba_trilinear.loaders import VolumeFileError
-from mitsuba_trilinear.tetmesh import (
-    FACE_VERTICES,
-    TetMeshError,
-    cube_grid_tets,
-    from_scattered,
-    load_tet_mesh,
-    marching_tetrahedra,
-    radius_ratio,
-    reference_first_hits,
-    tet_mesh,
-)
+from mitsuba_trilinear.io.volumes import VolumeFileError
+from mitsuba_trilinear.tet.mesh import FACE_VERTICES, TetMeshError, tet_mesh
+from mitsuba_trilinear.tet.build import cube_grid_tets, from_scattered, radius_ratio
+from mitsuba_trilinear.io.meshes import load_tet_mesh
+from mitsuba_trilinear.tet.marching import marching_tetrahedra
+from mitsuba_trilinear.tet.reference import reference_first_hits
 
 UNIT_TET = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
 SPACING = (0.5, 0.75, 1.25)
@@ -148,7 +142,7 @@ def test_neighbours_are_symmetric_and_share_the_face(kind):
 
 
 def test_face_matching_without_packed_keys(monkeypatch):
-    import mitsuba_trilinear.tetmesh as tm
+    import mitsuba_trilinear.tet.mesh as tm
 
     vals = np.random.default_rng(13).random((3, 4, 5))
     packed = cube_grid_tets(vals)

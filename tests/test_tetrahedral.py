@@ -9,8 +9,10 @@ import pytest
 
 import mitsuba as mi
 import mitsuba_trilinear as mt
-from mitsuba_trilinear.tetmesh import cube_grid_tets, from_scattered, reference_first_hits, tet_mesh
-from mitsuba_trilinear.tetrahedral import TetIsosurface
+from mitsuba_trilinear.tet.build import cube_grid_tets, from_scattered
+from mitsuba_trilinear.tet.reference import reference_first_hits
+from mitsuba_trilinear.tet.mesh import tet_mesh
+from mitsuba_trilinear.tet.isosurface import TetIsosurface
 
 pytest.importorskip("scipy")
 
@@ -115,7 +117,7 @@ def test_set_iso_matches_a_fresh_surface_and_empty_cases(scattered, rng):
     surf = TetIsosurface(scattered, iso=0.6)
     surf.set_iso(0.35)
     np.testing.assert_array_equal(surf.intersect(o, d).t, TetIsosurface(scattered, iso=0.35).intersect(o, d).t)
-    with pytest.warns(mt.volume.EmptySurfaceWarning, match="outside the data range"):
+    with pytest.warns(mt.EmptySurfaceWarning, match="outside the data range"):
         surf.set_iso(5.0)
     assert not surf.intersect(o, d).hit.any()
     with pytest.raises(ValueError, match="no finite vertex values"):
@@ -157,7 +159,7 @@ def test_tetrahedral_shape_next_to_trilinear_and_mitsuba_shapes(scattered, rng):
     # both isosurfaces and the wall are seen; the isosurface pixels belong to two shapes
     assert (cell >= 0).mean() > 0.03 and (cell < 0).mean() > 0.2
     assert len(np.unique(shape_index[cell >= 0])) == 2
-    shapes = {s.shape_id: s for s in mt.shape.iso_shapes(scene)}
+    shapes = {s.shape_id: s for s in mt.iso_shapes(scene)}
     assert set(shapes) == {"tet", "tri"}
     o = np.c_[rng.uniform(-2, -0.4, 200), rng.uniform(-0.8, 0.8, 200), np.full(200, 5.0)]
     d = np.tile([0.0, 0.0, -1.0], (200, 1))
@@ -187,7 +189,7 @@ def test_tetrahedral_shape_from_a_mesh_file_in_xml(tmp_path, rng):
         <string name="filename" value="{tmp_path / 'ball.vtu'}"/><string name="values" value="r"/>
         <float name="iso" value="0.7"/><transform name="to_world"><translate value="0, 0, 1"/></transform>
     </shape></scene>"""
-    (shape,) = mt.shape.iso_shapes(mt.scene.load_string(xml))
+    (shape,) = mt.iso_shapes(mt.scene.load_string(xml))
     o = np.c_[rng.uniform(-0.4, 0.4, (100, 2)), np.full(100, 5.0)]
     d = np.tile([0.0, 0.0, -1.0], (100, 1))
     ray = mi.Ray3f(mi.Point3f(*(mi.Float(o[:, a].astype(np.float32)) for a in range(3))),
@@ -203,8 +205,8 @@ def test_cube_grid_hits_equal_the_marching_tetrahedra_mesh(rng):
     """The isosurface of the split grid is exactly the marching-tetrahedra mesh: the same rays
     traced through that mesh by Embree hit where the walk does."""
     from mitsuba_trilinear.bench.baselines import Baseline
-    from mitsuba_trilinear.tetmesh import marching_tetrahedra
-    from mitsuba_trilinear.tetrahedral import triangle_scene
+    from mitsuba_trilinear.tet.marching import marching_tetrahedra
+    from mitsuba_trilinear.tet.isosurface import triangle_scene
 
     blob = mt.data.blobs("tetrahedron", 20)
     mesh = cube_grid_tets(blob.values, blob.spacing, blob.offset)

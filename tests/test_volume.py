@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
-from mitsuba_trilinear.loaders import VolumeFileError, write_vol
+from mitsuba_trilinear.io.volumes import VolumeFileError, write_vol
 
 
 def _vol_bytes(nx, ny, nz, channels=1, version=3, encoding=1, magic=b"VOL", data=None):
@@ -329,7 +329,7 @@ def test_nifti_4d_and_errors(tmp_path, monkeypatch):
         mt.load_volume(single, volume=0)
     from pathlib import Path
 
-    from mitsuba_trilinear.loaders import _from_affine  # nibabel refuses to write such a file
+    from mitsuba_trilinear.io.volumes import _from_affine  # nibabel refuses to write such a file
 
     with pytest.raises(VolumeFileError, match="flat.nii: degenerate voxel-to-world affine"):
         _from_affine(Path("flat.nii"), data[..., 0], np.diag([1.0, 1.0, 0.0, 1.0]))

@@ -5,7 +5,7 @@
 * :mod:`.rays` - ray families (camera, axis-aligned, grazing, near-tangent,
   edges and corners, inside, far, unnormalised);
 * :mod:`.metrics` - missed / invented / wrong hits and |dt| against the
-  float64 reference (:mod:`mitsuba_trilinear.reference`);
+  float64 reference (:mod:`mitsuba_trilinear.grid.reference`);
 * :mod:`.baselines` - Mitsuba's ``sdfgrid`` and a marching-cubes mesh
   traced by Mitsuba/Embree, timed by the same harness;
 * :mod:`.run` - the harness: ``results.json``, ``results.md`` and two charts.

@@ -1,6 +1,6 @@
 """Accuracy of one method on one ray set against the float64 reference.
 
-The reference (:func:`mitsuba_trilinear.reference.reference_crossings`) is
+The reference (:func:`mitsuba_trilinear.grid.reference.reference_crossings`) is
 fed the float32-rounded rays, samples and iso value that the method sees.
 Per ray, with ``t_ref`` the reference's first crossing and ``t`` the method's:
 
@@ -14,7 +14,7 @@ Per ray, with ``t_ref`` the reference's first crossing and ``t`` the method's:
 * ``abs_f_median`` / ``abs_f_max``: ``|f - iso|`` of the trilinear
   interpolant, in float64, at the method's hit point, in data units.
 
-Rays within float32 noise of tangency (:func:`mitsuba_trilinear.reference.
+Rays within float32 noise of tangency (:func:`mitsuba_trilinear.grid.reference.
 near_tangent`, the definition the accuracy tests use) may legitimately go
 either way: they are left out of all the figures above and counted apart
 (``excluded``, and ``excluded_fn`` / ``excluded_fp`` / ``excluded_wrong``
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..reference import Reference, Tangency, cell_of_points, near_tangent, trilinear
+from ..grid.reference import Reference, Tangency, cell_of_points, near_tangent, trilinear
 
 #: |dt| above this many cells is a wrong root rather than an inaccurate one.
 WRONG_CELLS = 0.5

@@ -161,7 +161,8 @@ def _render_times(res: int, spp: int, n: int, rounds: int) -> dict:
     import drjit as dr
     import mitsuba as mi
 
-    from .. import data, demo
+    from .. import data
+    from ..examples import demo
 
     vol = data.blobs("cube", n)
     scene_dict = demo.paper_scene("cube", iso=BLOB_ISO, res=res, spp=spp, volume=vol.values)
@@ -325,7 +326,7 @@ def scaling(records: list) -> dict:
 
 
 def write_perf(out: Path, results: dict) -> list[Path]:
-    from ..output import atomic_write_bytes
+    from ..io.atomic import atomic_write_bytes
 
     out.mkdir(parents=True, exist_ok=True)
     text = json.dumps(_clean(results), indent=1, default=_json_default, allow_nan=False)

@@ -31,7 +31,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..reference import f32, reference_crossings, trilinear_gradient, iso32
+from ..grid.reference import f32, reference_crossings, trilinear_gradient, iso32
 
 
 def unit(v) -> np.ndarray:

@@ -36,7 +36,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..reference import iso32, near_tangent, reference_crossings
+from ..grid.reference import iso32, near_tangent, reference_crossings
 from . import baselines as _baselines
 from . import metrics, rays, volumes
 
@@ -89,7 +89,7 @@ def _fmt_param(v) -> str:
 
 def method_defaults() -> dict:
     """Available methods and their default options (from the package)."""
-    from .. import isosurface
+    from ..grid import isosurface
 
     methods = isosurface.METHODS
     if isinstance(methods, dict):
@@ -554,7 +554,7 @@ def _clean(o):
 
 
 def write_outputs(out: Path, results: dict, charts: bool = True) -> list[Path]:
-    from ..output import atomic_write, atomic_write_bytes
+    from ..io.atomic import atomic_write, atomic_write_bytes
 
     out.mkdir(parents=True, exist_ok=True)
     written = []

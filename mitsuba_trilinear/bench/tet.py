@@ -24,8 +24,10 @@ import mitsuba as mi
 import numpy as np
 
 from .. import data
-from ..tetmesh import cube_grid_tets, from_scattered, marching_tetrahedra, reference_first_hits
-from ..tetrahedral import TetIsosurface, triangle_scene
+from ..tet.build import cube_grid_tets, from_scattered
+from ..tet.marching import marching_tetrahedra
+from ..tet.reference import reference_first_hits
+from ..tet.isosurface import TetIsosurface, triangle_scene
 from .baselines import Baseline
 from .run import _clean, _json_default, machine_info
 
@@ -143,7 +145,7 @@ def run_tet(out=None, quick: bool = False, rounds: int | None = None, seed: int 
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        from ..output import atomic_write_bytes
+        from ..io.atomic import atomic_write_bytes
 
         atomic_write_bytes(out / "tet.json", json.dumps(_clean(results), indent=1, default=_json_default).encode())
         atomic_write_bytes(out / "tet.md", tet_markdown(results).encode())

@@ -35,7 +35,8 @@ from typing import Callable
 
 import numpy as np
 
-from .. import data, datasets
+from .. import data
+from ..data import scans
 
 
 @dataclass
@@ -138,8 +139,8 @@ def _random(seed: int, n: int = 8, signs: bool = False) -> np.ndarray:
 
 
 def _stent() -> BenchVolume:
-    vol = datasets.stent()
-    return _from_volume("ct_stent", vol, datasets.STENT_ISO,
+    vol = scans.stent()
+    return _from_volume("ct_stent", vol, scans.STENT_ISO,
                         "CT scan of a stent (visvis resource), 256x128x128, iso 800", "real")
 
 
@@ -206,7 +207,7 @@ QUICK = tuple(name for name, (_, quick) in _FACTORIES.items() if quick)
 
 
 def get(name: str) -> BenchVolume:
-    """Build one volume of the suite (raises datasets.DatasetUnavailable for missing data)."""
+    """Build one volume of the suite (raises scans.DatasetUnavailable for missing data)."""
     if name not in _FACTORIES:
         raise ValueError(f"unknown volume {name!r}; known: {', '.join(NAMES)}")
     return _FACTORIES[name][0]()
@@ -223,7 +224,7 @@ def suite(names=None, quick: bool = False, notes: list | None = None) -> list[Be
     for name in names:
         try:
             out.append(get(name))
-        except datasets.DatasetUnavailable as exc:
+        except scans.DatasetUnavailable as exc:
             if notes is not None:
                 notes.append(f"volume {name} skipped: {exc}")
     return out

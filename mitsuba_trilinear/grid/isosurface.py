@@ -1,98 +1,28 @@
 """Public Python API: an isosurface of a volume, intersected with numpy rays.
 
 :class:`Isosurface` owns the device-side grid and runs the same drjit kernel
-(:mod:`mitsuba_trilinear.kernel`) that the renderer uses; the numpy methods
+(:mod:`mitsuba_trilinear.grid.kernel`) that the renderer uses; the numpy methods
 are a thin wrapper that converts arrays and world coordinates.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Sequence
-
-import threading
-import weakref
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 from . import accel, clipping, kernel, layout, solvers
-from .volume import Volume, as_volume, validate_iso, warn_if_empty
+from ..hits import NORMALS, Hits, validated_rays
+from .samples import shared_samples
+from ..volume import Volume, as_volume, validate_iso, warn_if_empty
 
 #: Macrocell (brick) side in cells for empty-space skipping.
 DEFAULT_MACROCELL = 4
 
 #: Intersection methods selectable with ``method=`` and their default options.
 METHODS = {name: dict(defaults) for name, (_, defaults) in solvers.METHODS.items()}
-NORMALS = ("analytic", "smooth")
-
-
-@dataclass
-class Hits:
-    """Result of :meth:`Isosurface.intersect` for N rays.
-
-    Attributes
-    ----------
-    t : (N,) float32
-        Ray parameter of the first crossing (units of the given direction),
-        ``np.inf`` on a miss.
-    normal : (N, 3) float32
-        Unit world-space normal ``-grad f / |grad f|`` (pointing toward lower
-        values); zeros on a miss.
-    cell : (N,) int64
-        Flat index ``(k*(ny-1) + j)*(nx-1) + i`` of the hit cell, -1 on a miss.
-    local : (N, 3) float32
-        Hit coordinates inside the cell, in [0, 1]^3 (zeros on a miss).
-    """
-
-    t: np.ndarray
-    normal: np.ndarray
-    cell: np.ndarray
-    local: np.ndarray
-
-    @property
-    def hit(self) -> np.ndarray:
-        """(N,) bool: which rays hit."""
-        return np.isfinite(self.t)
-
-    @staticmethod
-    def empty() -> "Hits":
-        """The result for no rays."""
-        z = np.zeros((0, 3), np.float32)
-        return Hits(np.zeros(0, np.float32), z, np.zeros(0, np.int64), z.copy())
-
-
-def _rays(name: str, array) -> np.ndarray:
-    a = np.asarray(array, dtype=np.float64)
-    if a.ndim == 1 and a.shape == (3,):
-        a = a[None, :]
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"{name}: expected an array of shape (N, 3), got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name}: contains non-finite values")
-    return a
-
-
-def validated_rays(origins, directions, tmin, tmax) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 3) origins and directions and (N,) tmin, tmax as float64, or ``ValueError`` naming the argument."""
-    o = _rays("origins", origins)
-    d = _rays("directions", directions)
-    if o.shape != d.shape:
-        raise ValueError(f"origins and directions: shapes differ, {o.shape} vs {d.shape}")
-    n = o.shape[0]
-    return o, d, _ray_bound("tmin", tmin, n, 0.0), _ray_bound("tmax", tmax, n, np.inf)
-
-
-def _ray_bound(name: str, value, n: int, default: float) -> np.ndarray:
-    a = np.asarray(default if value is None else value, dtype=np.float64)
-    if a.ndim == 0:
-        a = np.full(n, float(a))
-    if a.shape != (n,):
-        raise ValueError(f"{name}: expected a number or an array of shape ({n},), got shape {a.shape}")
-    if np.any(np.isnan(a)):
-        raise ValueError(f"{name}: contains NaN")
-    return a
 
 
 class Isosurface:
@@ -110,7 +40,7 @@ class Isosurface:
     offset : (ox, oy, oz)
         World position of sample ``[0, 0, 0]``.
     method : str
-        Per-cell root finder (see :mod:`mitsuba_trilinear.solvers`):
+        Per-cell root finder (see :mod:`mitsuba_trilinear.grid.solvers`):
         ``"interval"`` (ours, default; options ``depth`` = maximum bisection
         depth per cell segment, default 14, and ``tol`` = stop below this
         sub-segment length in cells, default 0), ``"marmitt"`` and
@@ -152,7 +82,7 @@ class Isosurface:
         self.options = {**self.solver.options, "normals": normals, "macrocell": int(macrocell)}
         brick = self.options["macrocell"]
         self._iso = validate_iso(iso)
-        shared = self._shared = _shared_samples(self.volume)
+        shared = self._shared = shared_samples(self.volume)
         self._centre = shared.centre
         self._finite_range = shared.finite_range
         gradients = shared.gradients() if self.options["normals"] == "smooth" else None
@@ -275,68 +205,6 @@ class Isosurface:
             cell=np.where(valid_np, np.array(hit.cell).astype(np.int64), -1),
             local=np.array(hit.local).T.astype(np.float32),
         )
-
-
-class _SharedSamples:
-    """Device data of one Volume that every isosurface of it shares: the centred
-    float32 samples in blocked order, brick value ranges per brick size and
-    per-sample gradients (the latter two computed on first use)."""
-
-    def __init__(self, volume: Volume) -> None:
-        values = volume.values
-        finite = values[np.isfinite(values)]
-        if finite.size == 0:
-            raise ValueError(f"{volume.source}: no finite samples (all NaN or infinite)")
-        self.finite_range = (float(finite.min()), float(finite.max()))
-        # The kernel works on float32 samples centred on the data's mid-range:
-        # differences stay resolved even for values like 1e6 +- 1e-2, and a new
-        # iso value does not touch the samples.
-        self.centre = float(0.5 * (self.finite_range[0] + self.finite_range[1]))
-        centred = (values - values.dtype.type(self.centre)).astype(np.float32)
-        self.device_values = mi.Float(layout.blocked(centred))
-        self._volume = weakref.ref(volume)
-        self._ranges: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._gradients: mi.Float | None = None
-
-    def brick_ranges(self, brick: int) -> tuple[np.ndarray, np.ndarray]:
-        if brick not in self._ranges:
-            ranges = accel.brick_ranges(self.device_values, self._volume().resolution, brick)
-            with _SHARING:
-                self._ranges.setdefault(brick, ranges)
-        return self._ranges[brick]
-
-    def gradients(self) -> mi.Float:
-        if self._gradients is None:
-            gradients = mi.Float(accel.vertex_gradients(self._volume().values).ravel())
-            with _SHARING:
-                if self._gradients is None:
-                    self._gradients = gradients
-        return self._gradients
-
-
-# One entry per live Volume object (Volumes compare by identity), held weakly:
-# the device copy lives as long as an Isosurface uses it.
-_SHARED: "weakref.WeakKeyDictionary[Volume, weakref.ref[_SharedSamples]]" = weakref.WeakKeyDictionary()
-
-
-# Mitsuba builds shapes in parallel, and a thread waiting for a drjit kernel
-# may run another shape's constructor meanwhile: so nothing is computed while
-# the lock is held, and the first result stored is the one all share.
-_SHARING = threading.Lock()
-
-
-def _shared_samples(volume: Volume) -> _SharedSamples:
-    ref = _SHARED.get(volume)
-    shared = ref() if ref is not None else None
-    if shared is None:
-        made = _SharedSamples(volume)
-        with _SHARING:
-            ref = _SHARED.get(volume)
-            shared = ref() if ref is not None else None
-            if shared is None:
-                shared = made
-                _SHARED[volume] = weakref.ref(made)
-    return shared
 
 
 def _grid_gradient(grid, hit, active, normals: str) -> mi.Vector3f:

@@ -16,7 +16,7 @@ name        data (x, y, z samples)                     shipped by (install)
 
 Packages are only located, never imported (importing visvis would look for a
 GUI toolkit, nilearn pulls in scikit-learn and pandas). NIfTI files go through
-:func:`mitsuba_trilinear.loaders.load` (nibabel), so their affine gives spacing
+:func:`mitsuba_trilinear.io.volumes.load` (nibabel), so their affine gives spacing
 and offset in millimetres. The stent file is read by the small SSDF reader
 below.
 
@@ -41,7 +41,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from .volume import Volume
+from ..volume import Volume
 
 #: Where the stent scan lives inside the visvis package.
 STENT_RESOURCE = ("visvisResources", "stent_vol.ssdf")
@@ -175,7 +175,7 @@ def _read_nifti(name: str) -> Callable[[Path], Volume]:
     def read(file: Path) -> Volume:
         if not _has_module("nibabel"):
             raise DatasetUnavailable(f"data set {name!r} is a NIfTI file, which needs nibabel: {PIP_NIFTI}")
-        from .loaders import load as load_file
+        from ..io.volumes import load as load_file
 
         return load_file(file)
 

@@ -8,7 +8,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import common
-from ..shape import iso_shapes
+from ..base import iso_shapes
 
 #: AOV type -> channel suffixes, in output order.
 AOV_TYPES: dict[str, tuple[str, ...]] = {
@@ -133,6 +133,8 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
             'aovs': 'dd:depth,nn:sh_normal,cc:cell',
             'image': {'type': 'iso_path'}
     """
+
+    PLUGIN = "iso_aov"  # plugin name; also how the scene loader recognises the package's integrators
 
     def __init__(self, props: mi.Properties):
         super().__init__(props)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .volume import Volume
+from ..volume import Volume
 
 #: Histogram bins used for the iso suggestions.
 BINS = 256

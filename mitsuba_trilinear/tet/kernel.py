@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from .solvers import fmax, fmin
+from ..grid.solvers import fmax, fmin
 
 #: Faces opposite each local vertex, oriented outwards for a positively
 #: oriented tetrahedron (det[p1-p0, p2-p0, p3-p0] > 0).

@@ -1,4 +1,4 @@
-"""Per-cell root finders that plug into the traversal of :mod:`mitsuba_trilinear.kernel`.
+"""Per-cell root finders that plug into the traversal of :mod:`mitsuba_trilinear.grid.kernel`.
 
 The traversal hands each occupied cell to a solver as a :class:`Segment`:
 the cell's 8 corner values (minus iso), the segment's end points in cell

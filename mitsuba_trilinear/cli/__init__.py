@@ -212,7 +212,7 @@ def _sizes(text: str) -> list[int]:
 
 
 def _dims(text: str) -> tuple[int, int, int]:
-    from .loaders import parse_dims  # the scene XML's parser too
+    from ..io.volumes import parse_dims  # the scene XML's parser too
 
     try:
         return parse_dims(text)
@@ -316,7 +316,7 @@ def _held_warnings(category: type[Warning] | None) -> Iterator[list[str]]:
 
 def _apply_iso(scene, overrides: Sequence[tuple[str | None, float]]) -> list:
     """Set the ``--iso`` values in order; return the shapes that got one."""
-    from .shape import iso_shapes
+    from ..plugins.base import iso_shapes
 
     if not overrides:
         return []
@@ -339,9 +339,9 @@ def _load(args, scene_path: Path, params: dict):
     """Load the scene with the command's edits and iso values; refuse empty surfaces unless allowed."""
     import mitsuba as mi
 
-    from . import volume
-    from .scene import aov_spec, load_file_with
-    from .shape import iso_shapes
+    from .. import volume
+    from ..scene import aov_spec, load_file_with
+    from ..plugins.base import iso_shapes
 
     if args.aovs is not None:
         try:
@@ -380,7 +380,7 @@ def _render(args) -> int:
         raise CliError(f"{scene_path}: no such scene file")
     _select_variant(args.variant)
 
-    from .scene import ProgressBar, render_image
+    from ..scene import ProgressBar, render_image
 
     params = dict(args.defines)
     scene = _load(args, scene_path, params)
@@ -410,14 +410,14 @@ def _render(args) -> int:
 
 def _demo(args) -> int:
     _select_variant(args.variant)
-    from . import demo
+    from ..examples import demo
 
     res = args.res or demo.DEFAULT_RES
     spp = args.spp or demo.DEFAULT_SPP
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"{out}: exists and is not a directory")
-    from .datasets import available
+    from ..data.scans import available
 
     scan = " and the stent CT scan" if available("stent") else ""
     print(f"rendering {len(demo.demo_jobs())} images ({res}x{res}, {spp} spp), their contact sheet{scan} into {out}")
@@ -430,7 +430,7 @@ def _bench(args) -> int:
     if out.exists() and not out.is_dir():
         raise CliError(f"{out}: exists and is not a directory")
     _select_variant(args.variant)
-    from .bench import run as bench_run
+    from ..bench import run as bench_run
 
     if args.perf and args.tet:
         raise CliError("--perf and --tet: choose one")
@@ -461,8 +461,8 @@ def _bench(args) -> int:
 
 
 def _bench_perf(args, out: Path) -> int:
-    from .bench import perf
-    from .bench.run import BenchError
+    from ..bench import perf
+    from ..bench.run import BenchError
 
     for flag in ("volumes", "methods", "baselines", "families", "rays", "camera_rays"):
         if getattr(args, flag) is not None:
@@ -480,7 +480,7 @@ def _bench_perf(args, out: Path) -> int:
 
 
 def _bench_tet(args, out: Path) -> int:
-    from .bench import tet
+    from ..bench import tet
 
     for flag in ("volumes", "methods", "baselines", "families", "rays", "camera_rays", "sizes"):
         if getattr(args, flag) is not None:
@@ -495,7 +495,7 @@ def _info(args) -> int:
     import json
 
     from .info import describe, format_description
-    from .volume import load_volume
+    from ..volume import load_volume
 
     options = {name: getattr(args, name) for name in ("key", "volume", "dims", "dtype", "byte_order", "header_bytes")
                if getattr(args, name) is not None}

@@ -5,7 +5,7 @@ by :func:`mitsuba_trilinear.data.blobs`, nothing is read from disk). The XML
 files ``scenes/blobs_cube.xml`` and ``scenes/blobs_tetrahedron.xml`` describe
 the same scenes; a test renders both and compares them. :func:`stent_scene`
 is ``scenes/ct_stent.xml`` as a dict (the visvis stent CT, see
-:mod:`mitsuba_trilinear.datasets`).
+:mod:`mitsuba_trilinear.data.scans`).
 
 :func:`run_demo` renders the six blob images, puts them on one contact sheet
 (:func:`contact_sheet`: a row per arrangement, a column per iso value, each
@@ -13,7 +13,7 @@ tile labelled by a small built-in bitmap font, so no imaging package is
 needed), and renders the stent when visvis is installed; otherwise it warns
 (:class:`DemoNote`) with the install command.
 
-``python -m mitsuba_trilinear.demo --write-data DIR`` writes the volumes
+``python -m mitsuba_trilinear.examples.demo --write-data DIR`` writes the volumes
 those XML files read (``DIR/blobs_cube.npy``, ``DIR/blobs_tetrahedron.npy``).
 """
 
@@ -29,7 +29,8 @@ from typing import Callable, Iterable, Sequence
 import mitsuba as mi
 import numpy as np
 
-from . import data, datasets
+from .. import data
+from ..data import scans
 
 #: Samples per axis of the blob volumes.
 GRID_SIZE = 64
@@ -183,7 +184,7 @@ def stent_to_world(shape_zyx: Sequence[int]) -> mi.ScalarTransform4f:
 
 
 def stent_scene(
-    iso: float = datasets.STENT_ISO,
+    iso: float = scans.STENT_ISO,
     res: int = DEFAULT_RES,
     spp: int = DEFAULT_SPP,
     volume: np.ndarray | None = None,
@@ -191,11 +192,11 @@ def stent_scene(
     """Scene dict of ``scenes/ct_stent.xml``: the stent's metal surface in gold on the blob scenes' floor.
 
     ``volume`` replaces the scan (``[z, y, x]``); without it the scan is read
-    with :func:`mitsuba_trilinear.datasets.load` (raises ``DatasetUnavailable``
+    with :func:`mitsuba_trilinear.data.scans.load` (raises ``DatasetUnavailable``
     when visvis is missing).
     """
     _check_image_size(res, spp)
-    values = datasets.load("stent").values if volume is None else np.asarray(volume)
+    values = scans.load("stent").values if volume is None else np.asarray(volume)
     d = _stage(res, spp, STENT_CAMERA_ORIGIN, STENT_CAMERA_TARGET, STENT_CAMERA_FOV)
     d["stent"] = {
         "type": "trilinear",
@@ -343,8 +344,8 @@ def tile_label(arrangement: str, iso: float) -> str:
 def write_contact_sheet(path: str | os.PathLike, pngs: Sequence[tuple[str, float, str | os.PathLike]]) -> Path:
     """Contact sheet of ``(arrangement, iso, png_path)`` images: a row per arrangement (in
     order of appearance), a column per iso value within it; written atomically as PNG."""
-    from .image import read_png
-    from .output import atomic_write_bytes
+    from ..io.images import read_png
+    from ..io.atomic import atomic_write_bytes
 
     rows: dict[str, list[tuple[np.ndarray, str]]] = {}
     for arrangement, iso, png in pngs:
@@ -362,7 +363,7 @@ def write_contact_sheet(path: str | os.PathLike, pngs: Sequence[tuple[str, float
 def write_scene_data(folder: str | os.PathLike, n: int = GRID_SIZE) -> list[Path]:
     """Write ``blobs_<arrangement>.npy`` for each arrangement into ``folder`` (atomically),
     and ``blobs_scattered.vtu`` (see :func:`scattered_blobs`; needs meshio and scipy)."""
-    from .output import atomic_path
+    from ..io.atomic import atomic_path
 
     written = []
     for arrangement in ARRANGEMENTS:
@@ -391,7 +392,7 @@ SCATTERED_POINTS = 3000
 def scattered_blobs(seed: int = 5):
     """The mesh of ``scenes/tet_blobs.xml``: the tetrahedron blob function at random points of
     ``[-1, 1]^3`` and the box corners, Delaunay-tetrahedralised (a TetMesh)."""
-    from .tetmesh import from_scattered
+    from ..tet.build import from_scattered
 
     rng = np.random.default_rng(seed)
     corners = np.array([[x, y, z] for z in (-1, 1) for y in (-1, 1) for x in (-1, 1)], dtype=float)
@@ -422,9 +423,9 @@ def run_demo(
     :class:`DemoNote` warning names the install command. ``report(line)``
     hears about every file written.
     """
-    from .image import film_channels, write_outputs
-    from .scene import load_dict, render, render_metadata
-    from .shape import iso_shapes
+    from ..io.images import film_channels, write_outputs
+    from ..scene import load_dict, render, render_metadata
+    from ..plugins.base import iso_shapes
 
     out = Path(out)
     written = []
@@ -450,7 +451,7 @@ def run_demo(
         (shape,) = iso_shapes(scene)
         shape.set_iso(iso)
         exr_path = render_to(scene, output_stem(arrangement, iso), f"{arrangement}, iso {iso:g}",
-                             f"mitsuba_trilinear.demo.paper_scene({arrangement!r}, {iso:g})")
+                             f"mitsuba_trilinear.examples.demo.paper_scene({arrangement!r}, {iso:g})")
         tiles.append((arrangement, iso, exr_path.with_suffix(".png")))
     if tiles:
         sheet = write_contact_sheet(out / CONTACT_SHEET, tiles)
@@ -458,19 +459,19 @@ def run_demo(
             report(f"{sheet}: {len(tiles)} images, a row per arrangement, a column per iso value")
     if scan:
         try:
-            volume = datasets.load("stent").values
-        except datasets.DatasetUnavailable as exc:
+            volume = scans.load("stent").values
+        except scans.DatasetUnavailable as exc:
             warnings.warn(f"demo: the stent CT scan is left out: {exc}", DemoNote, stacklevel=2)
         else:
             scene = load_dict(stent_scene(res=res, spp=spp, volume=volume))
-            render_to(scene, SCAN_STEM, f"stent CT scan, iso {datasets.STENT_ISO:g}",
-                      "mitsuba_trilinear.demo.stent_scene() (scenes/ct_stent.xml)")
+            render_to(scene, SCAN_STEM, f"stent CT scan, iso {scans.STENT_ISO:g}",
+                      "mitsuba_trilinear.examples.demo.stent_scene() (scenes/ct_stent.xml)")
     return written
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m mitsuba_trilinear.demo",
+        prog="python -m mitsuba_trilinear.examples.demo",
         description="Write the blob volumes that scenes/*.xml read.",
     )
     parser.add_argument("--write-data", metavar="DIR", required=True, help="folder for blobs_<arrangement>.npy")

@@ -23,9 +23,10 @@ def _fresh(name: str):
 
 def register_all() -> None:
     global _seen_variant
-    shape = _fresh(".shape")
+    _fresh(".base")  # first, so that the shapes derive from its fresh copy
+    shape = _fresh(".trilinear")
     mi.register_shape("trilinear", lambda props: shape.TrilinearShape(props))
-    tet_shape = _fresh(".tet_shape")
+    tet_shape = _fresh(".tetrahedral")
     mi.register_shape("tetrahedral", lambda props: tet_shape.TetrahedralShape(props))
     integrators = _fresh(".integrators")
     integrators.register_all(_fresh)

@@ -1,7 +1,7 @@
 """Public Python API for tetrahedral meshes: the isosurface of the piecewise-linear interpolant.
 
-:class:`TetIsosurface` mirrors :class:`~mitsuba_trilinear.isosurface.Isosurface`:
-it owns the device-side mesh, runs :mod:`mitsuba_trilinear.tet_kernel` (the
+:class:`TetIsosurface` mirrors :class:`~mitsuba_trilinear.grid.isosurface.Isosurface`:
+it owns the device-side mesh, runs :mod:`mitsuba_trilinear.tet.kernel` (the
 kernel the renderer uses too), and its numpy methods convert arrays.
 """
 
@@ -11,10 +11,10 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import tet_kernel
-from .isosurface import NORMALS, Hits, validated_rays
-from .tetmesh import TetMesh, tet_mesh
-from .volume import validate_iso, warn_if_empty
+from . import kernel as tet_kernel
+from ..hits import NORMALS, Hits, validated_rays
+from .mesh import TetMesh, tet_mesh
+from ..volume import validate_iso, warn_if_empty
 
 
 class TetIsosurface:
@@ -23,7 +23,7 @@ class TetIsosurface:
     Parameters
     ----------
     points : (P, 3) array_like or TetMesh
-        Vertex positions (world units), or a :class:`~mitsuba_trilinear.tetmesh.TetMesh`
+        Vertex positions (world units), or a :class:`~mitsuba_trilinear.tet.mesh.TetMesh`
         (then ``tets`` and ``values`` are not given).
     tets : (T, 4) array_like of int
         Vertex indices of each tetrahedron (any orientation).
@@ -146,7 +146,7 @@ class TetIsosurface:
     def intersect(self, origins, directions, tmin=0.0, tmax=np.inf) -> Hits:
         """First crossings of world-space rays ``origins + t * directions`` (float32).
 
-        Returns :class:`~mitsuba_trilinear.isosurface.Hits` with ``cell`` the
+        Returns :class:`~mitsuba_trilinear.grid.isosurface.Hits` with ``cell`` the
         hit tetrahedron and ``local`` its barycentric coordinates 1..3.
         """
         o, d, lo, hi = validated_rays(origins, directions, tmin, tmax)

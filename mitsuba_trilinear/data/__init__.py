@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .volume import Volume
+from ..volume import Volume
 
 #: Blob centres of the paper's figures: cube corners (Fig. 2), tetrahedron vertices (Fig. 3).
 BLOB_CENTRES = {

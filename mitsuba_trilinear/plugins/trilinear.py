@@ -1,31 +1,27 @@
 """Mitsuba adapter: the ``trilinear`` shape plugin.
 
-Mitsuba 3.9 lets Python derive shapes only from ``mi.Mesh``, and its C++
-integrators never call Python intersection code. This adapter is therefore a
-mesh of 8 vertices at the grid box corners (so the volume counts in the
-scene's bounding box) with one degenerate face (so Embree never hits it); the
-isosurface itself is intersected by :mod:`mitsuba_trilinear.kernel` through
-the methods below, which the package's integrators call. All isosurface logic
-stays in :class:`~mitsuba_trilinear.isosurface.Isosurface`.
+A stand-in mesh at the grid box corners (see :mod:`.base`); the isosurface is
+intersected by :mod:`mitsuba_trilinear.grid.kernel` through the methods below,
+which the package's integrators call. All isosurface logic stays in
+:class:`~mitsuba_trilinear.grid.isosurface.Isosurface`.
 """
 
 from __future__ import annotations
-
-import weakref
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import kernel
-from .isosurface import METHODS, NORMALS, Isosurface
-from .loaders import parse_dims
-from .volume import Volume, validate_iso
+from ..grid import kernel
+from ..grid.isosurface import METHODS, Isosurface
+from ..io.volumes import parse_dims
+from ..volume import Volume
+from .base import IsosurfaceShape, refuse_emitter, surface_interaction, surface_props
+from .refs import resolve_reference
 
 #: What :meth:`TrilinearShape.intersect_preliminary` returns.
 PreliminaryHit = kernel.GridHit
 
-_INSIDE = ("above", "below")
 _PLACEMENTS = ("unit", "volume")
 
 
@@ -33,38 +29,10 @@ def _param_error(shape_id: str, message: str) -> ValueError:
     return ValueError(f"trilinear shape {shape_id!r}: {message}")
 
 
-#: Loader options a scene may give with ``filename`` (see :mod:`mitsuba_trilinear.loaders`).
+#: Loader options a scene may give with ``filename`` (see :mod:`mitsuba_trilinear.io.volumes`).
 _LOADER_OPTIONS = {"key": str, "volume": int, "dims": str, "dtype": str, "byte_order": str, "header_bytes": int,
                    "spacing": lambda v: tuple(float(x) for x in v) if hasattr(v, "__len__") else float(v),
                    "offset": lambda v: tuple(float(x) for x in v)}
-
-
-# Python objects (a Volume, a TetMesh) handed to scene dicts, by reference token:
-# Mitsuba properties cannot hold them (see scene.load_dict).
-_REFS: "weakref.WeakValueDictionary[str, object]" = weakref.WeakValueDictionary()
-
-
-_HELD: dict[str, object] = {}  # objects made while rewriting a scene dict, until a shape takes them
-
-
-def object_reference(obj, hold: bool = False) -> str:
-    """A token for ``obj`` that a shape's ``*_ref`` property resolves while ``obj`` lives;
-    ``hold=True`` keeps ``obj`` alive until a shape has resolved the token."""
-    token = f"{type(obj).__name__}-{id(obj):x}"
-    _REFS[token] = obj
-    if hold:
-        _HELD[token] = obj
-    return token
-
-
-def resolve_reference(props: mi.Properties, name: str, kind: type, describe: str):
-    """The live object of type ``kind`` that property ``name`` refers to, or raise."""
-    token = str(props[name])
-    obj = _REFS.get(token)
-    _HELD.pop(token, None)
-    if not isinstance(obj, kind):
-        raise ValueError(f"{describe}: '{name}' names no live {kind.__name__} (use mitsuba_trilinear.load_dict)")
-    return obj
 
 
 def _volume_from_props(props: mi.Properties, shape_id: str) -> tuple[Volume, bool]:
@@ -83,12 +51,12 @@ def _volume_from_props(props: mi.Properties, shape_id: str) -> tuple[Volume, boo
     if options and sources != ["filename"]:
         raise _param_error(shape_id, f"{', '.join(sorted(options))}: loader options need 'filename'")
     if "dataset" in props:
-        from . import datasets
+        from ..data import scans
 
-        volume = datasets.load(str(props["dataset"]))
+        volume = scans.load(str(props["dataset"]))
         return volume, volume.placed
     if "filename" in props:
-        from .loaders import load
+        from ..io.volumes import load
 
         if "dims" in options:
             try:
@@ -107,26 +75,6 @@ def _volume_from_props(props: mi.Properties, shape_id: str) -> tuple[Volume, boo
     return Volume(array, source=f"trilinear shape {shape_id!r} parameter 'data'"), False
 
 
-def refuse_emitter(props: mi.Properties, describe: str) -> None:
-    for name in props.keys():
-        if isinstance(props[name], mi.Emitter):
-            raise ValueError(f"{describe}: cannot be an emitter (isosurfaces are not sampled as lights)")
-
-
-def surface_props(props: mi.Properties, describe: str) -> tuple[float, str, str]:
-    """The ``iso`` (required), ``inside`` and ``normals`` properties every isosurface shape has."""
-    if "iso" not in props:
-        raise ValueError(f"{describe}: parameter 'iso' is required")
-    iso = validate_iso(props["iso"], f"{describe} parameter 'iso'")
-    inside = str(props.get("inside", "above"))
-    if inside not in _INSIDE:
-        raise ValueError(f"{describe}: 'inside' must be one of {', '.join(_INSIDE)}, got {inside!r}")
-    normals = str(props.get("normals", "analytic"))
-    if normals not in NORMALS:
-        raise ValueError(f"{describe}: 'normals' must be one of {', '.join(NORMALS)}, got {normals!r}")
-    return iso, inside, normals
-
-
 def _clip_from_props(props: mi.Properties, shape_id: str) -> dict | None:
     """Cut regions given in object space: ``clip_point``/``clip_normal`` and ``clip_min``/``clip_max``."""
     given = {name: props[name] for name in ("clip_point", "clip_normal", "clip_min", "clip_max") if name in props}
@@ -140,7 +88,7 @@ def _clip_from_props(props: mi.Properties, shape_id: str) -> dict | None:
     return {"plane": plane, "box": box}
 
 
-class TrilinearShape(mi.Mesh):
+class TrilinearShape(IsosurfaceShape):
     """Trilinear isosurface (``trilinear``)
     -------------------------------------
 
@@ -169,7 +117,7 @@ class TrilinearShape(mi.Mesh):
            or a :class:`~mitsuba_trilinear.volume.Volume`.
        * - dataset
          - |string| A real scan that an installable package ships, by name
-           (see :mod:`mitsuba_trilinear.datasets`), instead of a file.
+           (see :mod:`mitsuba_trilinear.data.scans`), instead of a file.
        * - iso
          - |float| Iso value (required).
        * - placement
@@ -199,7 +147,7 @@ class TrilinearShape(mi.Mesh):
        * - method
          - |string| Per-cell root finder: ``interval`` (default), ``marmitt``,
            ``neubauer``, ``analytic`` or ``march`` (see
-           :mod:`mitsuba_trilinear.solvers`; only ``interval`` guarantees the
+           :mod:`mitsuba_trilinear.grid.solvers`; only ``interval`` guarantees the
            first crossing).
        * - depth, tol
          - |int|, |float| ``interval``: maximum bisection depth per cell
@@ -223,7 +171,7 @@ class TrilinearShape(mi.Mesh):
     (the :class:`Isosurface`).
     """
 
-    IS_ISOSURFACE = True  # found by iso_shapes(); intersected by the package's integrators
+    KIND = "trilinear"
 
     def __init__(self, props: mi.Properties) -> None:
         shape_id = props.id() or "<unnamed>"
@@ -241,29 +189,28 @@ class TrilinearShape(mi.Mesh):
         to_world = props.get("to_world", mi.ScalarTransform4f())
         method = str(props.get("method", "interval"))
 
-        super().__init__("trilinear", 8, 1, props)
         try:
-            self.isosurface = Isosurface(volume, iso, method=method, **options)
+            isosurface = Isosurface(volume, iso, method=method, **options)
         except (TypeError, ValueError) as exc:
             raise _param_error(shape_id, str(exc)) from None
-        self.shape_id = shape_id
-        self.inside = inside
-        self._orientation = -1.0 if inside == "above" else 1.0  # normal = orientation * grad f
 
-        self.placement = placement
-        nx, ny, nz = self.isosurface.grid.res
+        nx, ny, nz = isosurface.grid.res
         if placement == "unit":
             grid_to_object = np.diag([1.0 / (nx - 1), 1.0 / (ny - 1), 1.0 / (nz - 1), 1.0])
         else:
             grid_to_object = volume.grid_to_world
+        # Composed in double precision, then handed to the float32 kernels.
+        grid_to_world = np.array(to_world.matrix, dtype=np.float64) @ grid_to_object
+        corners = [(grid_to_world @ np.array([x * (nx - 1), y * (ny - 1), z * (nz - 1), 1.0]))[:3]
+                   for z in (0, 1) for y in (0, 1) for x in (0, 1)]
+        super().__init__(props, np.array(corners), isosurface, shape_id, inside)
+        self.placement = placement
         self._grid_to_object = grid_to_object
         if clip is not None:
             try:
                 self.set_clip(**clip)
             except ValueError as exc:
                 raise _param_error(shape_id, str(exc)) from None
-        # Composed in double precision, then handed to the float32 kernels.
-        grid_to_world = np.array(to_world.matrix, dtype=np.float64) @ grid_to_object
         linear = np.eye(4)
         linear[:3, :3] = grid_to_world[:3, :3]
         self._grid_to_world = mi.Transform4f(linear.astype(np.float32))
@@ -273,26 +220,11 @@ class TrilinearShape(mi.Mesh):
         # the full matrix product would round the large translation (~ulp(1e5)).
         self._grid_corner = mi.Point3f(*(float(v) for v in grid_to_world[:3, 3]))
 
-        corners = [grid_to_world @ np.array([x * (nx - 1), y * (ny - 1), z * (nz - 1), 1.0])
-                   for z in (0, 1) for y in (0, 1) for x in (0, 1)]
-        params = mi.traverse(self)
-        params["vertex_positions"] = mi.Float(np.array([c[:3] for c in corners], dtype=np.float32).ravel())
-        params["faces"] = mi.UInt32([0, 0, 0])
-        params.update()
-
     def to_string(self) -> str:
         nx, ny, nz = self.isosurface.grid.res
         return f"TrilinearShape[id={self.shape_id!r}, res={nx}x{ny}x{nz}, iso={self.iso}, inside={self.inside}]"
 
-    # -- iso value ---------------------------------------------------------
-    @property
-    def iso(self) -> float:
-        return self.isosurface.iso
-
-    def set_iso(self, iso: float) -> None:
-        """Change the iso value; the next render of the scene shows it."""
-        self.isosurface.set_iso(validate_iso(iso, f"trilinear shape {self.shape_id!r} parameter 'iso'"))
-
+    # -- cut regions -------------------------------------------------------
     def set_clip(self, plane: tuple | None = None, box: tuple | None = None) -> None:
         """Cut regions in object space (see ``clip_point`` / ``clip_min``); the next render shows them."""
         self.isosurface.set_clip(plane, box, grid_to_space=self._grid_to_object)
@@ -325,26 +257,3 @@ class TrilinearShape(mi.Mesh):
 
         p = self._grid_to_world @ mi.Vector3f(p_grid) + self._grid_corner
         return surface_interaction(self, ray, hit.t, p, n, hit.cell, valid)
-
-
-def surface_interaction(shape: mi.Shape, ray: mi.Ray3f, t, p, n, prim_index, valid) -> mi.SurfaceInteraction3f:
-    """The interaction of an isosurface hit: position ``p``, unit normal ``n`` (world),
-    frames from the normal (isosurfaces have no UV parameterisation), ``shape``."""
-    si = dr.zeros(mi.SurfaceInteraction3f)
-    si.t = dr.select(valid, t, dr.inf)
-    si.p = p
-    si.n = n
-    si.sh_frame = mi.Frame3f(n)
-    si.dp_du = si.sh_frame.s
-    si.dp_dv = si.sh_frame.t
-    si.wi = dr.select(valid, si.to_local(-dr.normalize(ray.d)), 0.0)
-    si.time = ray.time
-    si.wavelengths = ray.wavelengths
-    si.prim_index = dr.select(valid, prim_index, 0)
-    si.shape = dr.select(valid, mi.ShapePtr(shape), dr.zeros(mi.ShapePtr))
-    return si
-
-
-def iso_shapes(scene: mi.Scene) -> list:
-    """The isosurface shapes of ``scene`` (``trilinear`` and ``tetrahedral``), as Python objects."""
-    return [s for s in scene.shapes() if getattr(s, "IS_ISOSURFACE", False)]

@@ -37,7 +37,7 @@ from typing import Callable
 
 import numpy as np
 
-from .volume import Volume
+from ..volume import Volume
 
 Loader = Callable[..., Volume]
 _LOADERS: dict[str, Loader] = {}
@@ -580,7 +580,7 @@ def _load_vol(path: Path) -> Volume:
 
 def write_vol(path: str | os.PathLike, volume: Volume) -> None:
     """Write ``volume`` as a Mitsuba .vol file (float32, 1 channel), atomically."""
-    from .output import atomic_write_bytes
+    from .atomic import atomic_write_bytes
 
     nz, ny, nx = volume.shape
     lo = np.array(volume.offset)

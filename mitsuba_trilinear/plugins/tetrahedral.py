@@ -1,10 +1,8 @@
 """Mitsuba adapter: the ``tetrahedral`` shape plugin.
 
-Like ``trilinear`` (see :mod:`mitsuba_trilinear.shape`): a mesh of 8 vertices
-at the corners of the mesh's bounding box with one degenerate face, so that
-the shape counts in the scene's bounds and Embree never hits it; the
-isosurface is intersected by :mod:`mitsuba_trilinear.tet_kernel` through the
-methods below, which the package's integrators call.
+A stand-in mesh at the corners of the mesh's bounding box (see :mod:`.base`);
+the isosurface is intersected by :mod:`mitsuba_trilinear.tet.kernel` through
+the methods below, which the package's integrators call.
 """
 
 from __future__ import annotations
@@ -13,17 +11,18 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .shape import refuse_emitter, resolve_reference, surface_interaction, surface_props
-from .tetmesh import TetMesh, load_tet_mesh
-from .tetrahedral import TetIsosurface
-from .volume import validate_iso
+from ..io.meshes import load_tet_mesh
+from ..tet.isosurface import TetIsosurface
+from ..tet.mesh import TetMesh
+from .base import IsosurfaceShape, refuse_emitter, surface_interaction, surface_props
+from .refs import resolve_reference
 
 
 def _error(shape_id: str, message: str) -> ValueError:
     return ValueError(f"tetrahedral shape {shape_id!r}: {message}")
 
 
-class TetrahedralShape(mi.Mesh):
+class TetrahedralShape(IsosurfaceShape):
     """Tetrahedral-mesh isosurface (``tetrahedral``)
     ----------------------------------------------
 
@@ -43,7 +42,7 @@ class TetrahedralShape(mi.Mesh):
            only one).
        * - mesh, points / tets / values
          - Python (``mitsuba_trilinear.load_dict``): a
-           :class:`~mitsuba_trilinear.tetmesh.TetMesh`, or its three arrays.
+           :class:`~mitsuba_trilinear.tet.mesh.TetMesh`, or its three arrays.
        * - iso
          - |float| Iso value (required).
        * - normals
@@ -59,10 +58,10 @@ class TetrahedralShape(mi.Mesh):
          - |bsdf| Material of the surface.
 
     Python: ``shape.iso``, ``shape.set_iso(value)``, ``shape.isosurface``
-    (the :class:`~mitsuba_trilinear.tetrahedral.TetIsosurface`).
+    (the :class:`~mitsuba_trilinear.tet.isosurface.TetIsosurface`).
     """
 
-    IS_ISOSURFACE = True  # found by iso_shapes(); intersected by the package's integrators
+    KIND = "tetrahedral"
 
     def __init__(self, props: mi.Properties) -> None:
         shape_id = props.id() or "<unnamed>"
@@ -81,39 +80,23 @@ class TetrahedralShape(mi.Mesh):
         iso, inside, normals = surface_props(props, f"tetrahedral shape {shape_id!r}")
         to_world = np.array(props.get("to_world", mi.ScalarTransform4f()).matrix, dtype=np.float64)
 
-        super().__init__("tetrahedral", 8, 1, props)
         try:
-            self.isosurface = TetIsosurface(mesh, iso=iso, normals=normals)
+            isosurface = TetIsosurface(mesh, iso=iso, normals=normals)
         except ValueError as exc:
             raise _error(shape_id, str(exc)) from None
-        self.shape_id = shape_id
-        self.inside = inside
-        self._orientation = -1.0 if inside == "above" else 1.0  # normal = orientation * grad f
+        lo, hi = mesh.points.min(axis=0), mesh.points.max(axis=0)
+        corners = [(to_world @ np.array([(lo, hi)[x][0], (lo, hi)[y][1], (lo, hi)[z][2], 1.0]))[:3]
+                   for z in (0, 1) for y in (0, 1) for x in (0, 1)]
+        super().__init__(props, np.array(corners), isosurface, shape_id, inside)
         self._to_world = mi.Transform4f(to_world.astype(np.float32))
         # world -> the kernel's local coordinates (mesh coordinates minus its origin), in double precision
         to_local = np.eye(4)
-        to_local[:3, 3] = -self.isosurface.origin
+        to_local[:3, 3] = -isosurface.origin
         self._to_local = mi.Transform4f((to_local @ np.linalg.inv(to_world)).astype(np.float32))
-
-        lo, hi = mesh.points.min(axis=0), mesh.points.max(axis=0)
-        corners = [to_world @ np.array([(lo, hi)[x][0], (lo, hi)[y][1], (lo, hi)[z][2], 1.0])
-                   for z in (0, 1) for y in (0, 1) for x in (0, 1)]
-        params = mi.traverse(self)
-        params["vertex_positions"] = mi.Float(np.array([c[:3] for c in corners], dtype=np.float32).ravel())
-        params["faces"] = mi.UInt32([0, 0, 0])
-        params.update()
 
     def to_string(self) -> str:
         m = self.isosurface.mesh
         return f"TetrahedralShape[id={self.shape_id!r}, tets={len(m.tets)}, iso={self.iso}, inside={self.inside}]"
-
-    @property
-    def iso(self) -> float:
-        return self.isosurface.iso
-
-    def set_iso(self, iso: float) -> None:
-        """Change the iso value; the next render of the scene shows it."""
-        self.isosurface.set_iso(validate_iso(iso, f"tetrahedral shape {self.shape_id!r} parameter 'iso'"))
 
     # -- intersection (called by the package's integrators) ----------------
     def _local_ray(self, ray: mi.Ray3f) -> tuple[mi.Point3f, mi.Vector3f]:

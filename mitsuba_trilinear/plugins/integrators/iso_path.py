@@ -6,7 +6,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import common
-from ..shape import iso_shapes
+from ..base import iso_shapes
 
 #: ``max_depth = -1`` (unbounded) as the unsigned depth limit used in the loop.
 _UNBOUNDED = 2**32 - 1
@@ -58,6 +58,8 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
             'type': 'iso_path',
             'max_depth': 8
     """
+
+    PLUGIN = "iso_path"  # plugin name; also how the scene loader recognises the package's integrators
 
     def __init__(self, props: mi.Properties):
         super().__init__(props)

@@ -21,7 +21,7 @@ and AOV channels (the integrator wrapped in ``iso_aov``).
 not one of this package's. It is one ``mi.render`` call;
 :func:`render_passes` renders the samples in equal passes (progress,
 Ctrl-C keeps the passes done) and :func:`render_image` returns the result as
-an :class:`~mitsuba_trilinear.image.Image` with metadata (what the command
+an :class:`~mitsuba_trilinear.io.images.Image` with metadata (what the command
 line writes; it shows itself in Jupyter).
 """
 
@@ -42,11 +42,12 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .shape import iso_shapes, object_reference
-from .volume import Volume
+from ..plugins.base import iso_shapes
+from ..plugins.refs import object_reference
+from ..volume import Volume
 
 if TYPE_CHECKING:
-    from .image import Image
+    from ..io.images import Image
 
 #: Built-in integrators and the isosurface-aware integrator that replaces each.
 ISO_REPLACEMENTS = {"path": "iso_path", "direct": "iso_direct", "aov": "iso_aov"}
@@ -101,7 +102,7 @@ def _notice(old: str, new: str, where: str = "") -> None:
 
 
 def _register() -> None:
-    from . import register
+    from .. import register
 
     register()
 
@@ -328,7 +329,7 @@ def aov_spec(aovs: str | Sequence[str]) -> str:
     ``normal`` means the shading normal (``normal.X/Y/Z``). Raises
     ``ValueError`` naming a bad entry.
     """
-    from .integrators.iso_aov import AOV_TYPES
+    from ..plugins.integrators.iso_aov import AOV_TYPES
 
     entries = [e.strip() for e in aovs.split(",")] if isinstance(aovs, str) else [str(e).strip() for e in aovs]
     entries = [e for e in entries if e]
@@ -483,11 +484,11 @@ def _is_integrator_dict(key: str, value) -> bool:
 
 
 def _is_ours(obj) -> bool:
-    return type(obj).__module__.startswith(__package__ + ".integrators")
+    return isinstance(getattr(type(obj), "PLUGIN", None), str)
 
 
 def _is_iso_shape_object(obj) -> bool:
-    return type(obj).__module__.startswith(__package__ + ".shape")
+    return getattr(obj, "IS_ISOSURFACE", False)
 
 
 def _dict_has_iso(d: Mapping) -> bool:
@@ -535,7 +536,7 @@ def _convert_shape_data(d: Mapping) -> dict:
 def _tet_mesh_reference(value: Mapping) -> dict:
     """A tetrahedral shape entry whose ``mesh`` (a TetMesh) or ``points``/``tets``/``values``
     arrays become a reference to one TetMesh."""
-    from .tetmesh import TetMesh, tet_mesh
+    from ..tet.mesh import TetMesh, tet_mesh
 
     out = dict(value)
     if isinstance(value.get("mesh"), TetMesh):
@@ -618,12 +619,7 @@ def integrator_name(integrator) -> str:
     if integrator is None:
         return "none"
     if _is_ours(integrator):
-        from .integrators import PLUGINS
-
-        for plugin, (_, class_name) in PLUGINS.items():
-            if type(integrator).__name__ == class_name:
-                return plugin
-        return type(integrator).__name__
+        return type(integrator).PLUGIN
     try:
         return integrator.class_name()
     except Exception:
@@ -654,7 +650,7 @@ def iso_metadata(scene: mi.Scene) -> dict[str, str]:
 
 def render_metadata(scene: mi.Scene, spp: int, seconds: float, /, **extra) -> dict[str, str]:
     """Image metadata of a finished render: ``extra`` (e.g. ``scene=...``), spp, time, versions, shapes."""
-    from . import __version__
+    from .. import __version__
 
     return {
         **{k: _param_string(v) for k, v in extra.items()},
@@ -856,7 +852,7 @@ def render_passes(
 
 
 def _channel_names(film: mi.Film, count: int) -> list[str]:
-    from .image import film_channel_names
+    from ..io.images import film_channel_names
 
     names = film_channel_names(film)
     # iso_aov without a nested integrator returns only its AOV channels,
@@ -874,7 +870,7 @@ def render_image(
     keep_partial: bool = False,
     **metadata,
 ) -> "Image":
-    """Render like :func:`render_passes` and return an :class:`~mitsuba_trilinear.image.Image`.
+    """Render like :func:`render_passes` and return an :class:`~mitsuba_trilinear.io.images.Image`.
 
     The image shows itself in Jupyter, and ``image.write("out.exr")`` writes
     the EXR and PNG. ``progress=True`` draws a :class:`ProgressBar` on
@@ -883,7 +879,7 @@ def render_image(
     ``seed`` and ``passes``, and ``interrupted="true"`` for a render that
     ``keep_partial`` cut short.
     """
-    from .image import Image, as_channels
+    from ..io.images import Image, as_channels
 
     callback = ProgressBar() if progress is True else (progress or None)
     try:

@@ -1,6 +1,6 @@
 """Image output: multi-channel float32 EXR files with metadata, and sRGB PNG previews.
 
-Every writer goes through :mod:`mitsuba_trilinear.output`, so a failed write
+Every writer goes through :mod:`mitsuba_trilinear.io.atomic`, so a failed write
 leaves no file behind. Channel images are ``name -> (height, width)`` arrays
 kept in film order (``R``, ``G``, ``B``, optional ``A``, then AOV channels
 such as ``nn.X`` or ``dd.y.T``).
@@ -14,7 +14,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .output import atomic_path, atomic_write_bytes
+from .atomic import atomic_path, atomic_write_bytes
 
 #: Header attributes OpenEXR defines itself; metadata may not reuse these names.
 RESERVED_EXR_ATTRIBUTES = frozenset(

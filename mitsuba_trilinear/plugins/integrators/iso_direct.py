@@ -6,7 +6,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import common
-from ..shape import iso_shapes
+from ..base import iso_shapes
 
 
 class IsoDirectIntegrator(mi.SamplingIntegrator):
@@ -57,6 +57,8 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
             'emitter_samples': 4,
             'bsdf_samples': 1
     """
+
+    PLUGIN = "iso_direct"  # plugin name; also how the scene loader recognises the package's integrators
 
     def __init__(self, props: mi.Properties):
         super().__init__(props)

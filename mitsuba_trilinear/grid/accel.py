@@ -45,7 +45,7 @@ def brick_ranges(values: mi.Float, res: tuple[int, int, int], size: int) -> tupl
     Brick ``b`` holds cells ``b*size .. b*size + size - 1`` on each axis and so
     the samples ``b*size .. (b+1)*size`` (the last one shared with the next
     brick). Computed on the device from the kernel's samples (``values``, in
-    the blocked layout of :mod:`mitsuba_trilinear.layout`). Non-finite
+    the blocked layout of :mod:`mitsuba_trilinear.grid.layout`). Non-finite
     samples are ignored: cells touching them are excluded per cell instead. A
     brick with no finite sample gets NaN bounds and stays empty.
     """
@@ -168,7 +168,7 @@ def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
     Cell ``(lx, ly, lz)`` of the brick in slot ``s`` is bit ``l & 31`` of word
     ``s * words_per_brick(size) + (l >> 5)``, ``l = (lz*size + ly)*size + lx``.
     A cell's bit is set when its 8 corners are finite and bracket ``iso``.
-    ``values`` are the kernel's samples (blocked, :mod:`mitsuba_trilinear.layout`), ``iso`` the
+    ``values`` are the kernel's samples (blocked, :mod:`mitsuba_trilinear.grid.layout`), ``iso`` the
     kernel's iso value (a drjit array, so the kernel is reused for new values).
     """
     nx, ny, nz = res

@@ -23,7 +23,7 @@ tight inner walk):
    crossing without leaving the walk. On LLVM a packet of lanes runs a loop
    while any lane needs it, so the walk is kept small.
 3. In an occupied cell the field along the ray is a cubic in the segment
-   parameter ``s`` in ``[0, 1]``; a solver (:mod:`mitsuba_trilinear.solvers`)
+   parameter ``s`` in ``[0, 1]``; a solver (:mod:`mitsuba_trilinear.grid.solvers`)
    searches it, one step per loop iteration. The default, interval
    bisection, bounds the cubic by its Bernstein coefficients (blossom values
    of the multi-affine interpolant at the segment's end points), keeps the
@@ -86,9 +86,9 @@ class GridHit:
 class GridData:
     """Device-side grid: samples, acceleration words and the iso value.
 
-    ``values`` holds the samples in the blocked order of :mod:`mitsuba_trilinear.layout`. Cells are grouped in
+    ``values`` holds the samples in the blocked order of :mod:`mitsuba_trilinear.grid.layout`. Cells are grouped in
     bricks of ``brick^3``; ``bricks`` holds one word per brick and ``bits`` one
-    bit per cell of the occupied bricks (see :mod:`mitsuba_trilinear.accel`).
+    bit per cell of the occupied bricks (see :mod:`mitsuba_trilinear.grid.accel`).
     ``iso`` is a one-element opaque array, so a new iso value reuses compiled
     kernels. ``gradients`` (x, y, z interleaved per sample) backs smooth normals.
     """
@@ -199,7 +199,7 @@ def intersect_grid(
     o, d : ray origin and direction in grid space (``d`` need not be unit length).
     tmin, tmax : accepted ray-parameter range.
     active : lanes to trace.
-    solver : per-cell root finder (:mod:`mitsuba_trilinear.solvers`);
+    solver : per-cell root finder (:mod:`mitsuba_trilinear.grid.solvers`);
         default interval bisection at depth 14.
     any_hit : for occlusion: with a prefiltering solver, stop at the first cell
         whose segment certainly holds a crossing (its end values have strictly

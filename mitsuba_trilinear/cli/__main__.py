@@ -1,0 +1,7 @@
+"""``python -m mitsuba_trilinear.cli``: the ``mitsuba-trilinear`` command."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
