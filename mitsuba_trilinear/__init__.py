@@ -9,31 +9,17 @@ with a GPU, else ``llvm_ad_rgb``), checks it, and registers the plugins
 
 from __future__ import annotations
 
-from ._variant import VariantError, ensure_variant
-
-__version__ = "0.1.0"
-
-_registered: set[str] = set()
-
-
-def register(variant: str | None = None) -> str:
-    """Select/check the variant and register this package's plugins for it."""
-    active = ensure_variant(variant)
-    if active not in _registered:
-        from . import plugins
-
-        plugins.register_all()
-        _registered.add(active)
-    return active
-
+from ._variant import VariantError
+from ._version import __version__  # noqa: F401  (the package version, re-exported)
+from .plugins import register
 
 register()
 
 from . import data  # noqa: E402
-from .volume import EmptySurfaceWarning, Volume, load_volume  # noqa: E402
+from .volume import EmptySurfaceWarning, Volume  # noqa: E402
 from .hits import Hits  # noqa: E402
 from .grid.isosurface import Isosurface, intersect_rays  # noqa: E402
-from .io.volumes import VolumeFileError  # noqa: E402
+from .io.volumes import VolumeFileError, load as load_volume  # noqa: E402
 from .tet.mesh import TetMesh, TetMeshError, tet_mesh  # noqa: E402
 from .tet.build import cube_grid_tets, from_scattered  # noqa: E402
 from .tet.marching import marching_tetrahedra  # noqa: E402

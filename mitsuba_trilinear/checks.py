@@ -18,17 +18,15 @@ def as_int(value, name: str, minimum: int | None = None, maximum: int | None = N
     integral = isinstance(value, (numbers.Integral, np.integer)) or (
         isinstance(value, (float, np.floating)) and np.isfinite(value) and float(value).is_integer()
     )
+    if maximum is None:
+        bound = "" if minimum is None else f" >= {minimum}"
+    else:
+        bound = f" <= {maximum}" if minimum is None else f" in [{minimum}, {maximum}]"
     if isinstance(value, (bool, np.bool_)) or not integral:
-        raise ValueError(f"{name}: expected an integer, got {value!r}")
+        raise ValueError(f"{name}: expected an integer{bound}, got {value!r}")
     v = int(value)
     if (minimum is not None and v < minimum) or (maximum is not None and v > maximum):
-        if maximum is None:
-            bound = f">= {minimum}"
-        elif minimum is None:
-            bound = f"<= {maximum}"
-        else:
-            bound = f"in [{minimum}, {maximum}]"
-        raise ValueError(f"{name}: expected an integer {bound}, got {v}")
+        raise ValueError(f"{name}: expected an integer{bound}, got {v}")
     return v
 
 

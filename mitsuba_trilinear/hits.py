@@ -2,6 +2,7 @@
 
 :func:`validated_rays` is the one check of user rays (shapes, finiteness,
 ranges); every ``intersect`` of the package and the float64 references use it.
+:func:`validated_normals` checks the ``normals`` option of both isosurfaces.
 """
 
 from __future__ import annotations
@@ -15,9 +16,16 @@ import numpy as np
 NORMALS = ("analytic", "smooth")
 
 
+def validated_normals(normals) -> str:
+    """The ``normals`` option, or ``ValueError`` naming it."""
+    if normals not in NORMALS:
+        raise ValueError(f"normals: expected one of {', '.join(NORMALS)}, got {normals!r}")
+    return normals
+
+
 @dataclass
 class Hits:
-    """Result of :meth:`Isosurface.intersect` for N rays.
+    """Result of ``intersect`` of an :class:`Isosurface` or a :class:`TetIsosurface` for N rays.
 
     Attributes
     ----------
@@ -28,9 +36,11 @@ class Hits:
         Unit world-space normal ``-grad f / |grad f|`` (pointing toward lower
         values); zeros on a miss.
     cell : (N,) int64
-        Flat index ``(k*(ny-1) + j)*(nx-1) + i`` of the hit cell, -1 on a miss.
+        Grids: flat index ``(k*(ny-1) + j)*(nx-1) + i`` of the hit cell;
+        tetrahedral meshes: the hit tetrahedron. -1 on a miss.
     local : (N, 3) float32
-        Hit coordinates inside the cell, in [0, 1]^3 (zeros on a miss).
+        Grids: hit coordinates inside the cell, in [0, 1]^3; tetrahedral
+        meshes: barycentric coordinates 1..3 in the tetrahedron. Zeros on a miss.
     """
 
     t: np.ndarray

@@ -10,7 +10,6 @@ every cell that touches one is treated as empty and never produces a hit.
 
 from __future__ import annotations
 
-import os
 import warnings
 from dataclasses import dataclass
 from typing import Sequence
@@ -169,16 +168,6 @@ class Volume:
     def extent(self) -> tuple[float, float, float]:
         """World size of the grid box along x, y, z."""
         return tuple((n - 1) * s for n, s in zip(self.resolution, self.spacing))  # type: ignore[return-value]
-
-
-def load_volume(path: str | os.PathLike, **options) -> Volume:
-    """Load a volume file; the format follows the file name's suffix.
-
-    See :mod:`mitsuba_trilinear.io.volumes` for the formats and their options.
-    """
-    from .io.volumes import load
-
-    return load(path, **options)
 
 
 def as_volume(data, spacing: Sequence[float] | float = (1, 1, 1), offset=(0, 0, 0)) -> Volume:

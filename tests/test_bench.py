@@ -25,6 +25,7 @@ import pytest
 pytest.importorskip("matplotlib")
 
 from mitsuba_trilinear import cli  # noqa: E402
+from mitsuba_trilinear.cli import bench as cli_bench  # noqa: E402
 from mitsuba_trilinear.bench import metrics, rays, run as bench_run, volumes  # noqa: E402
 from mitsuba_trilinear.grid.reference import iso32, near_tangent, reference_crossings  # noqa: E402
 
@@ -219,7 +220,7 @@ def test_near_tangent_is_the_accuracy_tests_definition(mt):
     (["bench", "--out", "{out}", "--volumes", "nowhere"], "unknown volume 'nowhere'"),
     (["bench", "--out", "{out}", "--families", "sideways"], "unknown ray family 'sideways'"),
     (["bench", "--out", "{out}", "--baselines", "povray"], "unknown baseline 'povray'"),
-    (["bench", "--out", "{out}", "--rays", "0"], "--rays: expected a positive integer"),
+    (["bench", "--out", "{out}", "--rays", "0"], "--rays: expected an integer >= 1, got 0"),
     (["bench", "--out", "{file}"], "exists and is not a directory"),
 ])
 def test_cli_bad_arguments(tmp_path, capsys, argv, expect):
@@ -256,7 +257,7 @@ def test_method_specs():
     sweep = bench_run.configs(["interval"], baselines=[], quick=False)
     assert [c.params["depth"] for c in sweep] == list(bench_run.SWEEPS["interval"][1])
     assert [c.is_default for c in sweep].count(True) == 1
-    assert cli._names("interval,march:step=2,refine=4") == ["interval", "march:step=2,refine=4"]
+    assert cli_bench._names("interval,march:step=2,refine=4") == ["interval", "march:step=2,refine=4"]
 
 
 def test_progress_bar():
@@ -265,18 +266,22 @@ def test_progress_bar():
             return True
 
     tty = Tty()
-    bar = bench_run.Progress(4, stream=tty)
+    bar = bench_run.progress_display(4, True, stream=tty)
     for i in range(4):
         bar.step(f"item {i}")
     bar.close()
     text = tty.getvalue()
-    assert text.count("\r") == 4 and "4/4" in text and "#" * 28 in text and text.endswith("\n")
+    assert text.count("\r") >= 4 and "4/4 steps" in text and "item 3" in text
+    assert text.endswith("\n") and text.count("\n") == 1
     plain = io.StringIO()
-    bar = bench_run.Progress(2, stream=plain)
+    bar = bench_run.progress_display(2, True, stream=plain)
     bar.step("a")
     bar.step("b")
     bar.close()
-    assert plain.getvalue().splitlines()[1].startswith("bench: 2/2 ") and "\r" not in plain.getvalue()
+    assert plain.getvalue().splitlines()[1].startswith("bench: 2/2 steps, ") and "\r" not in plain.getvalue()
+    quiet = io.StringIO()
+    bench_run.progress_display(1, False, stream=quiet).step("a")
+    assert quiet.getvalue() == ""
 
 
 def test_ssdf_reader(tmp_path):

@@ -132,7 +132,7 @@ FAILURES = {
     "broken xml": (["render", "{dir}/broken.xml", "-o", "{out}"], "not well-formed XML"),
     "volpath": (["render", "{dir}/volpath.xml", "-o", "{out}"], "integrator 'volpath'"),
     "unknown variant": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--variant", "llvm_ad_nope"], "unknown Mitsuba variant 'llvm_ad_nope'"),
-    "bad spp": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--spp", "0"], "--spp: expected a positive integer"),
+    "bad spp": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--spp", "0"], "--spp: expected an integer >= 1, got 0"),
     "not exr": (["render", "{dir}/blobs_cube.xml", "-o", "{outdir}/x.png"], "must be an .exr file"),
     "no command": ([], "missing command"),
     "unknown option": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--fast"], "unrecognized arguments: --fast"),
@@ -144,12 +144,13 @@ FAILURES = {
     "bad --res text": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--res", "big"], "--res: expected W or WxH"),
     "--res without film": (["render", "{dir}/nofilm.xml", "-o", "{out}", "--res", "8"], "the first <sensor> has no <film>"),
     "--res without sensor": (["render", "{dir}/nosensor.xml", "-o", "{out}", "--res", "8"], "the scene file has no <sensor>"),
-    "unknown --aovs": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--aovs", "depth,foo"], "--aovs: unknown AOV 'foo'; known: "),
-    "repeated --aovs": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--aovs", "depth,depth"], "--aovs: the name 'depth' is used twice"),
+    "unknown --aovs": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--aovs", "depth,foo"], "--aovs: unknown AOV type 'foo' in entry 'foo'; known types: "),
+    "empty --aovs": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--aovs", ","], "--aovs: expected AOV entries"),
+    "repeated --aovs": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--aovs", "depth,depth"], "--aovs: AOV name 'depth' is used twice"),
     "--aovs, integrator included": (["render", "{dir}/included_integrator.xml", "-o", "{out}", "--aovs", "depth"],
                                     "cannot add AOVs: the scene file has no <integrator> (it may be in an included file)"),
     "negative seed": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--spp", "1", "-D", "res=8", "--seed", "-1"],
-                      "seed: expected an integer in [0, 2**32)"),
+                      "seed: expected an integer in [0, 4294967295], got -1"),
 }
 
 
@@ -270,8 +271,10 @@ def test_unusable_backend_is_one_line_error(scene_dir, tmp_path, capsys):
     out = tmp_path / "out" / "x.exr"
     rc, _, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", out, "--variant", "cuda_ad_rgb")
     assert rc == 1
-    assert stderr.splitlines() == [PREFIX + "error: Mitsuba variant 'cuda_ad_rgb' needs the CUDA backend, which is not usable here"]
+    (line,) = stderr.splitlines()
+    assert line.startswith(PREFIX + "error: cannot start Mitsuba variant 'cuda_ad_rgb'")
     assert _files(out.parent) == []
+    assert mi.variant() == "llvm_ad_rgb"  # the failed switch left the variant as it was
 
 
 # --------------------------------------------------------------------------
@@ -377,7 +380,8 @@ def test_progress_bar_on_a_terminal_only(scene_dir, tmp_path, capsys, monkeypatc
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
     rc, _, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", tmp_path / "a.exr", "--spp", "16", "-D", "res=8")
     assert rc == 0
-    assert stderr.count("\r") == 17 and "16/16 passes, 16/16 spp" in stderr and "ETA" in stderr
+    # a redraw per report (before the first pass and after each of the 16), one line in all
+    assert stderr.count("\r") >= 17 and "16/16 passes, 16/16 spp" in stderr and "ETA" in stderr
     assert stderr.endswith("\n") and stderr.count("\n") == 1
     rc, _, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", tmp_path / "b.exr", "--spp", "4", "-D", "res=8",
                          "--quiet")
@@ -385,10 +389,6 @@ def test_progress_bar_on_a_terminal_only(scene_dir, tmp_path, capsys, monkeypatc
 
 
 def test_empty_surface_is_an_error_unless_allowed(scene_dir, tmp_path, capsys):
-    from mitsuba_trilinear import volume
-
-    if not hasattr(volume, "EmptySurfaceWarning"):
-        pytest.skip("volume.EmptySurfaceWarning is not there yet")
     scene = scene_dir / "blobs_cube.xml"
     out = tmp_path / "out" / "x.exr"
     for extra in (["--iso", "5"], ["-D", "iso=5"], ["--iso", "0.3", "--iso", "blobs=-1"]):

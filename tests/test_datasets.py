@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import weakref
-
 import numpy as np
 import pytest
 
 pytest.importorskip("mitsuba")
 pytest.importorskip("mitsuba_trilinear")
 
+from mitsuba_trilinear.cache import SharedCache  # noqa: E402
 from mitsuba_trilinear.data import scans as datasets  # noqa: E402
 from mitsuba_trilinear.cli.info import suggest_iso_values  # noqa: E402
 
@@ -139,7 +138,7 @@ def test_missing_nifti_reader(monkeypatch):
         pytest.skip(datasets.get("ch2").install)
     real = datasets._has_module
     monkeypatch.setattr(datasets, "_has_module", lambda m: False if m == "nibabel" else real(m))
-    monkeypatch.setattr(datasets, "_LOADED", weakref.WeakValueDictionary())  # nothing loaded yet
+    monkeypatch.setattr(datasets, "_LOADED", SharedCache())  # nothing loaded yet
     with pytest.raises(datasets.DatasetUnavailable, match=r"needs nibabel: pip install \"mitsuba-trilinear\[nifti\]\""):
         datasets.load("ch2")
 

@@ -27,7 +27,7 @@ import pytest
 import mitsuba_trilinear as mt
 from mitsuba_trilinear import data
 from mitsuba_trilinear.plugins.integrators import common
-from mitsuba_trilinear.plugins.integrators.iso_aov import AOV_TYPES, parse_aovs
+from mitsuba_trilinear.plugins.integrators.aovs import AOV_TYPES, parse_aovs
 from mitsuba_trilinear.plugins.base import iso_shapes
 from mitsuba_trilinear.grid.reference import reference_crossings
 
@@ -595,16 +595,21 @@ def test_parse_aovs():
     assert parse_aovs("") == []
     names = mi.load_dict({"type": "iso_aov", "aovs": "dd:depth,pp:position,cc:cell,aa:albedo"}).aov_names()
     assert names == ["dd.T", "pp.X", "pp.Y", "pp.Z", "cc.I", "aa.R", "aa.G", "aa.B"]
+    # the grammar of --aovs too: a bare type names its channels after itself, 'normal' is sh_normal
+    names = mi.load_dict({"type": "iso_aov", "aovs": "depth,normal nn:normal"}).aov_names()
+    assert names == ["depth.T", "normal.X", "normal.Y", "normal.Z", "nn.X", "nn.Y", "nn.Z"]
 
 
 @pytest.mark.parametrize(
     "aovs, message",
     [
-        ("dd:depth,nn:normal", r"unknown AOV type 'normal' in entry 'nn:normal'"),
-        ("dd:depth,depth", r"invalid AOV entry 'depth'"),
+        ("dd:depth,nn:norm", r"iso_aov parameter 'aovs': unknown AOV type 'norm' in entry 'nn:norm'"),
+        ("dd:depth,depth:", r"invalid AOV entry 'depth:'"),
         ("dd:depth,:uv", r"invalid AOV entry ':uv'"),
         ("a:b:c", r"invalid AOV entry 'a:b:c'"),
         ("dd:depth,dd:uv", r"AOV name 'dd' is used twice"),
+        ("dd:depth,depth:uv,depth", r"AOV name 'depth' is used twice"),
+        ("d-d:depth", r"AOV entry 'd-d:depth': the name must be letters, digits and '_'"),
     ],
 )
 def test_bad_aovs_string(aovs, message):
@@ -615,14 +620,14 @@ def test_bad_aovs_string(aovs, message):
 @pytest.mark.parametrize(
     "plugin, params, message",
     [
-        ("iso_path", {"max_depth": -2}, r"'max_depth' must be >= -1, got -2"),
-        ("iso_path", {"rr_depth": 0}, r"'rr_depth' must be >= 1"),
-        ("iso_path", {"max_depth": 2.5}, r"'max_depth' must be an integer"),
+        ("iso_path", {"max_depth": -2}, r"'max_depth': expected an integer >= -1, got -2"),
+        ("iso_path", {"rr_depth": 0}, r"'rr_depth': expected an integer >= 1"),
+        ("iso_path", {"max_depth": 2.5}, r"'max_depth': expected an integer >= -1, got 2.5"),
         ("iso_path", {"hide_emitters": 1}, r"hide_emitters.*wrong type \(expected boolean"),
         ("iso_path", {"max_dpth": 3}, r"unknown parameter\(s\) 'max_dpth'"),
         ("iso_direct", {"shading_samples": 2, "bsdf_samples": 1}, r"'shading_samples' cannot be combined"),
         ("iso_direct", {"emitter_samples": 0, "bsdf_samples": 0}, r"at least one emitter or BSDF sample"),
-        ("iso_direct", {"emitter_samples": -1}, r"'emitter_samples' must be >= 0"),
+        ("iso_direct", {"emitter_samples": -1}, r"'emitter_samples': expected an integer >= 0"),
         ("iso_aov", {}, r"nothing to output"),
         ("iso_aov", {"aovs": "dd:depth", "m": {"type": "diffuse"}}, r"nested object 'm' must be a sampling integrator"),
     ],

@@ -236,10 +236,10 @@ def test_device_copy_lives_as_long_as_an_isosurface_uses_it():
 
     vol = mt.data.blobs("cube", 12)
     a = mt.Isosurface(vol, 0.3)
-    shared = samples._SHARED[vol]()
+    shared = samples._SHARED.get(vol)
     assert shared is a._shared
     del a, shared
     gc.collect()
-    assert samples._SHARED[vol]() is None  # the Volume lives on, its device copy does not
+    assert samples._SHARED.get(vol) is None  # the Volume lives on, its device copy does not
     b = mt.Isosurface(vol, 0.3)
-    assert samples._SHARED[vol]() is b._shared
+    assert samples._SHARED.get(vol) is b._shared

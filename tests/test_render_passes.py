@@ -1,4 +1,5 @@
-"""Rendering in passes (scene.render_passes / render_image), the Image object, and the XML edits behind --res / --aovs."""
+"""Rendering in passes (scene.render_passes / render_image), the progress bar, the Image object, and the AOV
+grammar behind --aovs."""
 
 from __future__ import annotations
 
@@ -9,17 +10,19 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
-from mitsuba_trilinear import data, scene as scene_module
+from mitsuba_trilinear import data
 from mitsuba_trilinear.io import images as image
+from mitsuba_trilinear.plugins.integrators.aovs import format_aovs, parse_aovs
+from mitsuba_trilinear.progress import Progress
 from mitsuba_trilinear.scene import (
     MIN_PASSES,
     IsoIntegratorError,
-    ProgressBar,
+    RenderBar,
     RenderProgress,
     SinglePassNote,
-    aov_spec,
     plan_passes,
     render_passes,
+    rendering,
 )
 
 T = mi.ScalarTransform4f
@@ -229,37 +232,72 @@ def test_render_image_displays_and_writes(tiny, tmp_path):
 def test_render_image_progress_true_draws_a_bar(tiny, capsys):
     mt.render_image(tiny, spp=2, progress=True)
     err = capsys.readouterr().err
-    assert err.count("\r") == 3 and "2/2 passes" in err and err.endswith("\n")
+    # the first report, then the other 2 passes, then the closing redraw: one line, ended
+    assert err.count("\r") >= 3 and "2/2 passes, 2/2 spp" in err and "done" in err
+    assert err.endswith("\n") and err.count("\n") == 1
 
 
-def test_progress_bar_redraws_one_line():
-    stream = io.StringIO()
-    bar = ProgressBar(stream, width=10)
-    bar(RenderProgress(0, 4, 0, 64, 0.0, None))
-    bar(RenderProgress(2, 4, 32, 64, 75.0, 75.0))
-    bar(RenderProgress(4, 4, 64, 64, 4000.0, 0.0))
-    bar.close()
-    frames = stream.getvalue().split("\r")[1:]
-    assert frames[0].startswith("rendering [----------] 0/4 passes, 0/64 spp, 0.0 s, ETA --")
-    assert frames[1].startswith("rendering [#####-----] 2/4 passes, 32/64 spp, 1 min 15 s, ETA 1 min 15 s")
-    assert frames[2].startswith("rendering [##########] 4/4 passes, 64/64 spp, 1 h 06 min, done")
-    assert frames[2].endswith("\n") and stream.getvalue().count("\n") == 1
-    # spaces wipe what the longer line before left
-    assert len(frames[2].rstrip("\n")) == len(frames[1]) > len(frames[0])
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def _frames(stream: io.StringIO) -> list[str]:
+    return [f.rstrip() for f in stream.getvalue().split("\r")[1:]]
+
+
+def test_render_bar_shows_passes_spp_time_and_eta():
+    stream = _Terminal()
+    with RenderBar(stream) as bar:
+        bar(RenderProgress(0, 4, 0, 64, 0.0, None))
+        bar(RenderProgress(2, 4, 32, 64, 75.0, 75.0))
+        bar(RenderProgress(4, 4, 64, 64, 4000.0, 0.0))
+    frames = _frames(stream)
+    assert frames[0].startswith("rendering [") and frames[0].endswith("] 0/4 passes, 0/64 spp, 00:00, ETA --")
+    assert frames[1].endswith("] 2/4 passes, 32/64 spp, 01:15, ETA 01:15")
+    assert frames[-1].endswith("] 4/4 passes, 64/64 spp, 1:06:40, done")
+    assert stream.getvalue().endswith("\n") and stream.getvalue().count("\n") == 1
+
+
+def test_progress_draws_only_where_asked():
+    # show=None: a bar on a terminal only; show=True: anywhere; show=False: never
+    for stream, show, drawn in [(_Terminal(), None, True), (io.StringIO(), None, False),
+                                (io.StringIO(), True, True), (_Terminal(), False, False)]:
+        with Progress("work", "steps", 2, stream=stream, show=show) as bar:
+            bar.step("a")
+            bar.step("b")
+        text = stream.getvalue()
+        assert ("2/2 steps" in text and "\r" in text) if drawn else text == "", (show, text)
+    # lines=True: one plain line per step where no bar is drawn (a log), none with show=False
+    log = io.StringIO()
+    with Progress("bench", "steps", 2, stream=log, lines=True) as bar:
+        bar.step("a")
+        bar.step("b")
+    first, second = log.getvalue().splitlines()
+    assert first.startswith("bench: 1/2 steps, 00:00, a") and second.startswith("bench: 2/2 steps, ")
+    assert "\r" not in log.getvalue()
+    quiet = io.StringIO()
+    Progress("bench", "steps", 1, stream=quiet, show=False, lines=True).step("a")
+    assert quiet.getvalue() == ""
 
 
 # --------------------------------------------------------------------------
-# XML edits: aov_spec
+# the one AOV grammar (iso_aov's 'aovs', --aovs, load_file_with(aovs=...))
 # --------------------------------------------------------------------------
 
 
-def test_aov_spec_names_and_errors():
-    assert aov_spec("depth,position,normal,cell") == "depth:depth,position:position,normal:sh_normal,cell:cell"
-    assert aov_spec(["dd:depth", " albedo "]) == "dd:depth,albedo:albedo"
-    for bad, message in [("foo", "unknown AOV 'foo'"), ("depth,dd:depth,depth", "'depth' is used twice"),
-                         ("", "expected a comma-separated list"), ("a.b:depth", "channel name")]:
+def test_aov_grammar_names_and_errors():
+    assert parse_aovs("depth,position,normal,cell") == [("depth", "depth"), ("position", "position"),
+                                                        ("normal", "sh_normal"), ("cell", "cell")]
+    assert parse_aovs(" dd:depth  albedo,nn:normal ") == [("dd", "depth"), ("albedo", "albedo"), ("nn", "sh_normal")]
+    assert format_aovs(parse_aovs("depth,normal")) == "depth:depth,normal:sh_normal"
+    assert parse_aovs("") == []
+    for bad, message in [("foo", "--aovs: unknown AOV type 'foo' in entry 'foo'; known types: "),
+                         ("depth,dd:depth,depth", "--aovs: AOV name 'depth' is used twice"),
+                         ("", "--aovs: expected AOV entries"), ("a.b:depth", "the name must be letters"),
+                         ("a:b:c", "invalid AOV entry 'a:b:c'"), (":uv", "invalid AOV entry ':uv'")]:
         with pytest.raises(ValueError, match=message):
-            aov_spec(bad)
+            parse_aovs(bad, "--aovs", required=True)
 
 
 def test_seeds_of_passes_differ_and_start_at_the_seed(tiny, monkeypatch):
@@ -270,4 +308,4 @@ def test_seeds_of_passes_differ_and_start_at_the_seed(tiny, monkeypatch):
     calls.clear()
     render_passes(tiny, spp=16, seed=6)
     assert not set(first) & set(calls)  # neighbouring seeds share no pass
-    assert scene_module._SEED_STRIDE % 2 == 1
+    assert rendering._SEED_STRIDE % 2 == 1

@@ -131,6 +131,28 @@ def test_load_dict_integrator_under_another_key_is_found():
         mt.load_dict(d)
 
 
+@pytest.mark.parametrize("kind", ["trilinear", "tetrahedral"])
+def test_load_dict_sees_isosurface_shapes_loaded_beforehand(kind):
+    """A shape object (loaded on its own) in a scene dict counts like its dict entry:
+    recognised by IS_ISOSURFACE, so a built-in integrator is replaced, or iso_path added."""
+    if kind == "trilinear":
+        shape = mt.load_dict(_tiny_dict()["blob"])
+    else:
+        mesh = mt.cube_grid_tets(_tiny_volume(), spacing=(2 / 11,) * 3, offset=(-1.0,) * 3)
+        shape = mt.load_dict({"type": "tetrahedral", "mesh": mesh, "iso": 0.4})
+    assert type(shape).__name__ == {"trilinear": "TrilinearShape", "tetrahedral": "TetrahedralShape"}[kind]
+    d = _tiny_dict({"type": "path"})
+    d["blob"] = shape
+    with pytest.warns(msc.IntegratorSubstitution, match="'path' replaced by 'iso_path'"):
+        scene = mt.load_dict(d)
+    assert _integrator_plugin(scene) == "iso_path" and mt.iso_shapes(scene) == [shape]
+    del d["integrator"]
+    assert _integrator_plugin(mt.load_dict(d)) == "iso_path"
+    d["integrator"] = {"type": "volpath"}
+    with pytest.raises(msc.IsoIntegratorError, match="'volpath'"):
+        mt.load_dict(d)
+
+
 def test_scene_without_trilinear_shapes_passes_through():
     d = _tiny_dict({"type": "volpath"})
     del d["blob"]
@@ -318,13 +340,22 @@ def test_xml_without_trilinear_shapes_passes_through(tmp_path):
 # The example scenes
 # --------------------------------------------------------------------------
 
+# The committed data were made on one CPU; numpy's vectorised exp gives results
+# that differ in the last bit between CPUs (AVX2 and AVX-512 code paths), so the
+# blob values match to a few units in the last place, not bit for bit. What is
+# computed without transcendental functions (random points, their Delaunay
+# tetrahedra, grid shapes) still matches exactly.
+EXP_RTOL_F64 = 8 * np.finfo(np.float64).eps
+#: float32 samples: a last-bit difference in float64 may round to the neighbouring float32
+EXP_RTOL_F32 = np.finfo(np.float32).eps
+
 
 @pytest.mark.parametrize("arrangement", demo.ARRANGEMENTS)
 def test_committed_volume_equals_generator(arrangement):
     committed = np.load(SCENES / "data" / f"blobs_{arrangement}.npy", allow_pickle=False)
     fresh = data.blobs(arrangement, 64).values
     assert committed.dtype == np.float32 and committed.shape == (64, 64, 64)
-    np.testing.assert_array_equal(committed, fresh)
+    np.testing.assert_allclose(committed, fresh, rtol=EXP_RTOL_F32, atol=0)
 
 
 @pytest.mark.parametrize("arrangement", demo.ARRANGEMENTS)
@@ -375,7 +406,8 @@ def test_committed_tet_mesh_equals_generator():
     fresh = demo.scattered_blobs()
     np.testing.assert_array_equal(committed.points, fresh.points)
     np.testing.assert_array_equal(committed.tets, fresh.tets)
-    np.testing.assert_array_equal(committed.values, fresh.values)
+    assert committed.values.dtype == fresh.values.dtype == np.float64
+    np.testing.assert_allclose(committed.values, fresh.values, rtol=EXP_RTOL_F64, atol=0)
 
 
 def test_tet_scene_renders_its_isosurface(tmp_path):
@@ -494,53 +526,76 @@ def test_ct_stent_xml_renders_like_demo_dict(monkeypatch, tmp_path):
 # --------------------------------------------------------------------------
 
 
-def test_text_mask_font():
-    one = demo.text_mask("1")
-    assert one.shape == (7, 6) and not one[:, 5].any()  # a blank column after each glyph
-    assert one[:, 2].all() and one[6, 1:4].all()  # the stem, the foot
-    assert demo.text_mask("ab\ncdef").shape == (16, 24)
-    np.testing.assert_array_equal(demo.text_mask("Cube"), demo.text_mask("cube"))
-    np.testing.assert_array_equal(demo.text_mask("x", 3), np.kron(demo.text_mask("x"), np.ones((3, 3), bool)))
-    assert demo.text_mask("#")[:, :5].sum() == 20  # unknown characters print as a box
-    assert not demo.text_mask(" ").any()
-    assert len({demo.text_mask(c).tobytes() for c in "abcdefghijklmnopqrstuvwxyz0123456789.,=-_:"}) == 42
-    with pytest.raises(ValueError, match="scale"):
-        demo.text_mask("a", 0)
+def _ink(pixels: np.ndarray) -> np.ndarray:
+    """Pixels of a label strip nearer the ink colour than the paper's: the text."""
+    from mitsuba_trilinear.examples.contact_sheet import LABEL_INK, LABEL_PAPER
+
+    return pixels.astype(int).sum(-1) < (sum(LABEL_PAPER) + sum(LABEL_INK)) / 2
+
+
+def test_labels_fit_their_tile():
+    pytest.importorskip("matplotlib")
+    from mitsuba_trilinear.examples import contact_sheet as cs
+
+    labels = [cs.tile_label(a, iso) for a, iso in demo.demo_jobs()]
+    assert labels[0] == "cube\niso 0.6"
+    small, wide = cs.label_layout(90, labels), cs.label_layout(384, labels)
+    assert wide[0] == cs.LABEL_SIZES[1] and cs.LABEL_SIZES[0] <= small[0] < wide[0]  # shrunk to fit 90 px
+    assert small[1] < wide[1] and small[1] > 2 * small[0]  # two lines
+    size, band = small
+    cover = cs.draw_label("tetrahedron\niso 0.25", 90, band, size)
+    assert cover.shape == (band, 90) and cover.max() > 0.9
+    rows, cols = np.nonzero(cover > 0.5)
+    assert cols.min() >= 1 and cols.max() < 90 - 1  # the longest line fits, inside a margin
+    assert rows.min() >= 1 and rows.max() < band - 1
+    lines = np.flatnonzero((cover > 0.5).any(axis=1))
+    assert np.diff(lines).max() > 1  # two lines of text, a gap between them
+    longer = np.nonzero(cs.draw_label("tetrahedron", 90, band, size) > 0.5)[1].max()
+    assert np.nonzero(cs.draw_label("cube", 90, band, size) > 0.5)[1].max() < longer
+    assert not cs.draw_label("", 90, band, size).any()
 
 
 def test_contact_sheet_layout_and_labels():
+    pytest.importorskip("matplotlib")
+    from mitsuba_trilinear.examples import contact_sheet as cs
+
     rng = np.random.default_rng(0)
-    tiles = [[(rng.integers(0, 255, (40, 90, 3), dtype=np.uint8), demo.tile_label(a, iso)) for iso in (0.6, 0.25)]
+    tiles = [[(rng.integers(0, 255, (40, 90, 3), dtype=np.uint8), cs.tile_label(a, iso)) for iso in (0.6, 0.25)]
              for a in ("cube", "tetrahedron")]
     tiles[1][1] = (None, "blank")
-    sheet = demo.contact_sheet(tiles)
-    scale = demo.label_scale(90, [label for row in tiles for _, label in row])
-    band = demo.label_band_height(scale, 2)
-    assert scale == 1 and band == 20
+    sheet = cs.contact_sheet(tiles)
+    size, band = cs.label_layout(90, [label for row in tiles for _, label in row])
     assert sheet.shape == (2 * (40 + band), 2 * 90, 3)
     np.testing.assert_array_equal(sheet[:40, 90:], tiles[0][1][0])
     np.testing.assert_array_equal(sheet[40 + band:80 + band, :90], tiles[1][0][0])
-    assert np.all(sheet[40 + band:80 + band, 90:] == demo.LABEL_PAPER)  # no image: blank
-    # each label is the text in the strip below its tile
-    for r, c in ((0, 0), (0, 1), (1, 0)):
+    assert np.all(sheet[40 + band:80 + band, 90:] == cs.LABEL_PAPER)  # no image: blank
+    # each label is its text drawn in the strip below its tile, ink on paper
+    strips = {}
+    for r, c in ((0, 0), (0, 1), (1, 0), (1, 1)):
         strip = sheet[r * (40 + band) + 40:(r + 1) * (40 + band), c * 90:(c + 1) * 90]
-        ink = np.all(strip == demo.LABEL_INK, axis=-1)
-        mask = demo.text_mask(tiles[r][c][1], scale)
-        np.testing.assert_array_equal(ink[scale + 1:scale + 1 + mask.shape[0], scale:scale + mask.shape[1]], mask)
-        assert ink.sum() == mask.sum()
+        cover = cs.draw_label(tiles[r][c][1], 90, band, size)[..., None]
+        paper, ink = np.array(cs.LABEL_PAPER), np.array(cs.LABEL_INK)
+        np.testing.assert_array_equal(strip, np.round(paper + cover * (ink - paper)))
+        strips[r, c] = _ink(strip)
+        assert strips[r, c].sum() > 50
+    assert (strips[0, 0] != strips[0, 1]).sum() > 10  # iso 0.6 and iso 0.25 read differently
+    bare = cs.contact_sheet(tiles, labels=False)  # no matplotlib needed
+    assert bare.shape == (80, 180, 3)
+    np.testing.assert_array_equal(bare[40:80, :90], tiles[1][0][0])
     with pytest.raises(ValueError, match="same size"):
-        demo.contact_sheet([[(tiles[0][0][0], "a"), (tiles[0][0][0][:10], "b")]])
+        cs.contact_sheet([[(tiles[0][0][0], "a"), (tiles[0][0][0][:10], "b")]])
 
 
 def test_demo_writes_contact_sheet_of_its_images(tmp_path):
+    pytest.importorskip("matplotlib")
+    from mitsuba_trilinear.examples import contact_sheet as cs
     from mitsuba_trilinear.io.images import read_png
 
     written = demo.run_demo(tmp_path, res=12, spp=1, scan=False)
     jobs = demo.demo_jobs()
     assert [p.name for p in written] == [f"{demo.output_stem(a, iso)}.exr" for a, iso in jobs]
     sheet = read_png(tmp_path / demo.CONTACT_SHEET)
-    labels = [demo.tile_label(a, iso) for a, iso in jobs]
-    band = demo.label_band_height(demo.label_scale(12, labels), 2)
+    _, band = cs.label_layout(12, [cs.tile_label(a, iso) for a, iso in jobs])
     rows, cols = len(demo.ARRANGEMENTS), len(data.BLOB_ISO_VALUES["cube"])
     assert sheet.shape == (rows * (12 + band), cols * 12, 3)
     for r, arrangement in enumerate(demo.ARRANGEMENTS):
@@ -548,10 +603,23 @@ def test_demo_writes_contact_sheet_of_its_images(tmp_path):
             tile = sheet[r * (12 + band):r * (12 + band) + 12, c * 12:(c + 1) * 12]
             png = read_png(tmp_path / f"{demo.output_stem(arrangement, iso)}.png")
             np.testing.assert_array_equal(tile, png[..., :3])
-    # the tiles differ (the comparison above can fail), the strips hold labels
+            assert _ink(sheet[r * (12 + band) + 12:(r + 1) * (12 + band), c * 12:(c + 1) * 12]).sum() > 5
+    # the tiles differ (the comparison above can fail)
     assert np.abs(sheet[:12, :12].astype(int) - sheet[:12, 12:24]).max() > 10
-    assert np.all(sheet[12:12 + band] == demo.LABEL_INK, axis=-1).any()
     assert not (tmp_path / f"{demo.SCAN_STEM}.exr").exists()
+
+
+def test_demo_without_matplotlib_writes_a_sheet_without_labels(tmp_path, monkeypatch):
+    import sys
+
+    from mitsuba_trilinear.io.images import read_png
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if not installed
+    with pytest.warns(demo.DemoNote, match=r'no labels: they need matplotlib: pip install "mitsuba-trilinear\[data\]"'):
+        demo.run_demo(tmp_path, res=8, spp=1, jobs=[("cube", 0.6), ("cube", 0.25)], scan=False)
+    sheet = read_png(tmp_path / demo.CONTACT_SHEET)
+    assert sheet.shape == (8, 16, 3)
+    np.testing.assert_array_equal(sheet[:, 8:], read_png(tmp_path / f"{demo.output_stem('cube', 0.25)}.png")[..., :3])
 
 
 def test_demo_renders_the_ct_scan(tmp_path):

@@ -9,7 +9,7 @@ import pytest
 
 import mitsuba_trilinear as mt
 from mitsuba_trilinear import data
-from mitsuba_trilinear.io.volumes import write_vol
+from mitsuba_trilinear.io.formats import write_vol
 from mitsuba_trilinear.plugins.base import iso_shapes
 from mitsuba_trilinear.plugins.trilinear import TrilinearShape
 

@@ -391,15 +391,16 @@ def test_reference_chunks_agree():
 
 def test_reference_bad_rays():
     mesh = tet_mesh(UNIT_TET, [[0, 1, 2, 3]], [0.0, 1.0, 0.0, 0.0])
-    with pytest.raises(TetMeshError, match="directions: expected non-zero"):
+    # the rays are checked by hits.validated_rays, as for every intersect
+    with pytest.raises(ValueError, match="directions: expected non-zero"):
         reference_first_hits(mesh, 0.5, [0, 0, 0], [0, 0, 0])
-    with pytest.raises(TetMeshError, match="origins: expected shape"):
+    with pytest.raises(ValueError, match=r"origins: expected an array of shape \(N, 3\)"):
         reference_first_hits(mesh, 0.5, np.zeros((2, 2)), [1, 0, 0])
-    with pytest.raises(TetMeshError, match="origins, directions: expected equal lengths"):
+    with pytest.raises(ValueError, match=r"origins and directions: shapes differ, \(2, 3\) vs \(3, 3\)"):
         reference_first_hits(mesh, 0.5, np.zeros((2, 3)), np.ones((3, 3)))
-    with pytest.raises(TetMeshError, match=r"tmax: expected a number or 2 numbers \(one per ray\), got shape \(3,\)"):
-        reference_first_hits(mesh, 0.5, np.zeros((2, 3)), [1, 0, 0], tmax=[1, 2, 3])
-    with pytest.raises(TetMeshError, match="directions: expected finite"):
+    with pytest.raises(ValueError, match=r"tmax: expected a number or an array of shape \(2,\), got shape \(3,\)"):
+        reference_first_hits(mesh, 0.5, np.zeros((2, 3)), np.ones((2, 3)), tmax=[1, 2, 3])
+    with pytest.raises(ValueError, match="directions: contains non-finite values"):
         reference_first_hits(mesh, 0.5, [0, 0, 0], [np.nan, 0, 1])
 
 

@@ -121,7 +121,108 @@ def test_set_iso_matches_a_fresh_surface_and_empty_cases(scattered, rng):
         surf.set_iso(5.0)
     assert not surf.intersect(o, d).hit.any()
     with pytest.raises(ValueError, match="no finite vertex values"):
-        TetIsosurface(scattered.points, scattered.tets, np.full(len(scattered.points), np.nan), iso=0.0)
+        TetIsosurface((scattered.points, scattered.tets, np.full(len(scattered.points), np.nan)), 0.0)
+
+
+def test_constructor_takes_a_mesh_or_its_arrays(scattered, rng):
+    o, d = _sphere_rays(rng, 200, np.zeros(3), 3.0, 0.6)
+    arrays = TetIsosurface((scattered.points, scattered.tets, scattered.values), 0.6)
+    np.testing.assert_array_equal(arrays.intersect(o, d).t, TetIsosurface(scattered, 0.6).intersect(o, d).t)
+    assert arrays.normals == "analytic" and arrays.options == {"normals": "analytic"}
+    with pytest.raises(ValueError, match=r"mesh: expected a TetMesh or a \(points, tets, values\) tuple, got ndarray"):
+        TetIsosurface(scattered.points, 0.6)
+    with pytest.raises(ValueError, match="normals: expected one of analytic, smooth, got 'flat'"):
+        TetIsosurface(scattered, 0.6, normals="flat")
+    with pytest.raises(TypeError):
+        TetIsosurface(scattered)  # iso is required
+
+
+def _first_hits_outside_cuts(mesh, iso, o, d, point, normal, lo, hi):
+    """Reference first hits with the half-space ``(p - point) . normal > 0`` and the box
+    ``(lo, hi)`` cut away: the reference on the kept intervals of each ray."""
+    s0, ds = (o - point) @ normal, d @ normal
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_plane = -s0 / ds
+        a = np.where(ds < 0, np.maximum(t_plane, 0.0), 0.0)
+        b = np.where(ds > 0, t_plane, np.inf)
+        b = np.where((ds == 0) & (s0 > 0), -np.inf, b)
+        t_lo, t_hi = (lo - o) / d, (hi - o) / d
+    t_in = np.max(np.minimum(t_lo, t_hi), axis=1)
+    t_out = np.min(np.maximum(t_lo, t_hi), axis=1)
+    crosses = t_in < t_out
+    first, _ = reference_first_hits(mesh, iso, o, d, a, np.where(crosses, np.minimum(b, t_in), b))
+    second, _ = reference_first_hits(mesh, iso, o, d, np.where(crosses, np.maximum(a, t_out), np.inf),
+                                     np.where(crosses, b, -np.inf))
+    return np.where(np.isfinite(first), first, second)
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e3])
+def test_set_clip_cuts_regions_in_mesh_coordinates(scattered, rng, offset):
+    """A half-space and a box cut away (mesh coordinates, also far from the origin): rays see
+    the surface beyond them, as the reference on the kept parts of each ray does."""
+    mesh = tet_mesh(scattered.points + offset, scattered.tets, scattered.values)
+    centre = np.full(3, offset)
+    o, d = _sphere_rays(rng, 600, centre, 3.0, 0.5)
+    surf = TetIsosurface(mesh, 0.6)
+    full = surf.intersect(o, d).t
+    point, normal = centre + [0.0, 0.0, 0.2], np.array([0.3, 0.0, 1.0])
+    lo, hi = centre + [-0.5, -0.4, -2.0], centre + [0.4, 0.5, 0.1]
+    surf.set_clip(plane=(point, normal), box=(lo, hi))
+    got = surf.intersect(o, d).t
+    want = _first_hits_outside_cuts(mesh, 0.6, o, d, point, normal, lo, hi)
+    assert _agree(got, want, 2e-6) > 200
+    assert np.sum(got != full) > 100  # the cuts changed many hits
+    # the drjit level and its frozen replay agree
+    k_o = mi.Point3f(*(mi.Float((o - surf.origin)[:, a].astype(np.float32)) for a in range(3)))
+    k_d = mi.Vector3f(*(mi.Float(d[:, a].astype(np.float32)) for a in range(3)))
+    for _ in range(2):
+        frozen = surf.intersect_kernel(k_o, k_d, 0.0, np.inf, frozen=True)
+        np.testing.assert_array_equal(np.array(frozen.t), got)
+    surf.set_clip()
+    np.testing.assert_array_equal(surf.intersect(o, d).t, full)
+    with pytest.raises(ValueError, match="clip normal: must not be zero"):
+        surf.set_clip(plane=(point, (0, 0, 0)))
+
+
+def test_tetrahedral_shape_clip_properties_in_object_space(scattered, rng):
+    """clip_point/clip_normal/clip_min/clip_max of the shape are in object space (the mesh's
+    coordinates, before to_world), like the trilinear shape's."""
+    T = mi.ScalarTransform4f
+    point, normal, lo, hi = [0.0, 0.1, 0.0], [0.2, 1.0, 0.0], [-0.3, -2.0, -0.3], [0.3, -0.2, 0.4]
+    scene = mt.load_dict({"type": "scene", "s": {
+        "type": "tetrahedral", "mesh": scattered, "iso": 0.6, "to_world": T().translate([0, 0, 1]),
+        "clip_point": mi.ScalarPoint3f(point), "clip_normal": mi.ScalarVector3f(normal),
+        "clip_min": mi.ScalarPoint3f(lo), "clip_max": mi.ScalarPoint3f(hi)}})
+    (shape,) = mt.iso_shapes(scene)
+    o = np.c_[rng.uniform(-0.8, 0.8, (300, 2)), np.full(300, 5.0)]
+    d = np.tile([0.0, 0.0, -1.0], (300, 1))
+    ray = mi.Ray3f(mi.Point3f(*(mi.Float(o[:, a].astype(np.float32)) for a in range(3))),
+                   mi.Vector3f(*(mi.Float(d[:, a].astype(np.float32)) for a in range(3))))
+    surf = TetIsosurface(scattered, 0.6)
+    surf.set_clip(plane=(point, normal), box=(lo, hi))
+    want = surf.intersect(o - [0, 0, 1], d).t
+    np.testing.assert_allclose(np.array(shape.intersect_preliminary(ray).t), want, atol=1e-5)
+    shape.set_clip()
+    assert np.sum(np.array(shape.intersect_preliminary(ray).t) != want) > 20
+    with pytest.raises(Exception, match="'clip_min' and 'clip_max' go together"):
+        mt.load_dict({"type": "tetrahedral", "mesh": scattered, "iso": 0.6, "clip_min": mi.ScalarPoint3f(lo)})
+
+
+@pytest.mark.parametrize("normals", ["analytic", "smooth"])
+def test_memory_bytes_counts_the_buffers_beyond_points_and_values(scattered, normals):
+    surf = TetIsosurface(scattered, 0.6, normals=normals)
+    T, P = scattered.num_tets, scattered.num_points
+    faces = len(np.array(surf.data.face_tet))
+    smooth = 12 * P if normals == "smooth" else 0
+    # per tet: ranges 2 floats, indices 4, neighbours 4, gradient 3, active flag 1; per boundary
+    # triangle its code and 3 indices, plus the boundary mesh's copy of the vertex positions
+    assert surf.memory_bytes == 8 * T + 4 * 12 * T + 4 * faces + 12 * faces + 12 * P + smooth
+    surf.set_iso(0.3)
+    assert len(np.array(surf.data.face_tet)) != faces  # another boundary, another count
+    assert surf.memory_bytes == 8 * T + 4 * 12 * T + 16 * len(np.array(surf.data.face_tet)) + 12 * P + smooth
+    with pytest.warns(mt.EmptySurfaceWarning):
+        surf.set_iso(5.0)
+    assert surf.memory_bytes == 8 * T + 4 * (12 * T + 1) + smooth  # no boundary scene
 
 
 def test_smooth_normals_follow_the_sphere(scattered, rng):

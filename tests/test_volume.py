@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
-from mitsuba_trilinear.io.volumes import VolumeFileError, write_vol
+from mitsuba_trilinear.io.formats import write_vol
+from mitsuba_trilinear.io.volumes import VolumeFileError
 
 
 def _vol_bytes(nx, ny, nz, channels=1, version=3, encoding=1, magic=b"VOL", data=None):
@@ -101,6 +102,43 @@ def test_bad_rays():
         surf.intersect(np.zeros((2, 3)), np.ones((2, 3)), tmax=np.ones(3))
     empty = surf.intersect(np.zeros((0, 3)), np.zeros((0, 3)))
     assert empty.t.shape == (0,) and empty.normal.shape == (0, 3)
+
+
+def test_shared_cache_makes_outside_its_lock_and_keeps_the_first_value():
+    """The one cache of loaded volumes, data sets and device copies: a thread making a value
+    holds no lock (another thread is served meanwhile), the first value stored wins, and an
+    entry lasts only while its value is used."""
+    import gc
+    import threading
+
+    from mitsuba_trilinear.cache import SharedCache
+
+    class Value:
+        pass
+
+    cache: SharedCache = SharedCache()
+    making, served = threading.Event(), threading.Event()
+
+    def slow() -> Value:
+        making.set()
+        assert served.wait(10)  # would time out if making held the lock
+        return Value()
+
+    got = {}
+    thread = threading.Thread(target=lambda: got.setdefault("slow", cache.get_or_make("k", slow)))
+    thread.start()
+    assert making.wait(10)
+    other = cache.get_or_make("other", Value)
+    first = cache.get_or_make("k", Value)  # stored while slow() still runs
+    served.set()
+    thread.join(10)
+    assert got["slow"] is first and cache.get("k") is first and cache.get("other") is other
+    got.clear()
+    del first, other
+    gc.collect()
+    assert cache.get("k") is None and cache.get("other") is None
+    kept = SharedCache(weak=False)
+    assert kept.get_or_make("k", lambda: (1, 2)) == (1, 2) and kept.get("k") == (1, 2)  # tuples: not weakly referable
 
 
 def test_npy_roundtrip_and_errors(tmp_path):
@@ -322,17 +360,17 @@ def test_nifti_4d_and_errors(tmp_path, monkeypatch):
     np.testing.assert_array_equal(mt.load_volume(path, volume=2).values, data[..., 2].transpose(2, 1, 0))
     with pytest.raises(VolumeFileError, match=r"fmri.nii.gz: 4-D file with 3 volumes; choose one with volume= \(0..2\)"):
         mt.load_volume(path)
-    with pytest.raises(VolumeFileError, match=r"fmri.nii.gz: volume: expected an index in 0..2, got 3"):
+    with pytest.raises(VolumeFileError, match=r"fmri.nii.gz: volume: expected an integer in \[0, 2\], got 3"):
         mt.load_volume(path, volume=3)
     single = _nifti(tmp_path, "one.nii", data[..., 0], np.eye(4))
     with pytest.raises(VolumeFileError, match="one.nii: volume=0 given, but the file holds a single 3-D volume"):
         mt.load_volume(single, volume=0)
     from pathlib import Path
 
-    from mitsuba_trilinear.io.volumes import _from_affine  # nibabel refuses to write such a file
+    from mitsuba_trilinear.io.formats import from_affine  # nibabel refuses to write such a file
 
     with pytest.raises(VolumeFileError, match="flat.nii: degenerate voxel-to-world affine"):
-        _from_affine(Path("flat.nii"), data[..., 0], np.diag([1.0, 1.0, 0.0, 1.0]))
+        from_affine(Path("flat.nii"), data[..., 0], np.diag([1.0, 1.0, 0.0, 1.0]))
     cut = tmp_path / "cut.nii"
     cut.write_bytes(single.read_bytes()[:400])
     with pytest.raises(VolumeFileError, match="cut.nii: "):

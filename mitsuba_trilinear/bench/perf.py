@@ -2,7 +2,7 @@
 
 ``mitsuba-trilinear bench --perf --out DIR`` measures, in one process:
 
-* **rays/s** of ``Isosurface.intersect_grid`` (frozen replay), ``sdfgrid``
+* **rays/s** of ``Isosurface.intersect_kernel`` (frozen replay), ``sdfgrid``
   and the marching-cubes mesh (``scene.ray_intersect_preliminary``), timed
   round robin on the same rays: primary rays (a 512^2 pinhole camera) and
   incoherent secondary rays (cosine-distributed bounces leaving our first
@@ -40,7 +40,8 @@ import numpy as np
 from . import baselines as _baselines
 from . import rays as _rays
 from . import volumes as _volumes
-from .run import BaselineRunner, BenchError, Config, MethodRunner, Progress, _clean, _json_default, _sync, machine_info
+from .run import (BaselineRunner, BenchError, Config, MethodRunner, _clean, _json_default, _sync, machine_info,
+                  progress_display)
 
 #: Samples per axis of the blob volumes (full run, --quick).
 SIZES = (64, 128, 256, 512)
@@ -140,7 +141,7 @@ def _iso_change(vol, surf, ours_args, mesh_args, iso_pair, rounds: int) -> dict:
         iso = iso_pair[(k + 1) % 2]  # alternate, so each round is a real change
         start = time.perf_counter()
         surf.set_iso(iso)
-        hit = surf.intersect_grid(*ours_args, frozen=True)
+        hit = surf.intersect_kernel(*ours_args, frozen=True)
         _sync((hit.t, hit.cell, hit.local))
         ours.append(time.perf_counter() - start)
         changed = _volumes.BenchVolume(vol.name, vol.values, vol.spacing, vol.offset, iso, vol.description)
@@ -244,7 +245,7 @@ def run_perf(out=None, quick: bool = False, sizes=None, rounds: int | None = Non
         raise BenchError(f"rounds: expected a positive number, got {rounds}")
     side = CAMERA_SIDE[bool(quick)]
     vols = perf_volumes(sizes, ct, notes)
-    bar = Progress(len(vols) * 4 + (1 if render else 0) + 1, stream=stream, enabled=progress)
+    bar = progress_display(len(vols) * 4 + (1 if render else 0) + 1, progress, stream)
     started = time.perf_counter()
     records = []
     for vol, new_iso in vols:

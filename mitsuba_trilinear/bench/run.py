@@ -7,7 +7,7 @@ and the baselines' Mitsuba scenes are built once (``setup_s``). For each ray
 family the rays are made, the reference is computed once, and each method is
 called once untimed (compiling its kernel; its hits are the ones scored),
 then ``rounds`` timed rounds go round robin over all methods. A timed call is
-the drjit-level call on prepared device arrays (``Isosurface.intersect_grid``
+the drjit-level call on prepared device arrays (``Isosurface.intersect_kernel``
 on grid-space rays, ``scene.ray_intersect_preliminary`` on Mitsuba rays),
 then ``dr.eval`` of the hit record (t, cell or primitive, local or uv
 coordinates) and ``dr.sync_thread()``; it includes the Python tracing of
@@ -27,7 +27,6 @@ import math
 import os
 import platform
 import statistics
-import sys
 import time
 import zlib
 from dataclasses import dataclass
@@ -37,6 +36,7 @@ from typing import Sequence
 import numpy as np
 
 from ..grid.reference import iso32, near_tangent, reference_crossings
+from ..progress import Progress
 from . import baselines as _baselines
 from . import metrics, rays, volumes
 
@@ -91,10 +91,7 @@ def method_defaults() -> dict:
     """Available methods and their default options (from the package)."""
     from ..grid import isosurface
 
-    methods = isosurface.METHODS
-    if isinstance(methods, dict):
-        return {k: dict(v) for k, v in methods.items()}
-    return {k: {} for k in methods}
+    return {k: dict(v) for k, v in isosurface.METHODS.items()}
 
 
 def _parse_value(text: str):
@@ -132,7 +129,7 @@ def _check_options(name: str, params: dict) -> None:
 
 
 def configs(methods: Sequence[str] | None = None, baselines: Sequence[str] | None = None,
-            quick: bool = False, notes: list | None = None) -> list[Config]:
+            quick: bool = False) -> list[Config]:
     """The configurations to run: method sweeps (or explicit ``name:opt=v`` specs), then baselines."""
     available = method_defaults()
     specs = list(methods) if methods is not None else list(SWEEPS)
@@ -140,10 +137,6 @@ def configs(methods: Sequence[str] | None = None, baselines: Sequence[str] | Non
     for spec in specs:
         name, params = parse_method_spec(spec)
         if name not in available:
-            if methods is None:  # the package does not have it (yet)
-                if notes is not None:
-                    notes.append(f"method {name} is not available in this version of the package; skipped")
-                continue
             raise BenchError(f"unknown method {name!r}; available: {', '.join(available)}")
         defaults = available[name]
         if params is not None:
@@ -215,7 +208,7 @@ class MethodRunner:
         )
 
     def trace(self, args, coherent: bool = False):
-        hit = self.surf.intersect_grid(*args, frozen=self.frozen)
+        hit = self.surf.intersect_kernel(*args, frozen=self.frozen)
         return hit, (hit.t, hit.cell, hit.local)
 
     @staticmethod
@@ -240,47 +233,6 @@ class BaselineRunner:
     @staticmethod
     def hit_t(pi, shift) -> np.ndarray:
         return _baselines.Baseline.hit_t(pi, shift)
-
-
-# ---------------------------------------------------------------------------
-# progress
-# ---------------------------------------------------------------------------
-
-
-class Progress:
-    """A one-line progress bar on a TTY; on anything else, one plain line per step."""
-
-    def __init__(self, total: int, stream=None, enabled: bool = True, width: int = 28):
-        self.total = max(1, total)
-        self.done = 0
-        self.stream = stream if stream is not None else sys.stderr
-        self.enabled = enabled
-        self.width = width
-        self.start = time.perf_counter()
-        try:
-            self.tty = bool(self.stream.isatty())
-        except (AttributeError, ValueError):
-            self.tty = False
-
-    def step(self, label: str) -> None:
-        self.done += 1
-        if not self.enabled:
-            return
-        elapsed = time.perf_counter() - self.start
-        frac = self.done / self.total
-        if self.tty:
-            filled = int(round(self.width * frac))
-            bar = "#" * filled + "." * (self.width - filled)
-            text = f"\r[{bar}] {self.done}/{self.total} {elapsed:6.0f}s {label}"
-            self.stream.write(text[:110].ljust(110))
-        else:
-            self.stream.write(f"bench: {self.done}/{self.total} {elapsed:.0f}s {label}\n")
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled and self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
 
 
 # ---------------------------------------------------------------------------
@@ -324,16 +276,18 @@ def machine_info() -> dict:
         "versions": versions,
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
-    try:
-        info["drjit_threads"] = int(dr.thread_count())
-    except Exception:  # noqa: BLE001 (not in every drjit)
-        pass
+    info["drjit_threads"] = int(dr.thread_count())
     return info
 
 
 # ---------------------------------------------------------------------------
 # the run
 # ---------------------------------------------------------------------------
+
+
+def progress_display(total: int, enabled: bool, stream=None) -> Progress:
+    """The benchmarks' progress: a bar on a terminal, else one plain line per step (a log)."""
+    return Progress("bench", "steps", total, stream=stream, show=None if enabled else False, lines=True)
 
 
 def _seed(seed: int, *names: str) -> int:
@@ -382,7 +336,7 @@ def run(
         for name in volumes_:
             if name not in volumes.NAMES:
                 raise BenchError(f"unknown volume {name!r}; known: {', '.join(volumes.NAMES)}")
-    cfgs = configs(methods, baselines, quick, notes)
+    cfgs = configs(methods, baselines, quick)
     if not cfgs:
         raise BenchError("nothing to run: no method or baseline selected")
     cam_n, other_n = QUICK_RAYS if quick else FULL_RAYS
@@ -402,7 +356,7 @@ def run(
     vols = volumes.suite(volumes_, quick=quick, notes=notes)
     if not vols:
         raise BenchError("no volume could be built: " + "; ".join(notes))
-    bar = Progress(len(vols) * len(fam_names), stream=stream, enabled=progress)
+    bar = progress_display(len(vols) * len(fam_names), progress, stream)
     started = time.perf_counter()
 
     records: list[dict] = []

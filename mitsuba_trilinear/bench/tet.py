@@ -29,7 +29,7 @@ from ..tet.marching import marching_tetrahedra
 from ..tet.reference import reference_first_hits
 from ..tet.isosurface import TetIsosurface, triangle_scene
 from .baselines import Baseline
-from .run import _clean, _json_default, machine_info
+from .run import _clean, _json_default, machine_info, progress_display
 
 
 def tet_cases(quick: bool, seed: int = 0) -> list[tuple[str, object, float, str]]:
@@ -82,23 +82,29 @@ def _mt_scene(mesh, iso) -> tuple[mi.Scene, int, float]:
     return scene, int(faces.shape[0]), time.perf_counter() - start
 
 
-def run_tet(out=None, quick: bool = False, rounds: int | None = None, seed: int = 0) -> dict:
-    """Run the tetrahedral benchmark; write ``tet.json`` / ``tet.md`` into ``out`` (if given)."""
+def run_tet(out=None, quick: bool = False, rounds: int | None = None, seed: int = 0, progress: bool = True,
+            stream=None) -> dict:
+    """Run the tetrahedral benchmark; write ``tet.json`` / ``tet.md`` into ``out`` (if given).
+
+    ``progress``: a bar on a terminal, else a line per step, on ``stream`` (default stderr)."""
     rounds = rounds or (3 if quick else 7)
     rng = np.random.default_rng(seed)
     n_rays = 128 * 128 if quick else 512 * 512
     n_check = 500 if quick else 3000
     start_all = time.perf_counter()
     records = []
-    for name, mesh, iso, description in tet_cases(quick, seed):
+    cases = tet_cases(quick, seed)
+    bar = progress_display(2 * len(cases), progress, stream)
+    for name, mesh, iso, description in cases:
         start = time.perf_counter()
-        ours = TetIsosurface(mesh, iso=iso)
+        ours = TetIsosurface(mesh, iso)
         dr.eval()
         setup_ours = time.perf_counter() - start
         mt_scene, triangles, setup_mt = _mt_scene(mesh, iso)
         other = iso * 1.6
         set_iso_ours = _median_s(lambda: (ours.set_iso(other), ours.set_iso(iso)), rounds) / 2
         set_iso_mt = _median_s(lambda: _mt_scene(mesh, other), rounds)
+        bar.step(f"{name}: built, iso changes timed")
 
         o, d = camera_rays(n_rays, rng)
         o32, d32 = (o - ours.origin).astype(np.float32), d.astype(np.float32)
@@ -107,7 +113,7 @@ def run_tet(out=None, quick: bool = False, rounds: int | None = None, seed: int 
         ray, shift = Baseline.make_rays(o, d, 0.0, np.inf)
 
         def trace_ours():
-            hit = ours.intersect_local(o_mi, d_mi, 0.0, dr.inf)
+            hit = ours.intersect_kernel(o_mi, d_mi, 0.0, dr.inf)
             dr.eval(hit.t)
             dr.sync_thread()
             return hit
@@ -139,6 +145,8 @@ def run_tet(out=None, quick: bool = False, rounds: int | None = None, seed: int 
             "accuracy": {"ours": _accuracy(t_ours[:n_check], ref), "mt": _accuracy(t_mt[:n_check], ref)},
             "ours_vs_mt_hits_agree": float(np.mean(np.isfinite(t_ours) == np.isfinite(t_mt))),
         })
+        bar.step(f"{name}: rays timed and checked")
+    bar.close()
     results = {"settings": {"quick": quick, "rounds": rounds, "seed": seed,
                             "elapsed_s": time.perf_counter() - start_all},
                "machine": machine_info(), "records": records}

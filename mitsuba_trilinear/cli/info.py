@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import as_int
 from ..volume import Volume
 
 #: Histogram bins used for the iso suggestions.
@@ -35,13 +36,12 @@ def suggest_iso_values(values, classes: int = 3, bins: int = BINS) -> list[float
     """
     if classes not in (2, 3):
         raise ValueError(f"classes: expected 2 or 3, got {classes!r}")
-    if isinstance(bins, bool) or int(bins) != bins or bins < 8:
-        raise ValueError(f"bins: expected an integer >= 8, got {bins!r}")
+    n = as_int(bins, "bins", minimum=8)
     v = np.asarray(values, dtype=np.float64).ravel()
     v = v[np.isfinite(v)]
     if v.size == 0 or v.min() == v.max():
         return []
-    counts, edges = np.histogram(v, bins=int(bins))
+    counts, edges = np.histogram(v, bins=n)
     p = counts / counts.sum()
     centres = 0.5 * (edges[:-1] + edges[1:])
     w = np.concatenate([[0.0], np.cumsum(p)])  # weight of bins [0, k)
@@ -52,7 +52,6 @@ def suggest_iso_values(values, classes: int = 3, bins: int = BINS) -> list[float
         mc = m[b] - m[a]
         return np.where(wc > 0, mc * mc / np.where(wc > 0, wc, 1.0), 0.0)
 
-    n = int(bins)
     if classes == 2:
         k = np.arange(1, n)
         score = between(0, k) + between(k, n)

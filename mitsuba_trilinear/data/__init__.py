@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import as_int
 from ..volume import Volume
 
 #: Blob centres of the paper's figures: cube corners (Fig. 2), tetrahedron vertices (Fig. 3).
@@ -28,9 +29,7 @@ BLOB_ISO_VALUES = {"cube": (0.6, 0.25, 0.15), "tetrahedron": (0.6, 0.25, 0.15)}
 
 
 def _grid(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    if int(n) != n or n < 2:
-        raise ValueError(f"n: expected an integer >= 2, got {n!r}")
-    axis = np.linspace(-1.0, 1.0, int(n))
+    axis = np.linspace(-1.0, 1.0, as_int(n, "n", minimum=2))
     z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
     return x, y, z
 

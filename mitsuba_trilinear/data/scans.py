@@ -32,8 +32,6 @@ from __future__ import annotations
 import base64
 import importlib.util
 import os
-import threading
-import weakref
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +39,8 @@ from typing import Callable, Mapping
 
 import numpy as np
 
+from ..cache import SharedCache, file_identity
+from ..io import volumes
 from ..volume import Volume
 
 #: Where the stent scan lives inside the visvis package.
@@ -137,6 +137,7 @@ class Dataset:
     spacing: tuple[float, float, float]
     licence: str
     locate: Callable[[], Path] = field(repr=False)
+    #: Reads the file into a Volume with read-only samples (:func:`load` shares it).
     read: Callable[[Path], Volume] = field(repr=False)
 
     def unavailable(self, why: str) -> DatasetUnavailable:
@@ -175,9 +176,7 @@ def _read_nifti(name: str) -> Callable[[Path], Volume]:
     def read(file: Path) -> Volume:
         if not _has_module("nibabel"):
             raise DatasetUnavailable(f"data set {name!r} is a NIfTI file, which needs nibabel: {PIP_NIFTI}")
-        from ..io.volumes import load as load_file
-
-        return load_file(file)
+        return volumes.load(file)
 
     return read
 
@@ -186,7 +185,9 @@ def _read_stent(file: Path) -> Volume:
     entries = read_ssdf(file)
     vol = np.asarray(entries["vol"])
     scale = float(entries.get("colorscale", 1.0))
-    return Volume(vol.astype(np.float32) * np.float32(scale), spacing=1.0, offset=(0.0, 0.0, 0.0), source=str(file))
+    volume = Volume(vol.astype(np.float32) * np.float32(scale), spacing=1.0, offset=(0.0, 0.0, 0.0), source=str(file))
+    volume.values.flags.writeable = False  # shared by every shape of the data set (see load), as io.volumes.load does
+    return volume
 
 
 DATASETS: dict[str, Dataset] = {
@@ -244,11 +245,8 @@ def path(name: str) -> Path:
 
 
 # Data sets loaded and still in use: shapes naming one data set share one Volume
-# (so one device copy), as loaders.load does for files; NIfTI ones go through it.
-_LOADED: "weakref.WeakValueDictionary[tuple, Volume]" = weakref.WeakValueDictionary()
-# Mitsuba builds a scene's shapes in parallel: without the lock two shapes of
-# one data set could both miss the cache and read the file twice.
-_LOAD_LOCK = threading.Lock()
+# (so one device copy), as io.volumes.load does for files.
+_LOADED: SharedCache[tuple, Volume] = SharedCache()
 
 
 def load(name: str) -> Volume:
@@ -259,15 +257,7 @@ def load(name: str) -> Volume:
     """
     entry = get(name)
     file = entry.locate()
-    stat = file.stat()
-    key = (name, str(file.resolve()), stat.st_mtime_ns, stat.st_size)
-    with _LOAD_LOCK:
-        volume = _LOADED.get(key)
-        if volume is None:
-            volume = entry.read(file)
-            volume.values.flags.writeable = False
-            _LOADED[key] = volume
-    return volume
+    return _LOADED.get_or_make((name, *file_identity(file)), lambda: entry.read(file))
 
 
 def available(name: str) -> bool:
@@ -277,11 +267,6 @@ def available(name: str) -> bool:
     except DatasetUnavailable:
         return False
     return True
-
-
-def stent_path() -> Path:
-    """Path of ``stent_vol.ssdf`` in the installed visvis package."""
-    return path("stent")
 
 
 def stent() -> Volume:

@@ -8,18 +8,21 @@ is ``scenes/ct_stent.xml`` as a dict (the visvis stent CT, see
 :mod:`mitsuba_trilinear.data.scans`).
 
 :func:`run_demo` renders the six blob images, puts them on one contact sheet
-(:func:`contact_sheet`: a row per arrangement, a column per iso value, each
-tile labelled by a small built-in bitmap font, so no imaging package is
-needed), and renders the stent when visvis is installed; otherwise it warns
-(:class:`DemoNote`) with the install command.
+(:mod:`.contact_sheet`: a row per arrangement, a column per iso value, each
+tile labelled by matplotlib), and renders the stent when visvis is installed.
+matplotlib and visvis come with the extra ``data`` (the README's demo command
+installs it); without matplotlib the sheet has no labels, without visvis there
+is no stent, and each time a :class:`DemoNote` warning names the install command.
 
-``python -m mitsuba_trilinear.examples.demo --write-data DIR`` writes the volumes
-those XML files read (``DIR/blobs_cube.npy``, ``DIR/blobs_tetrahedron.npy``).
+``python -m mitsuba_trilinear.examples.demo --write-data DIR`` writes the data
+the XML scenes read (``DIR/blobs_cube.npy``, ``DIR/blobs_tetrahedron.npy``, and
+``DIR/blobs_scattered.vtu`` for ``scenes/tet_blobs.xml``).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import time
 import warnings
@@ -30,7 +33,14 @@ import mitsuba as mi
 import numpy as np
 
 from .. import data
+from ..checks import as_int
 from ..data import scans
+from ..io.atomic import atomic_path
+from ..io.images import film_channels, write_outputs
+from ..plugins.base import iso_shapes
+from ..scene import load_dict, render, render_metadata
+from ..tet.build import from_scattered
+from .contact_sheet import write_contact_sheet
 
 #: Samples per axis of the blob volumes.
 GRID_SIZE = 64
@@ -94,10 +104,9 @@ def paper_scene(
     """
     if arrangement not in ARRANGEMENTS:
         raise ValueError(f"arrangement: expected one of {', '.join(ARRANGEMENTS)}, got {arrangement!r}")
-    _check_image_size(res, spp)
+    d = _stage(res, spp, CAMERA_ORIGIN, CAMERA_TARGET, CAMERA_FOV)  # first: checks res and spp
     values = blob_volume(arrangement) if volume is None else volume
     T = mi.ScalarTransform4f
-    d = _stage(res, spp, CAMERA_ORIGIN, CAMERA_TARGET, CAMERA_FOV)
     d["blobs"] = {
         "type": "trilinear",
         "data": mi.TensorXf(np.ascontiguousarray(values, dtype=np.float32)),
@@ -113,12 +122,6 @@ def paper_scene(
         },
     }
     return d
-
-
-def _check_image_size(res: int, spp: int) -> None:
-    for name, value in (("res", res), ("spp", spp)):
-        if isinstance(value, bool) or int(value) != value or int(value) < 1:
-            raise ValueError(f"{name}: expected a positive integer, got {value!r}")
 
 
 def look_at(origin, target, up=(0.0, 1.0, 0.0)) -> mi.ScalarTransform4f:
@@ -139,7 +142,7 @@ def look_at(origin, target, up=(0.0, 1.0, 0.0)) -> mi.ScalarTransform4f:
 
 def _stage(res: int, spp: int, origin, target, fov: float) -> dict:
     """Everything but the isosurface: integrator, camera, floor, area light, sky."""
-    _check_image_size(res, spp)
+    res, spp = as_int(res, "res", minimum=1), as_int(spp, "spp", minimum=1)
     T = mi.ScalarTransform4f
     return {
         "type": "scene",
@@ -148,8 +151,8 @@ def _stage(res: int, spp: int, origin, target, fov: float) -> dict:
             "type": "perspective",
             "fov": fov,
             "to_world": look_at(origin, target),
-            "film": {"type": "hdrfilm", "width": int(res), "height": int(res), "pixel_format": "rgba"},
-            "sampler": {"type": "independent", "sample_count": int(spp)},
+            "film": {"type": "hdrfilm", "width": res, "height": res, "pixel_format": "rgba"},
+            "sampler": {"type": "independent", "sample_count": spp},
         },
         "floor": {
             "type": "rectangle",
@@ -195,9 +198,8 @@ def stent_scene(
     with :func:`mitsuba_trilinear.data.scans.load` (raises ``DatasetUnavailable``
     when visvis is missing).
     """
-    _check_image_size(res, spp)
+    d = _stage(res, spp, STENT_CAMERA_ORIGIN, STENT_CAMERA_TARGET, STENT_CAMERA_FOV)  # first: checks res and spp
     values = scans.load("stent").values if volume is None else np.asarray(volume)
-    d = _stage(res, spp, STENT_CAMERA_ORIGIN, STENT_CAMERA_TARGET, STENT_CAMERA_FOV)
     d["stent"] = {
         "type": "trilinear",
         "data": mi.TensorXf(np.ascontiguousarray(values, dtype=np.float32)),
@@ -209,162 +211,9 @@ def stent_scene(
     return d
 
 
-# --------------------------------------------------------------------------
-# Contact sheet
-# --------------------------------------------------------------------------
-
-# A 5 x 7 pixel font for the tile labels, drawn for this package: rows top to
-# bottom, '#' = ink. Upper case prints as lower case; anything else as a box.
-_GLYPH_ROWS = {
-    "a": "...../...../.###./....#/.####/#...#/.####",
-    "b": "#..../#..../####./#...#/#...#/#...#/####.",
-    "c": "...../...../.###./#..../#..../#..../.###.",
-    "d": "....#/....#/.####/#...#/#...#/#...#/.####",
-    "e": "...../...../.###./#...#/#####/#..../.###.",
-    "f": "..##./.#.../####./.#.../.#.../.#.../.#...",
-    "g": "...../.####/#...#/#...#/.####/....#/.###.",
-    "h": "#..../#..../####./#...#/#...#/#...#/#...#",
-    "i": "..#../...../.##../..#../..#../..#../.###.",
-    "j": "...#./...../..##./...#./...#./#..#./.##..",
-    "k": "#..../#..../#..#./#.#../##.../#.#../#..#.",
-    "l": ".##../..#../..#../..#../..#../..#../.###.",
-    "m": "...../...../##.#./#.#.#/#.#.#/#.#.#/#.#.#",
-    "n": "...../...../####./#...#/#...#/#...#/#...#",
-    "o": "...../...../.###./#...#/#...#/#...#/.###.",
-    "p": "...../####./#...#/#...#/####./#..../#....",
-    "q": "...../.####/#...#/#...#/.####/....#/....#",
-    "r": "...../...../#.##./##..#/#..../#..../#....",
-    "s": "...../...../.####/#..../.###./....#/####.",
-    "t": ".#.../.#.../####./.#.../.#.../.#..#/..##.",
-    "u": "...../...../#...#/#...#/#...#/#..##/.##.#",
-    "v": "...../...../#...#/#...#/#...#/.#.#./..#..",
-    "w": "...../...../#...#/#...#/#.#.#/#.#.#/.#.#.",
-    "x": "...../...../#...#/.#.#./..#../.#.#./#...#",
-    "y": "...../#...#/#...#/#...#/.####/....#/.###.",
-    "z": "...../...../#####/...#./..#../.#.../#####",
-    "0": ".###./#...#/#..##/#.#.#/##..#/#...#/.###.",
-    "1": "..#../.##../..#../..#../..#../..#../.###.",
-    "2": ".###./#...#/....#/...#./..#../.#.../#####",
-    "3": "####./....#/....#/.###./....#/....#/####.",
-    "4": "...#./..##./.#.#./#..#./#####/...#./...#.",
-    "5": "#####/#..../####./....#/....#/#...#/.###.",
-    "6": "..##./.#.../#..../####./#...#/#...#/.###.",
-    "7": "#####/....#/...#./..#../.#.../.#.../.#...",
-    "8": ".###./#...#/#...#/.###./#...#/#...#/.###.",
-    "9": ".###./#...#/#...#/.####/....#/...#./.##..",
-    ".": "...../...../...../...../...../.##../.##..",
-    ",": "...../...../...../...../.##../..#../.#...",
-    "=": "...../...../#####/...../#####/...../.....",
-    "-": "...../...../...../#####/...../...../.....",
-    "_": "...../...../...../...../...../...../#####",
-    ":": "...../.##../.##../...../.##../.##../.....",
-    " ": "...../...../...../...../...../...../.....",
-}
-_UNKNOWN_GLYPH = "#####/#...#/#...#/#...#/#...#/#...#/#####"
-GLYPH_WIDTH, GLYPH_HEIGHT = 5, 7
-#: Distance between the tops of two lines of text (before scaling).
-LINE_HEIGHT = 9
-_GLYPHS = {c: np.array([[ch == "#" for ch in row] for row in rows.split("/")]) for c, rows in _GLYPH_ROWS.items()}
-_UNKNOWN = np.array([[ch == "#" for ch in row] for row in _UNKNOWN_GLYPH.split("/")])
-
-LABEL_INK = (28, 28, 28)
-LABEL_PAPER = (244, 244, 244)
-
-
-def text_mask(text: str, scale: int = 1) -> np.ndarray:
-    """Boolean ink mask of ``text`` in the built-in font, lines split at ``\\n``.
-
-    Each character is 6 x 7 pixels (a blank column after the glyph), each
-    further line starts 9 pixels lower, all times ``scale``.
-    """
-    if isinstance(scale, bool) or int(scale) != scale or scale < 1:
-        raise ValueError(f"scale: expected a positive integer, got {scale!r}")
-    lines = text.lower().split("\n")
-    width = (GLYPH_WIDTH + 1) * max(len(line) for line in lines)
-    mask = np.zeros((LINE_HEIGHT * (len(lines) - 1) + GLYPH_HEIGHT, width), bool)
-    for row, line in enumerate(lines):
-        for col, char in enumerate(line):
-            y, x = row * LINE_HEIGHT, col * (GLYPH_WIDTH + 1)
-            mask[y:y + GLYPH_HEIGHT, x:x + GLYPH_WIDTH] = _GLYPHS.get(char, _UNKNOWN)
-    return np.kron(mask, np.ones((int(scale), int(scale)), bool)).astype(bool)
-
-
-def label_scale(tile_width: int, labels: Iterable[str]) -> int:
-    """Font scale for labels under tiles ``tile_width`` wide: the longest line and a margin
-    of one scaled pixel either side fit (1x at least, 3x at most)."""
-    longest = max((len(line) for t in labels for line in t.split("\n")), default=1)
-    return int(max(1, min(3, tile_width // ((GLYPH_WIDTH + 1) * longest + 2))))
-
-
-def label_band_height(scale: int, lines: int = 1) -> int:
-    """Height of the label strip under each tile: ``lines`` of text and a margin of ``scale + 1`` above and below."""
-    return (LINE_HEIGHT * (lines - 1) + GLYPH_HEIGHT) * scale + 2 * (scale + 1)
-
-
-def contact_sheet(rows: Sequence[Sequence[tuple[np.ndarray | None, str]]]) -> np.ndarray:
-    """Tiles on a grid, a label strip under each: ``rows[r][c] = (image, label)``.
-
-    Images are ``(H, W, 3)`` uint8, all the same size; ``None`` leaves a blank
-    tile. Tile ``(r, c)`` occupies rows ``r * (H + band) ... + H`` and columns
-    ``c * W ... + W`` unchanged (``band`` = :func:`label_band_height` for the
-    most lines a label has); its label is written into the strip below it,
-    clipped to the tile.
-    """
-    images = [img for row in rows for img, _ in row if img is not None]
-    if not images:
-        raise ValueError("contact sheet: no images")
-    h, w = images[0].shape[:2]
-    for img in images:
-        if img.shape != (h, w, 3) or img.dtype != np.uint8:
-            raise ValueError(f"contact sheet: tiles must all be the same size, ({h}, {w}, 3) uint8; "
-                             f"got {img.shape} {img.dtype}")
-    labels = [label for row in rows for _, label in row]
-    scale = label_scale(w, labels)
-    band = label_band_height(scale, max(label.count("\n") + 1 for label in labels))
-    n_cols = max(len(row) for row in rows)
-    sheet = np.empty((len(rows) * (h + band), n_cols * w, 3), np.uint8)
-    sheet[...] = LABEL_PAPER
-    for r, row in enumerate(rows):
-        for c, (img, label) in enumerate(row):
-            y, x = r * (h + band), c * w
-            if img is not None:
-                sheet[y:y + h, x:x + w] = img
-            ink = text_mask(label, scale)[:, : max(0, w - 2 * scale)]
-            top, left = y + h + scale + 1, x + scale
-            region = sheet[top:top + ink.shape[0], left:left + ink.shape[1]]
-            region[ink] = LABEL_INK
-    return sheet
-
-
-def tile_label(arrangement: str, iso: float) -> str:
-    """Label of a blob tile: the arrangement, then the iso value on a second line."""
-    return f"{arrangement}\niso {iso:g}"
-
-
-def write_contact_sheet(path: str | os.PathLike, pngs: Sequence[tuple[str, float, str | os.PathLike]]) -> Path:
-    """Contact sheet of ``(arrangement, iso, png_path)`` images: a row per arrangement (in
-    order of appearance), a column per iso value within it; written atomically as PNG."""
-    from ..io.images import read_png
-    from ..io.atomic import atomic_write_bytes
-
-    rows: dict[str, list[tuple[np.ndarray, str]]] = {}
-    for arrangement, iso, png in pngs:
-        img = read_png(png)[..., :3]
-        rows.setdefault(arrangement, []).append((np.ascontiguousarray(img), tile_label(arrangement, iso)))
-    sheet = contact_sheet(list(rows.values()))
-    bitmap = mi.Bitmap(sheet, pixel_format=mi.Bitmap.PixelFormat.RGB)
-    bitmap.set_srgb_gamma(True)
-    stream = mi.MemoryStream()
-    bitmap.write(stream, mi.Bitmap.FileFormat.PNG)
-    atomic_write_bytes(path, bytes(stream.raw_buffer()))
-    return Path(path)
-
-
 def write_scene_data(folder: str | os.PathLike, n: int = GRID_SIZE) -> list[Path]:
     """Write ``blobs_<arrangement>.npy`` for each arrangement into ``folder`` (atomically),
     and ``blobs_scattered.vtu`` (see :func:`scattered_blobs`; needs meshio and scipy)."""
-    from ..io.atomic import atomic_path
-
     written = []
     for arrangement in ARRANGEMENTS:
         target = Path(folder) / f"blobs_{arrangement}.npy"
@@ -392,8 +241,6 @@ SCATTERED_POINTS = 3000
 def scattered_blobs(seed: int = 5):
     """The mesh of ``scenes/tet_blobs.xml``: the tetrahedron blob function at random points of
     ``[-1, 1]^3`` and the box corners, Delaunay-tetrahedralised (a TetMesh)."""
-    from ..tet.build import from_scattered
-
     rng = np.random.default_rng(seed)
     corners = np.array([[x, y, z] for z in (-1, 1) for y in (-1, 1) for x in (-1, 1)], dtype=float)
     points = np.vstack([corners, rng.uniform(-1, 1, (SCATTERED_POINTS, 3))])
@@ -418,15 +265,12 @@ def run_demo(
 
     Every blob image is written as EXR + PNG (each scene is loaded once per
     arrangement and re-rendered with ``shape.set_iso``), then
-    ``contact_sheet.png`` of their PNGs. With ``scan`` the stent CT is rendered
+    ``contact_sheet.png`` of their PNGs (unlabelled, with a :class:`DemoNote`,
+    without matplotlib). With ``scan`` the stent CT is rendered
     too (``ct_stent.exr`` + ``.png``) when visvis is installed; otherwise a
     :class:`DemoNote` warning names the install command. ``report(line)``
     hears about every file written.
     """
-    from ..io.images import film_channels, write_outputs
-    from ..scene import load_dict, render, render_metadata
-    from ..plugins.base import iso_shapes
-
     out = Path(out)
     written = []
     tiles = []
@@ -454,7 +298,11 @@ def run_demo(
                              f"mitsuba_trilinear.examples.demo.paper_scene({arrangement!r}, {iso:g})")
         tiles.append((arrangement, iso, exr_path.with_suffix(".png")))
     if tiles:
-        sheet = write_contact_sheet(out / CONTACT_SHEET, tiles)
+        labels = importlib.util.find_spec("matplotlib") is not None
+        if not labels:
+            warnings.warn(f"demo: the contact sheet has no labels: they need matplotlib: {scans.PIP_DATA}",
+                          DemoNote, stacklevel=2)
+        sheet = write_contact_sheet(out / CONTACT_SHEET, tiles, labels=labels)
         if report is not None:
             report(f"{sheet}: {len(tiles)} images, a row per arrangement, a column per iso value")
     if scan:
@@ -472,9 +320,10 @@ def run_demo(
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m mitsuba_trilinear.examples.demo",
-        description="Write the blob volumes that scenes/*.xml read.",
+        description="Write the blob data that scenes/*.xml read.",
     )
-    parser.add_argument("--write-data", metavar="DIR", required=True, help="folder for blobs_<arrangement>.npy")
+    parser.add_argument("--write-data", metavar="DIR", required=True,
+                        help="folder for blobs_<arrangement>.npy and blobs_scattered.vtu")
     args = parser.parse_args(argv)
     for path in write_scene_data(args.write_data):
         print(path)

@@ -13,8 +13,10 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import accel, clipping, kernel, layout, solvers
-from ..hits import NORMALS, Hits, validated_rays
+from . import accel, kernel, layout, solvers
+from .. import clipping
+from ..checks import as_int
+from ..hits import Hits, validated_normals, validated_rays
 from .samples import shared_samples
 from ..volume import Volume, as_volume, validate_iso, warn_if_empty
 
@@ -55,6 +57,9 @@ class Isosurface:
         Side of the bricks of cells (default 4). Each brick's value range is
         kept; for an iso value, a ray crosses a cube of empty bricks in one
         step and tests cells only inside bricks that bracket the iso value.
+
+    The drjit-level methods work in kernel space: grid coordinates, sample
+    ``[k, j, i]`` at ``(i, j, k)``.
     """
 
     def __init__(
@@ -71,21 +76,17 @@ class Isosurface:
         ):
             raise ValueError("spacing/offset: a Volume carries its own; do not pass them as well")
         self.volume = as_volume(values, spacing, offset)
-        normals = options.pop("normals", "analytic")
-        if normals not in NORMALS:
-            raise ValueError(f"normals: expected one of {', '.join(NORMALS)}, got {normals!r}")
-        macrocell = options.pop("macrocell", DEFAULT_MACROCELL)
-        if isinstance(macrocell, bool) or not isinstance(macrocell, (int, np.integer)) or macrocell < 1:
-            raise ValueError(f"macrocell: expected an integer >= 1 (cells per brick side), got {macrocell!r}")
+        normals = validated_normals(options.pop("normals", "analytic"))
+        brick = as_int(options.pop("macrocell", DEFAULT_MACROCELL), "macrocell", minimum=1)
         self.method = method
+        self.normals = normals
         self.solver = solvers.make_solver(method, **options)
-        self.options = {**self.solver.options, "normals": normals, "macrocell": int(macrocell)}
-        brick = self.options["macrocell"]
+        self.options = {**self.solver.options, "normals": normals, "macrocell": brick}
         self._iso = validate_iso(iso)
         shared = self._shared = shared_samples(self.volume)
         self._centre = shared.centre
         self._finite_range = shared.finite_range
-        gradients = shared.gradients() if self.options["normals"] == "smooth" else None
+        gradients = shared.gradients() if normals == "smooth" else None
         self.grid = kernel.GridData(res=self.volume.resolution, values=shared.device_values,
                                     iso=dr.opaque(mi.Float, self._kernel_iso(self._iso), 1), brick=brick,
                                     bricks=mi.UInt32(0), bits=mi.UInt32(0), gradients=gradients)
@@ -128,18 +129,16 @@ class Isosurface:
 
     # -- cut regions -------------------------------------------------------
     def set_clip(self, plane: tuple | None = None, box: tuple | None = None,
-                 grid_to_space: np.ndarray | None = None) -> None:
+                 kernel_to_space: np.ndarray | None = None) -> None:
         """Cut regions away from the surface (rays see what lies beyond); ``None`` for none.
 
         ``plane = (point, normal)`` cuts away the half-space into which
         ``normal`` points; ``box = (min_corner, max_corner)`` cuts away the
         box. Coordinates are world coordinates of the volume, or of the space
-        that ``grid_to_space`` (4x4, from grid coordinates) leads to.
+        that ``kernel_to_space`` (4x4, from grid coordinates) leads to.
         """
-        m = self.volume.grid_to_world if grid_to_space is None else grid_to_space
-        point, normal = (None, None) if plane is None else plane
-        lo, hi = (None, None) if box is None else box
-        self.clip = clipping.ClipData(clipping.Clip.make(point, normal, lo, hi, m))
+        m = self.volume.grid_to_world if kernel_to_space is None else kernel_to_space
+        self.clip = clipping.cut_regions(plane, box, m)
 
     @property
     def memory_bytes(self) -> int:
@@ -154,9 +153,10 @@ class Isosurface:
         return extra
 
     # -- drjit level (shared with the renderer) ----------------------------
-    def intersect_grid(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True,
-                       frozen: bool = False, any_hit: bool = False) -> kernel.GridHit:
-        """Kernel call on grid-space rays (see :func:`kernel.intersect_grid`).
+    def intersect_kernel(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True,
+                         any_hit: bool = False, frozen: bool = False) -> kernel.GridHit:
+        """Kernel call on rays in kernel space, here grid coordinates (see
+        :func:`kernel.intersect_grid`); ``t`` is the same as in world coordinates.
 
         ``any_hit=True`` answers occlusion queries: a hit is valid where the ray
         crosses the surface in range, but its ``t`` need not be the first
@@ -171,9 +171,14 @@ class Isosurface:
             return _frozen_hits(self.grid, self.clip, cuts, *args, self.solver, any_hit)
         return _clipped_hits(self.grid, self.clip, *args, self.solver, any_hit)
 
-    def grid_gradient(self, hit: kernel.GridHit, active=True) -> mi.Vector3f:
-        """Gradient of the field at ``hit`` in grid units (per the ``normals`` option)."""
-        return _grid_gradient(self.grid, hit, mi.Bool(active), self.options["normals"])
+    def gradient_kernel(self, o: mi.Point3f, d: mi.Vector3f, hit: kernel.GridHit, active=True) -> mi.Vector3f:
+        """Field gradient at ``hit`` in kernel space (grid units), per the ``normals`` option.
+
+        ``o``, ``d``: the kernel-space ray of ``hit`` (unused here: a grid hit carries
+        its cell and local coordinates; the same signature as
+        :meth:`TetIsosurface.gradient_kernel <mitsuba_trilinear.tet.isosurface.TetIsosurface.gradient_kernel>`).
+        """
+        return _grid_gradient(self.grid, hit, mi.Bool(active), self.normals)
 
     # -- numpy level -------------------------------------------------------
     def intersect(self, origins, directions, tmin=0.0, tmax=np.inf) -> Hits:
@@ -194,7 +199,7 @@ class Isosurface:
         d_mi = mi.Vector3f(*(mi.Float(dg[:, a]) for a in range(3)))
         hit, normal = _frozen_hits_and_normals(
             self.grid, self.clip, (self.clip.has_plane, self.clip.has_box), o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)),
-            mi.Matrix3f(inv_linear.T.astype(np.float32)), self.solver, self.options["normals"],
+            mi.Matrix3f(inv_linear.T.astype(np.float32)), self.solver, self.normals,
         )
 
         t = np.array(hit.t)
@@ -225,14 +230,8 @@ _NO_WARNING = 2**31 - 1
 
 def _clipped_hits(grid, clip, o, d, tmin, tmax, active, solver, any_hit):
     """The kernel on the parts of ``[tmin, tmax]`` outside the cut regions (one or two calls)."""
-    if not (clip.has_plane or clip.has_box):
-        return kernel.intersect_grid(grid, o, d, tmin, tmax, active, solver, any_hit)
-    a0, b0, a1, b1 = clipping.kept_intervals(clip, o, d, tmin, tmax)
-    hit = kernel.intersect_grid(grid, o, d, a0, b0, active & (a0 <= b0), solver, any_hit)
-    if clip.has_box:
-        beyond = active & ~hit.is_valid() & (a1 <= b1)
-        hit = dr.select(beyond, kernel.intersect_grid(grid, o, d, a1, b1, beyond, solver, any_hit), hit)
-    return hit
+    return clipping.clipped(lambda lo, hi, on: kernel.intersect_grid(grid, o, d, lo, hi, on, solver, any_hit),
+                            clip, o, d, tmin, tmax, active)
 
 
 # ``cuts`` (which cut regions exist) is passed apart from ``clip`` so that it keys the recordings.

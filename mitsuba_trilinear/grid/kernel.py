@@ -48,8 +48,6 @@ import mitsuba as mi
 from . import layout
 from .accel import OCCUPIED, brick_shape, words_per_brick
 from .solvers import (
-    DEFAULT_DEPTH,
-    MAX_DEPTH,
     IntervalSolver,
     Segment,
     Solver,
@@ -61,7 +59,7 @@ from .solvers import (
     strictly_opposite,
 )
 
-__all__ = ["DEFAULT_DEPTH", "MAX_DEPTH", "GridData", "GridHit", "intersect_grid"]
+__all__ = ["GridData", "GridHit", "intersect_grid"]
 
 
 class GridHit:
@@ -365,12 +363,13 @@ def intersect_grid(
         # -- Stage 4: one solver step in the current cell -------------------
         if active:
             seg = Segment([c0, c1, c2, c3, c4, c5, c6, c7], u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
-            state, found, hit_s, hit_t, exhausted = solver.step(seg, state)
+            step = solver.step(seg, state)
+            state, found, hit_s, hit_t = step.state, step.found, step.s_hit, step.t_hit
             active &= ~found
-            leaving = exhausted & active
-            searching = ~exhausted
+            leaving = step.exhausted & active
+            searching = ~step.exhausted
             # The last cell of the ray: nothing lies beyond its exit.
-            active &= ~(exhausted & (t_out >= t_span))
+            active &= ~(step.exhausted & (t_out >= t_span))
 
     # -- Stage 5: the hit in cell terms --------------------------------------
     # Hits inside the current segment come from its exact end points; a march

@@ -1,9 +1,10 @@
 """Independent float64 reference for ray / trilinear-isosurface intersection.
 
-Pure numpy, no drjit, no code shared with the kernel or the rest of
-:mod:`mitsuba_trilinear` (it lives in the package so that the benchmark in
-:mod:`mitsuba_trilinear.bench` can use it). It is meant to be slow-but-sure:
-every crossing of every ray is found.
+Pure numpy, no drjit, no code shared with the kernel (it lives in the package
+so that the benchmark in :mod:`mitsuba_trilinear.bench` can use it; it shares
+only the input checks, :func:`~mitsuba_trilinear.hits.validated_rays` and
+:func:`~mitsuba_trilinear.checks.as_triple`). It is meant to be
+slow-but-sure: every crossing of every ray is found.
 
 Conventions
 -----------
@@ -47,37 +48,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = [
-    "Reference",
-    "reference_crossings",
-    "to_grid",
-    "trilinear",
-    "trilinear_gradient",
-    "cell_of_points",
-    "near_tangent",
-    "Tangency",
-    "field_stats",
-    "f32",
-    "iso32",
-    "ulp32",
-    "EPS32",
-]
+from ..checks import as_triple
+from ..hits import validated_rays
+
+__all__ = ["Reference", "reference_crossings", "to_grid", "trilinear", "trilinear_gradient", "cell_of_points",
+           "near_tangent", "Tangency", "field_stats", "f32", "iso32", "ulp32", "EPS32"]
 
 _BISECTIONS = 60
 
 
-def _triple(x) -> np.ndarray:
-    a = np.asarray(x, dtype=np.float64)
-    if a.ndim == 0:
-        a = np.repeat(a, 3)
-    if a.shape != (3,):
-        raise ValueError(f"expected 3 numbers, got shape {a.shape}")
-    return a
+def _triple(x, name: str) -> np.ndarray:
+    return np.array(as_triple(x, name))
 
 
 def to_grid(points, spacing=(1, 1, 1), offset=(0, 0, 0)) -> np.ndarray:
     """World points (N, 3) -> grid coordinates (float64)."""
-    return (np.asarray(points, dtype=np.float64) - _triple(offset)) / _triple(spacing)
+    return (np.asarray(points, dtype=np.float64) - _triple(offset, "offset")) / _triple(spacing, "spacing")
 
 
 def cell_of_points(values_shape, g) -> np.ndarray:
@@ -126,7 +112,7 @@ def trilinear_gradient(values, g, cell=None, spacing=(1, 1, 1)) -> np.ndarray:
     gx = sum((c[dk][dj][1] - c[dk][dj][0]) * wy[dj] * wz[dk] for dj in (0, 1) for dk in (0, 1))
     gy = sum((c[dk][1][di] - c[dk][0][di]) * wx[di] * wz[dk] for di in (0, 1) for dk in (0, 1))
     gz = sum((c[1][dj][di] - c[0][dj][di]) * wx[di] * wy[dj] for di in (0, 1) for dj in (0, 1))
-    return np.stack([gx, gy, gz], axis=1) / _triple(spacing)
+    return np.stack([gx, gy, gz], axis=1) / _triple(spacing, "spacing")
 
 
 @dataclass
@@ -239,10 +225,6 @@ def _cubic_deriv(c, s):
     return (3.0 * c3 * s + 2.0 * c2) * s + c1
 
 
-def _empty_reference_parts():
-    return {k: [] for k in ("cross_ray", "cross_t", "cross_slope", "cross_cell", "ext_ray", "ext_t", "ext_f")}
-
-
 def reference_crossings(
     values,
     iso,
@@ -264,39 +246,31 @@ def reference_crossings(
         raise ValueError(f"values: expected a 3-D array with >= 2 samples per axis, got {v.shape}")
     nz, ny, nx = v.shape
     nvec = np.array([nx, ny, nz], dtype=np.float64)
-    sp = _triple(spacing)
-    off = _triple(offset)
-    O = (np.asarray(origins, dtype=np.float64).reshape(-1, 3) - off) / sp
-    D = np.asarray(directions, dtype=np.float64).reshape(-1, 3) / sp
+    sp = _triple(spacing, "spacing")
+    off = _triple(offset, "offset")
+    o, d, TMIN, TMAX = validated_rays(origins, directions, tmin, tmax)
+    O = (o - off) / sp
+    D = d / sp
     N = O.shape[0]
-    if D.shape[0] != N:
-        raise ValueError("origins and directions differ in length")
-    TMIN = np.broadcast_to(np.asarray(tmin, dtype=np.float64), (N,))
-    TMAX = np.broadcast_to(np.asarray(tmax, dtype=np.float64), (N,))
 
     t_enter = np.full(N, np.inf)
     t_exit = np.full(N, -np.inf)
     f_enter = np.full(N, np.nan)
     f_exit = np.full(N, np.nan)
     t_bad = np.full(N, np.inf)
-    parts = _empty_reference_parts()
+    parts = {k: [] for k in ("cross_ray", "cross_t", "cross_slope", "cross_cell", "ext_ray", "ext_t", "ext_f")}
 
     for start in range(0, N, chunk):
         stop = min(N, start + chunk)
         res = _chunk(v, nvec, O[start:stop], D[start:stop], TMIN[start:stop], TMAX[start:stop])
-        (te, tx, fe, fx, tb, cr, ct, cs, cc, er, et, ef) = res
-        t_enter[start:stop] = te
-        t_exit[start:stop] = tx
-        f_enter[start:stop] = fe
-        f_exit[start:stop] = fx
-        t_bad[start:stop] = tb
-        parts["cross_ray"].append(cr + start)
-        parts["cross_t"].append(ct)
-        parts["cross_slope"].append(cs)
-        parts["cross_cell"].append(cc)
-        parts["ext_ray"].append(er + start)
-        parts["ext_t"].append(et)
-        parts["ext_f"].append(ef)
+        t_enter[start:stop] = res.t_enter
+        t_exit[start:stop] = res.t_exit
+        f_enter[start:stop] = res.f_enter
+        f_exit[start:stop] = res.f_exit
+        t_bad[start:stop] = res.t_bad
+        for key in parts:
+            part = getattr(res, key)
+            parts[key].append(part + start if key.endswith("_ray") else part)
 
     def cat(key, dtype):
         return np.concatenate(parts[key]).astype(dtype) if parts[key] else np.zeros(0, dtype)
@@ -321,7 +295,25 @@ def reference_crossings(
     )
 
 
-def _chunk(v, nvec, O, D, TMIN, TMAX):
+@dataclass
+class _Chunk:
+    """:func:`_chunk`'s part of a :class:`Reference` (ray indices local to the chunk)."""
+
+    t_enter: np.ndarray
+    t_exit: np.ndarray
+    f_enter: np.ndarray
+    f_exit: np.ndarray
+    t_bad: np.ndarray
+    cross_ray: np.ndarray
+    cross_t: np.ndarray
+    cross_slope: np.ndarray
+    cross_cell: np.ndarray
+    ext_ray: np.ndarray
+    ext_t: np.ndarray
+    ext_f: np.ndarray
+
+
+def _chunk(v, nvec, O, D, TMIN, TMAX) -> _Chunk:
     R = O.shape[0]
     _, ny, nx = v.shape
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -354,8 +346,8 @@ def _chunk(v, nvec, O, D, TMIN, TMAX):
         empty_i = np.zeros(0, np.int64)
         empty_f = np.zeros(0)
         if width < 2:
-            return (t_enter, t_exit, np.full(R, np.nan), np.full(R, np.nan), np.full(R, np.inf),
-                    empty_i, empty_f, empty_f, empty_i, empty_i, empty_f, empty_f)
+            return _Chunk(t_enter, t_exit, np.full(R, np.nan), np.full(R, np.nan), np.full(R, np.inf),
+                          empty_i, empty_f, empty_f, empty_i, empty_i, empty_f, empty_f)
         T = T[:, :width]
 
         # ---- pieces (one cell each), grouped by ray in increasing t ----------
@@ -484,8 +476,8 @@ def _chunk(v, nvec, O, D, TMIN, TMAX):
         f_enter[rows[first_of_ray]] = np.where(good, f_start, np.nan)[first_of_ray]
         f_exit[rows[last_of_ray]] = np.where(good, f_end, np.nan)[last_of_ray]
 
-    return (t_enter, t_exit, f_enter, f_exit, t_bad, cross_ray, cross_t, cross_slope, cross_cell,
-            ext_ray[order], ext_t[order], ext_f[order])
+    return _Chunk(t_enter, t_exit, f_enter, f_exit, t_bad, cross_ray, cross_t, cross_slope, cross_cell,
+                  ext_ray[order], ext_t[order], ext_f[order])
 
 
 # ---------------------------------------------------------------------------

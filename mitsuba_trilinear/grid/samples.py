@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import threading
 import weakref
 
 import mitsuba as mi
 import numpy as np
 
+from ..cache import SharedCache
 from ..volume import Volume
 from . import accel, layout
 
@@ -30,45 +30,23 @@ class SharedSamples:
         centred = (values - values.dtype.type(self.centre)).astype(np.float32)
         self.device_values = mi.Float(layout.blocked(centred))
         self._volume = weakref.ref(volume)
-        self._ranges: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._gradients: mi.Float | None = None
+        # brick ranges by brick size, and the gradients: made on first use, kept
+        self._derived: SharedCache[object, object] = SharedCache(weak=False)
 
     def brick_ranges(self, brick: int) -> tuple[np.ndarray, np.ndarray]:
-        if brick not in self._ranges:
-            ranges = accel.brick_ranges(self.device_values, self._volume().resolution, brick)
-            with _SHARING:
-                self._ranges.setdefault(brick, ranges)
-        return self._ranges[brick]
+        return self._derived.get_or_make(
+            ("ranges", brick), lambda: accel.brick_ranges(self.device_values, self._volume().resolution, brick))
 
     def gradients(self) -> mi.Float:
-        if self._gradients is None:
-            gradients = mi.Float(accel.vertex_gradients(self._volume().values).ravel())
-            with _SHARING:
-                if self._gradients is None:
-                    self._gradients = gradients
-        return self._gradients
+        return self._derived.get_or_make(
+            "gradients", lambda: mi.Float(accel.vertex_gradients(self._volume().values).ravel()))
 
 
-# One entry per live Volume object (Volumes compare by identity), held weakly:
-# the device copy lives as long as an Isosurface uses it.
-_SHARED: "weakref.WeakKeyDictionary[Volume, weakref.ref[SharedSamples]]" = weakref.WeakKeyDictionary()
-
-
-# Mitsuba builds shapes in parallel, and a thread waiting for a drjit kernel
-# may run another shape's constructor meanwhile: so nothing is computed while
-# the lock is held, and the first result stored is the one all share.
-_SHARING = threading.Lock()
+# One entry per Volume object (Volumes compare by identity) while an Isosurface
+# uses its device copy: the SharedSamples are held weakly.
+_SHARED: SharedCache[Volume, SharedSamples] = SharedCache()
 
 
 def shared_samples(volume: Volume) -> SharedSamples:
-    ref = _SHARED.get(volume)
-    shared = ref() if ref is not None else None
-    if shared is None:
-        made = SharedSamples(volume)
-        with _SHARING:
-            ref = _SHARED.get(volume)
-            shared = ref() if ref is not None else None
-            if shared is None:
-                shared = made
-                _SHARED[volume] = weakref.ref(made)
-    return shared
+    """The device copy of ``volume`` that its isosurfaces share (made on first use)."""
+    return _SHARED.get_or_make(volume, lambda: SharedSamples(volume))

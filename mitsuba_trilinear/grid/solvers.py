@@ -31,6 +31,8 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
+from ..checks import as_int
+
 DEFAULT_DEPTH = 14  # bisection leaves of 2^-14 of a segment, then a secant step
 MAX_DEPTH = 22  # dyadic indices must stay exact in float32
 
@@ -206,6 +208,17 @@ class Segment:
     speed: mi.Float  # cells travelled per unit of t (|d| in grid space)
 
 
+@dataclass
+class StepResult:
+    """What :meth:`Solver.step` reports for a cell."""
+
+    state: object  # the solver's state for the next step
+    found: mi.Bool  # a hit ...
+    s_hit: mi.Float  # ... at this segment parameter (-1: the hit lies before the segment)
+    t_hit: mi.Float  # ... and re-based ray parameter
+    exhausted: mi.Bool  # the cell holds no further crossing
+
+
 class _NoState:
     DRJIT_STRUCT = {"unused": mi.Bool}
 
@@ -216,14 +229,11 @@ class _NoState:
 class Solver:
     """Interface: ``initial_state()``, ``begin(seg, state, restart)``, ``step(seg, state)``.
 
-    ``step`` returns ``(state, found, s_hit, t_hit, exhausted)``: ``s_hit`` is
-    the hit's segment parameter (``-1`` when the hit lies before the segment),
-    ``t_hit`` its re-based ray parameter; ``exhausted`` means the cell holds no
-    further crossing. ``restart`` in ``begin`` is true when the previous cell
-    along the ray was not searched (first cell, or skipped as empty).
+    ``step`` returns a :class:`StepResult`. ``restart`` in ``begin`` is true when the
+    previous cell along the ray was not searched (first cell, or skipped as
+    empty).
     """
 
-    name = ""
     options: dict = {}
     #: Does the solver read ``Segment.bern``? (The traversal skips computing it if not.)
     uses_bernstein = True
@@ -270,7 +280,6 @@ class IntervalSolver(Solver):
     search splits the node as usual. Most hit cells finish in one step.
     """
 
-    name = "interval"
     uses_bernstein = False  # each node computes its own coefficients
     prefilter = True  # the root node's hull test, done during the walk
 
@@ -302,7 +311,7 @@ class IntervalSolver(Solver):
         return self.State(mi.UInt32(0), mi.UInt32(0), self._leaf(seg.u_in, seg.u_out))
 
     @dr.syntax
-    def step(self, seg, state):
+    def step(self, seg: Segment, state) -> StepResult:
         level, index = state.level, state.index
         # Exactly 2^-level, built from the float's exponent bits.
         scale = dr.reinterpret_array(mi.Float, (mi.UInt32(127) - level) << 23)
@@ -330,7 +339,7 @@ class IntervalSolver(Solver):
         level_next = dr.select(descend, level + 1, dr.select(exhausted, 0, level - up))
         index_next = dr.select(descend, index << 1, dr.select(exhausted, 0, nxt >> up))
         s_hit, t_hit = self._segment_hit(seg, s_hit)
-        return self.State(level_next, index_next, state.leaf), found, s_hit, t_hit, exhausted
+        return StepResult(self.State(level_next, index_next, state.leaf), found, s_hit, t_hit, exhausted)
 
 
 class NeubauerSolver(Solver):
@@ -340,18 +349,16 @@ class NeubauerSolver(Solver):
     inside one cell are both missed (Neubauer et al. 2002).
     """
 
-    name = "neubauer"
-
     def __init__(self, iterations: int = 3):
         self.iterations = iterations
         self.options = {"iterations": iterations}
 
-    def step(self, seg, state):
+    def step(self, seg: Segment, state) -> StepResult:
         b = seg.bern
         found = brackets(b[0], b[3])
         s = _regula_falsi(b, mi.Float(0.0), mi.Float(1.0), b[0], b[3], self.iterations)
         s_hit, t_hit = self._segment_hit(seg, s)
-        return state, found, s_hit, t_hit, ~found
+        return StepResult(state, found, s_hit, t_hit, ~found)
 
 
 class MarmittSolver(Solver):
@@ -359,13 +366,11 @@ class MarmittSolver(Solver):
     refine by repeated linear interpolation (option ``iterations``; Marmitt et al. 2004).
     """
 
-    name = "marmitt"
-
     def __init__(self, iterations: int = 3):
         self.iterations = iterations
         self.options = {"iterations": iterations}
 
-    def step(self, seg, state):
+    def step(self, seg: Segment, state) -> StepResult:
         b = seg.bern
         a0, a1, a2, a3 = power_coefficients(b)
         # f'(s) = 3 a3 s^2 + 2 a2 s + a1: stable quadratic formula.
@@ -389,7 +394,7 @@ class MarmittSolver(Solver):
         found = in_a | in_b | in_c
         s = _regula_falsi(b, lo, hi, f_lo, f_hi, self.iterations)
         s_hit, t_hit = self._segment_hit(seg, s)
-        return state, found, s_hit, t_hit, ~found
+        return StepResult(state, found, s_hit, t_hit, ~found)
 
 
 class AnalyticSolver(Solver):
@@ -399,9 +404,7 @@ class AnalyticSolver(Solver):
     closed form loses accuracy where the cubic's coefficients cancel.
     """
 
-    name = "analytic"
-
-    def step(self, seg, state):
+    def step(self, seg: Segment, state) -> StepResult:
         a0, a1, a2, a3 = power_coefficients(seg.bern)
         nan = mi.Float(dr.nan)
         # Cubic: s^3 + A s^2 + B s + C with s = y - A/3, y^3 + 3p y + 2q = 0.
@@ -438,7 +441,7 @@ class AnalyticSolver(Solver):
             best = dr.select((c >= 0) & (c <= 1) & (c < best), c, best)
         found = best <= 1
         s_hit, t_hit = self._segment_hit(seg, dr.select(found, best, 0.0))
-        return state, found, s_hit, t_hit, ~found
+        return StepResult(state, found, s_hit, t_hit, ~found)
 
 
 class MarchSolver(Solver):
@@ -452,8 +455,6 @@ class MarchSolver(Solver):
     that clamps its last sample to the end of a non-empty interval, it sees a
     crossing just before the gap). Sheets thinner than the step are missed.
     """
-
-    name = "march"
 
     class State:
         DRJIT_STRUCT = {"f_prev": mi.Float, "t_prev": mi.Float, "k": mi.Float,
@@ -481,7 +482,7 @@ class MarchSolver(Solver):
             restart & ~state.fresh,
         )
 
-    def step(self, seg, state):
+    def step(self, seg: Segment, state) -> StepResult:
         at_entry = state.at_entry
         t_k = dr.select(at_entry, seg.t_in, state.k * (self.step_cells / seg.speed))
         exhausted = ~at_entry & (t_k > seg.t_out)
@@ -507,7 +508,7 @@ class MarchSolver(Solver):
             state.fresh,
             mi.Bool(False),
         )
-        return state, found, dr.clip(s_hit, -1.0, 1.0), t_hit, exhausted
+        return StepResult(state, found, dr.clip(s_hit, -1.0, 1.0), t_hit, exhausted)
 
 
 #: Method name -> (solver class, default options).
@@ -530,17 +531,9 @@ def make_solver(method: str, **options) -> Solver:
         known = ", ".join(sorted(defaults)) or "none"
         raise TypeError(f"unknown option(s) {', '.join(unknown)} for method {method!r}; expected: {known}")
     merged = {**defaults, **options}
-    if "depth" in merged:
-        d = merged["depth"]
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or int(d) != d or not 1 <= int(d) <= MAX_DEPTH:
-            raise ValueError(f"depth: expected an integer in [1, {MAX_DEPTH}], got {d!r}")
-        merged["depth"] = int(d)
-    for name in ("iterations", "refine"):
+    for name, lo, hi in (("depth", 1, MAX_DEPTH), ("iterations", 0, 64), ("refine", 0, 64)):
         if name in merged:
-            v = merged[name]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or int(v) != v or not 0 <= int(v) <= 64:
-                raise ValueError(f"{name}: expected an integer in [0, 64], got {v!r}")
-            merged[name] = int(v)
+            merged[name] = as_int(merged[name], name, lo, hi)
     for name, positive in (("tol", False), ("step", True)):
         if name in merged:
             try:

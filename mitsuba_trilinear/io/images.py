@@ -186,16 +186,23 @@ def tonemap(rgb, exposure: float = 0.0) -> np.ndarray:
     return np.round(srgb_encode(scaled) * 255.0).astype(np.uint8)
 
 
-def encode_png(image, names: Sequence[str] | None = None, exposure: float = 0.0) -> bytes:
-    """A tone-mapped 8-bit sRGB PNG preview of ``image`` (see :func:`preview_rgb`), as file bytes."""
+def png_bytes(pixels: np.ndarray) -> bytes:
+    """8-bit sRGB pixels, ``(H, W, 3)`` uint8, as PNG file bytes: the one PNG encoder."""
     import mitsuba as mi
 
-    pixels = np.ascontiguousarray(tonemap(preview_rgb(image, names), exposure))
+    pixels = np.ascontiguousarray(pixels)
+    if pixels.ndim != 3 or pixels.shape[2] != 3 or pixels.dtype != np.uint8:
+        raise ValueError(f"pixels: expected an (height, width, 3) uint8 array, got {pixels.shape} {pixels.dtype}")
     bitmap = mi.Bitmap(pixels, pixel_format=mi.Bitmap.PixelFormat.RGB)
     bitmap.set_srgb_gamma(True)
     stream = mi.MemoryStream()
     bitmap.write(stream, mi.Bitmap.FileFormat.PNG)
     return bytes(stream.raw_buffer())
+
+
+def encode_png(image, names: Sequence[str] | None = None, exposure: float = 0.0) -> bytes:
+    """A tone-mapped 8-bit sRGB PNG preview of ``image`` (see :func:`preview_rgb`), as file bytes."""
+    return png_bytes(tonemap(preview_rgb(image, names), exposure))
 
 
 def write_png(

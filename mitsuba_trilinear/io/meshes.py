@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ..tet.mesh import _TET_EXTRA, TetMesh, TetMeshError
-from .volumes import VolumeFileError
+from .errors import VolumeFileError
 
 
 class TetMeshFileError(TetMeshError, VolumeFileError):

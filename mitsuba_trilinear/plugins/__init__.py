@@ -1,4 +1,4 @@
-"""Registers the package's Mitsuba plugins for the active variant.
+"""Registers the package's Mitsuba plugins for the active variant (:func:`register`).
 
 Plugin classes derive from variant-specific Mitsuba classes (``mi.Mesh``,
 ``mi.SamplingIntegrator``), so their modules are re-imported for every newly
@@ -11,7 +11,10 @@ import importlib
 
 import mitsuba as mi
 
+from .._variant import ensure_variant
+
 _seen_variant: str | None = None
+_registered: set[str] = set()
 
 
 def _fresh(name: str):
@@ -21,13 +24,30 @@ def _fresh(name: str):
     return module
 
 
+#: Shape plugin name -> (module, class) of each isosurface shape (only this package's
+#: integrators see them; the scene loader recognises them in dicts and XML by these names).
+SHAPES = {
+    "trilinear": (".trilinear", "TrilinearShape"),
+    "tetrahedral": (".tetrahedral", "TetrahedralShape"),
+}
+
+
 def register_all() -> None:
     global _seen_variant
     _fresh(".base")  # first, so that the shapes derive from its fresh copy
-    shape = _fresh(".trilinear")
-    mi.register_shape("trilinear", lambda props: shape.TrilinearShape(props))
-    tet_shape = _fresh(".tetrahedral")
-    mi.register_shape("tetrahedral", lambda props: tet_shape.TetrahedralShape(props))
+    for plugin, (module_name, class_name) in SHAPES.items():
+        cls = getattr(_fresh(module_name), class_name)
+        mi.register_shape(plugin, lambda props, cls=cls: cls(props))
     integrators = _fresh(".integrators")
     integrators.register_all(_fresh)
     _seen_variant = mi.variant()
+
+
+def register(variant: str | None = None) -> str:
+    """Select/check the variant (see :func:`~mitsuba_trilinear._variant.ensure_variant`) and
+    register this package's plugins for it, once per variant; return the active variant."""
+    active = ensure_variant(variant)
+    if active not in _registered:
+        register_all()
+        _registered.add(active)
+    return active

@@ -43,26 +43,49 @@ def surface_props(props: mi.Properties, describe: str) -> tuple[float, str, str]
     return iso, inside, normals
 
 
+def clip_props(props: mi.Properties, describe: str) -> dict | None:
+    """Cut regions given in object space: ``clip_point``/``clip_normal`` and ``clip_min``/``clip_max``,
+    as :meth:`IsosurfaceShape.set_clip` arguments (``None`` if none is given)."""
+    given = {name: props[name] for name in ("clip_point", "clip_normal", "clip_min", "clip_max") if name in props}
+    if not given:
+        return None
+    for a, b in (("clip_point", "clip_normal"), ("clip_min", "clip_max")):
+        if (a in given) != (b in given):
+            raise ValueError(f"{describe}: '{a}' and '{b}' go together (got only '{a if a in given else b}')")
+    plane = (given["clip_point"], given["clip_normal"]) if "clip_point" in given else None
+    box = (given["clip_min"], given["clip_max"]) if "clip_min" in given else None
+    return {"plane": plane, "box": box}
+
+
 class IsosurfaceShape(mi.Mesh):
     """Base of the ``trilinear`` and ``tetrahedral`` shapes: the stand-in mesh, the
-    iso value, the side that is inside, and the interaction of a hit."""
+    iso value, the side that is inside, the cut regions, and the interaction of a hit."""
 
     IS_ISOSURFACE = True  # how iso_shapes() recognises the package's shapes
     KIND = "isosurface"  # the plugin name, for messages
 
-    def __init__(self, props: mi.Properties, corners: np.ndarray, isosurface, shape_id: str, inside: str) -> None:
+    def __init__(self, props: mi.Properties, corners: np.ndarray, isosurface, shape_id: str, inside: str,
+                 kernel_to_object: np.ndarray, clip: dict | None = None) -> None:
         """``corners``: (8, 3) world positions of the bounding-box corners; ``isosurface``:
         the :class:`~mitsuba_trilinear.grid.isosurface.Isosurface` or
-        :class:`~mitsuba_trilinear.tet.isosurface.TetIsosurface` it intersects."""
+        :class:`~mitsuba_trilinear.tet.isosurface.TetIsosurface` it intersects;
+        ``kernel_to_object``: 4x4 map from its kernel coordinates to object space;
+        ``clip``: cut regions of :func:`clip_props`."""
         super().__init__(self.KIND, 8, 1, props)
         self.isosurface = isosurface
         self.shape_id = shape_id
         self.inside = inside
         self._orientation = -1.0 if inside == "above" else 1.0  # normal = orientation * grad f
+        self._kernel_to_object = kernel_to_object
         params = mi.traverse(self)
         params["vertex_positions"] = mi.Float(np.asarray(corners, dtype=np.float32).ravel())
         params["faces"] = mi.UInt32([0, 0, 0])
         params.update()
+        if clip is not None:
+            try:
+                self.set_clip(**clip)
+            except ValueError as exc:
+                raise ValueError(f"{self.describe()}: {exc}") from None
 
     def describe(self) -> str:
         """``<kind> shape '<id>'``, the prefix of this shape's messages."""
@@ -75,6 +98,11 @@ class IsosurfaceShape(mi.Mesh):
     def set_iso(self, iso: float) -> None:
         """Change the iso value; the next render of the scene shows it."""
         self.isosurface.set_iso(validate_iso(iso, f"{self.describe()} parameter 'iso'"))
+
+    def set_clip(self, plane: tuple | None = None, box: tuple | None = None) -> None:
+        """Cut regions in object space (see ``clip_point`` / ``clip_min``); ``None`` removes;
+        the next render shows them."""
+        self.isosurface.set_clip(plane, box, kernel_to_space=self._kernel_to_object)
 
 
 def surface_interaction(shape: mi.Shape, ray: mi.Ray3f, t, p, n, prim_index, valid) -> mi.SurfaceInteraction3f:

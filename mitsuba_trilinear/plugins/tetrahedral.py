@@ -14,7 +14,7 @@ import numpy as np
 from ..io.meshes import load_tet_mesh
 from ..tet.isosurface import TetIsosurface
 from ..tet.mesh import TetMesh
-from .base import IsosurfaceShape, refuse_emitter, surface_interaction, surface_props
+from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_interaction, surface_props
 from .refs import resolve_reference
 
 
@@ -54,10 +54,16 @@ class TetrahedralShape(IsosurfaceShape):
            from the normal.
        * - to_world
          - |transform| Places the mesh (object space: the mesh's coordinates).
+       * - clip_point, clip_normal
+         - |point|, |vector| Cut away the half-space through ``clip_point``
+           into which ``clip_normal`` points (object space), as for ``trilinear``.
+       * - clip_min, clip_max
+         - |point| Cut away the box between these corners (object space).
        * - (nested bsdf)
          - |bsdf| Material of the surface.
 
-    Python: ``shape.iso``, ``shape.set_iso(value)``, ``shape.isosurface``
+    Python: ``shape.iso``, ``shape.set_iso(value)``, ``shape.set_clip(plane=(point,
+    normal), box=(lo, hi))`` (object space; ``None`` removes), ``shape.isosurface``
     (the :class:`~mitsuba_trilinear.tet.isosurface.TetIsosurface`).
     """
 
@@ -77,19 +83,23 @@ class TetrahedralShape(IsosurfaceShape):
                 mesh = resolve_reference(props, "mesh_ref", TetMesh, f"tetrahedral shape {shape_id!r}")
         except ValueError as exc:
             raise _error(shape_id, str(exc)) from None
+        clip = clip_props(props, f"tetrahedral shape {shape_id!r}")
         iso, inside, normals = surface_props(props, f"tetrahedral shape {shape_id!r}")
         to_world = np.array(props.get("to_world", mi.ScalarTransform4f()).matrix, dtype=np.float64)
 
         try:
-            isosurface = TetIsosurface(mesh, iso=iso, normals=normals)
+            isosurface = TetIsosurface(mesh, iso, normals=normals)
         except ValueError as exc:
             raise _error(shape_id, str(exc)) from None
         lo, hi = mesh.points.min(axis=0), mesh.points.max(axis=0)
         corners = [(to_world @ np.array([(lo, hi)[x][0], (lo, hi)[y][1], (lo, hi)[z][2], 1.0]))[:3]
                    for z in (0, 1) for y in (0, 1) for x in (0, 1)]
-        super().__init__(props, np.array(corners), isosurface, shape_id, inside)
+        # object space is the mesh's coordinates, kernel space the same minus the isosurface's origin
+        to_object = np.eye(4)
+        to_object[:3, 3] = isosurface.origin
+        super().__init__(props, np.array(corners), isosurface, shape_id, inside, to_object, clip)
         self._to_world = mi.Transform4f(to_world.astype(np.float32))
-        # world -> the kernel's local coordinates (mesh coordinates minus its origin), in double precision
+        # world -> kernel space, in double precision
         to_local = np.eye(4)
         to_local[:3, 3] = -isosurface.origin
         self._to_local = mi.Transform4f((to_local @ np.linalg.inv(to_world)).astype(np.float32))
@@ -104,17 +114,17 @@ class TetrahedralShape(IsosurfaceShape):
 
     def intersect_preliminary(self, ray: mi.Ray3f, active: mi.Bool = True):
         """First crossing with ``0 <= t <= ray.maxt`` (``t`` in units of ``ray.d``; inf on a miss)."""
-        return self.isosurface.intersect_local(*self._local_ray(ray), 0.0, ray.maxt, active)
+        return self.isosurface.intersect_kernel(*self._local_ray(ray), 0.0, ray.maxt, active)
 
     def ray_test(self, ray: mi.Ray3f, active: mi.Bool = True) -> mi.Bool:
         """Does the ray cross the surface with ``0 <= t <= ray.maxt``?"""
-        return self.isosurface.intersect_local(*self._local_ray(ray), 0.0, ray.maxt, active, any_hit=True).is_valid()
+        return self.isosurface.intersect_kernel(*self._local_ray(ray), 0.0, ray.maxt, active, any_hit=True).is_valid()
 
     def compute_interaction(self, ray: mi.Ray3f, hit, active: mi.Bool = True) -> mi.SurfaceInteraction3f:
         """Surface interaction at ``hit``: position, oriented normal, frames, this shape."""
         valid = mi.Bool(active) & hit.is_valid()
         o, d = self._local_ray(ray)
-        grad = self.isosurface.gradient(o, d, hit, valid)
+        grad = self.isosurface.gradient_kernel(o, d, hit, valid)
         # gradients transform with the inverse transpose of object -> world
         n = dr.normalize(self._to_world @ mi.Normal3f(grad)) * self._orientation
         p = ray.o + dr.select(valid, hit.t, 0.0) * ray.d

@@ -14,9 +14,9 @@ import numpy as np
 
 from ..grid import kernel
 from ..grid.isosurface import METHODS, Isosurface
-from ..io.volumes import parse_dims
+from ..io.formats import parse_dims
 from ..volume import Volume
-from .base import IsosurfaceShape, refuse_emitter, surface_interaction, surface_props
+from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_interaction, surface_props
 from .refs import resolve_reference
 
 #: What :meth:`TrilinearShape.intersect_preliminary` returns.
@@ -73,19 +73,6 @@ def _volume_from_props(props: mi.Properties, shape_id: str) -> tuple[Volume, boo
             raise _param_error(shape_id, f"'data' has {array.shape[3]} channels, expected 1 (a scalar volume)")
         array = array[..., 0]
     return Volume(array, source=f"trilinear shape {shape_id!r} parameter 'data'"), False
-
-
-def _clip_from_props(props: mi.Properties, shape_id: str) -> dict | None:
-    """Cut regions given in object space: ``clip_point``/``clip_normal`` and ``clip_min``/``clip_max``."""
-    given = {name: props[name] for name in ("clip_point", "clip_normal", "clip_min", "clip_max") if name in props}
-    if not given:
-        return None
-    for a, b in (("clip_point", "clip_normal"), ("clip_min", "clip_max")):
-        if (a in given) != (b in given):
-            raise _param_error(shape_id, f"'{a}' and '{b}' go together (got only '{a if a in given else b}')")
-    plane = (given["clip_point"], given["clip_normal"]) if "clip_point" in given else None
-    box = (given["clip_min"], given["clip_max"]) if "clip_min" in given else None
-    return {"plane": plane, "box": box}
 
 
 class TrilinearShape(IsosurfaceShape):
@@ -180,7 +167,7 @@ class TrilinearShape(IsosurfaceShape):
         placement = str(props.get("placement", "volume" if placed else "unit"))
         if placement not in _PLACEMENTS:
             raise _param_error(shape_id, f"'placement' must be one of {', '.join(_PLACEMENTS)}, got {placement!r}")
-        clip = _clip_from_props(props, shape_id)
+        clip = clip_props(props, f"trilinear shape {shape_id!r}")
         iso, inside, normals = surface_props(props, f"trilinear shape {shape_id!r}")
         options = {"normals": normals}
         for name in sorted({opt for defaults in METHODS.values() for opt in defaults} | {"macrocell"}):
@@ -203,14 +190,8 @@ class TrilinearShape(IsosurfaceShape):
         grid_to_world = np.array(to_world.matrix, dtype=np.float64) @ grid_to_object
         corners = [(grid_to_world @ np.array([x * (nx - 1), y * (ny - 1), z * (nz - 1), 1.0]))[:3]
                    for z in (0, 1) for y in (0, 1) for x in (0, 1)]
-        super().__init__(props, np.array(corners), isosurface, shape_id, inside)
+        super().__init__(props, np.array(corners), isosurface, shape_id, inside, grid_to_object, clip)
         self.placement = placement
-        self._grid_to_object = grid_to_object
-        if clip is not None:
-            try:
-                self.set_clip(**clip)
-            except ValueError as exc:
-                raise _param_error(shape_id, str(exc)) from None
         linear = np.eye(4)
         linear[:3, :3] = grid_to_world[:3, :3]
         self._grid_to_world = mi.Transform4f(linear.astype(np.float32))
@@ -224,19 +205,14 @@ class TrilinearShape(IsosurfaceShape):
         nx, ny, nz = self.isosurface.grid.res
         return f"TrilinearShape[id={self.shape_id!r}, res={nx}x{ny}x{nz}, iso={self.iso}, inside={self.inside}]"
 
-    # -- cut regions -------------------------------------------------------
-    def set_clip(self, plane: tuple | None = None, box: tuple | None = None) -> None:
-        """Cut regions in object space (see ``clip_point`` / ``clip_min``); the next render shows them."""
-        self.isosurface.set_clip(plane, box, grid_to_space=self._grid_to_object)
-
     # -- intersection (called by the package's integrators) ----------------
     def intersect_preliminary(self, ray: mi.Ray3f, active: mi.Bool = True) -> PreliminaryHit:
         """First crossing with ``0 <= t <= ray.maxt`` (``t`` in units of ``ray.d``; inf on a miss)."""
-        return self.isosurface.intersect_grid(*self._grid_ray(ray), 0.0, ray.maxt, active)
+        return self.isosurface.intersect_kernel(*self._grid_ray(ray), 0.0, ray.maxt, active)
 
     def ray_test(self, ray: mi.Ray3f, active: mi.Bool = True) -> mi.Bool:
         """Does the ray cross the surface with ``0 <= t <= ray.maxt``? (Any crossing will do.)"""
-        return self.isosurface.intersect_grid(*self._grid_ray(ray), 0.0, ray.maxt, active, any_hit=True).is_valid()
+        return self.isosurface.intersect_kernel(*self._grid_ray(ray), 0.0, ray.maxt, active, any_hit=True).is_valid()
 
     def _grid_ray(self, ray: mi.Ray3f) -> tuple[mi.Point3f, mi.Vector3f]:
         """The ray in grid space; the parameter t is unchanged (an affine map)."""
@@ -248,10 +224,10 @@ class TrilinearShape(IsosurfaceShape):
     ) -> mi.SurfaceInteraction3f:
         """Surface interaction at ``hit``: position, oriented normal, frames, this shape."""
         valid = mi.Bool(active) & hit.is_valid()
-        nx, ny, _ = self.isosurface.grid.res
         cell = kernel.cell_coordinates(self.isosurface.grid.res, hit.cell)
         p_grid = mi.Point3f(mi.Vector3f(cell) + hit.local)
-        grad = self.isosurface.grid_gradient(hit, valid)
+        o, d = self._grid_ray(ray)
+        grad = self.isosurface.gradient_kernel(o, d, hit, valid)
         # Gradients transform with the inverse transpose of grid -> world.
         n = dr.normalize(self._grid_to_world @ mi.Normal3f(grad)) * self._orientation
 

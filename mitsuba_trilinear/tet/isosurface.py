@@ -12,9 +12,19 @@ import mitsuba as mi
 import numpy as np
 
 from . import kernel as tet_kernel
-from ..hits import NORMALS, Hits, validated_rays
+from .. import clipping
+from ..hits import Hits, validated_normals, validated_rays
 from .mesh import TetMesh, tet_mesh
 from ..volume import validate_iso, warn_if_empty
+
+
+def as_tet_mesh(mesh) -> TetMesh:
+    """``mesh`` itself if a :class:`TetMesh`, else the mesh of a ``(points, tets, values)`` tuple."""
+    if isinstance(mesh, TetMesh):
+        return mesh
+    if isinstance(mesh, (tuple, list)) and len(mesh) == 3:
+        return tet_mesh(*mesh)
+    raise ValueError(f"mesh: expected a TetMesh or a (points, tets, values) tuple, got {type(mesh).__name__}")
 
 
 class TetIsosurface:
@@ -22,38 +32,27 @@ class TetIsosurface:
 
     Parameters
     ----------
-    points : (P, 3) array_like or TetMesh
-        Vertex positions (world units), or a :class:`~mitsuba_trilinear.tet.mesh.TetMesh`
-        (then ``tets`` and ``values`` are not given).
-    tets : (T, 4) array_like of int
-        Vertex indices of each tetrahedron (any orientation).
-    values : (P,) array_like
-        Field value at each vertex; tetrahedra touching a non-finite value never produce hits.
+    mesh : TetMesh or (points, tets, values)
+        A :class:`~mitsuba_trilinear.tet.mesh.TetMesh`, or its arrays: vertex
+        positions (P, 3) in world units, vertex indices (T, 4) of each
+        tetrahedron (any orientation), and the field value (P,) at each
+        vertex; tetrahedra touching a non-finite value never produce hits.
     iso : float
         Iso value.
     normals : {"analytic", "smooth"}
         The tetrahedron's constant gradient, or barycentric interpolation of
         per-vertex gradients (volume-weighted means of the surrounding
         tetrahedra's gradients).
+
+    The drjit-level methods work in kernel space: mesh coordinates minus
+    :attr:`origin`.
     """
 
-    def __init__(self, points, tets=None, values=None, iso: float | None = None, normals: str = "analytic") -> None:
-        if isinstance(points, TetMesh):
-            if tets is not None or values is not None:
-                raise ValueError("tets/values: a TetMesh carries its own; do not pass them as well")
-            self.mesh = points
-        else:
-            if tets is None or values is None:
-                raise ValueError("tets and values: required with an array of points")
-            self.mesh = tet_mesh(points, tets, values)
-        if iso is None:
-            raise ValueError("iso: required")
-        if normals not in NORMALS:
-            raise ValueError(f"normals: expected one of {', '.join(NORMALS)}, got {normals!r}")
-        self.normals = normals
+    def __init__(self, mesh, iso: float, normals: str = "analytic") -> None:
+        self.mesh = mesh = as_tet_mesh(mesh)
+        self.normals = validated_normals(normals)
         self.method = "tet_walk"  # for image metadata, like Isosurface.method
         self.options = {"normals": normals}
-        mesh = self.mesh
         finite = mesh.values[np.isfinite(mesh.values)]
         if finite.size == 0:
             raise ValueError(f"{mesh.source}: no finite vertex values")
@@ -84,6 +83,7 @@ class TetIsosurface:
         self._vertex_gradients = None
         if normals == "smooth":
             self._vertex_gradients = mi.Float(mesh.vertex_gradients().astype(np.float32).ravel())
+        self.clip = clipping.ClipData()
         self.set_iso(iso)
 
     # -- iso value ---------------------------------------------------------
@@ -112,20 +112,66 @@ class TetIsosurface:
         self.data.boundary = triangle_scene(mesh.points - self.origin, triangles)  # local coordinates
         self.data.face_tet = mi.UInt32((4 * owner + face).astype(np.uint32))
 
-    # -- drjit level -------------------------------------------------------
-    def intersect_local(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True,
-                        any_hit: bool = False) -> tet_kernel.TetHit:
-        """Kernel call on rays in local coordinates, mesh coordinates minus :attr:`origin`
-        (see :func:`tet_kernel.intersect_tets`); ``t`` is the same as in mesh coordinates."""
-        return tet_kernel.intersect_tets(self.data, mi.Point3f(o), mi.Vector3f(d), mi.Float(tmin), mi.Float(tmax),
-                                         mi.Bool(active), any_hit)
+    # -- cut regions -------------------------------------------------------
+    def set_clip(self, plane: tuple | None = None, box: tuple | None = None,
+                 kernel_to_space: np.ndarray | None = None) -> None:
+        """Cut regions away from the surface (rays see what lies beyond); ``None`` for none.
 
-    def gradient(self, o: mi.Point3f, d: mi.Vector3f, hit: tet_kernel.TetHit, active=True) -> mi.Vector3f:
-        """Field gradient at ``hit`` of the local-coordinate ray ``o + t d`` (per the ``normals`` option)."""
+        ``plane = (point, normal)`` cuts away the half-space into which
+        ``normal`` points; ``box = (min_corner, max_corner)`` cuts away the
+        box. Coordinates are mesh coordinates, or those of the space that
+        ``kernel_to_space`` (4x4, from kernel coordinates: mesh coordinates
+        minus :attr:`origin`) leads to.
+        """
+        if kernel_to_space is None:
+            kernel_to_space = np.eye(4)
+            kernel_to_space[:3, 3] = self.origin
+        self.clip = clipping.cut_regions(plane, box, kernel_to_space)
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held beyond the mesh's own points and values (and their float32 device copies).
+
+        Per tetrahedron: its vertex indices and neighbours (4 + 4 words), gradient
+        (3 floats), active flag (1 word) and value range (2 floats, host). The
+        boundary of the active region (per iso value): per triangle its code (1
+        word) and vertex indices (3 words), and the boundary mesh's copy of all
+        vertex positions (3 floats per point). With smooth normals, per-vertex
+        gradients (3 floats per point). Not counted: Embree's BVH over the
+        boundary (Mitsuba does not report its size).
+        """
+        data = self.data
+        extra = self._tet_min.nbytes + self._tet_max.nbytes
+        extra += 4 * sum(dr.width(a) for a in (data.tets, data.neighbors, data.grads, data.active, data.face_tet))
+        if data.boundary is not None:
+            shape = data.boundary.shapes()[0]
+            extra += 4 * 3 * (shape.vertex_count() + shape.face_count())
+        if self._vertex_gradients is not None:
+            extra += 4 * dr.width(self._vertex_gradients)
+        return extra
+
+    # -- drjit level -------------------------------------------------------
+    def intersect_kernel(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True,
+                         any_hit: bool = False, frozen: bool = False) -> tet_kernel.TetHit:
+        """Kernel call on rays in kernel space, mesh coordinates minus :attr:`origin`
+        (see :func:`tet_kernel.intersect_tets`); ``t`` is the same as in mesh coordinates.
+
+        ``any_hit=True`` answers occlusion queries (any crossing in range will do).
+        ``frozen=True`` replays the kernel that an earlier call with the same
+        layout recorded (``dr.freeze``), as for grids; a new iso value builds a
+        new boundary scene, so its first call records anew.
+        """
+        args = (mi.Point3f(o), mi.Vector3f(d), mi.Float(tmin), mi.Float(tmax), mi.Bool(active))
+        if frozen:
+            return _frozen_hits(self.data, self.clip, (self.clip.has_plane, self.clip.has_box), *args, any_hit)
+        return _clipped_hits(self.data, self.clip, *args, any_hit)
+
+    def gradient_kernel(self, o: mi.Point3f, d: mi.Vector3f, hit: tet_kernel.TetHit, active=True) -> mi.Vector3f:
+        """Field gradient at ``hit`` of the kernel-space ray ``o + t d`` (per the ``normals`` option)."""
         active = mi.Bool(active) & hit.is_valid()
         if self._vertex_gradients is None:
             return mi.Vector3f(*(dr.gather(mi.Float, self.data.grads, 3 * hit.tet + a, active) for a in range(3)))
-        bary = self.barycentric(o + hit.t * d, hit.tet, active)
+        bary = tet_kernel.barycentric(self.data, o + hit.t * d, hit.tet, active)
         ids = [dr.gather(mi.UInt32, self.data.tets, 4 * hit.tet + k, active) for k in range(4)]
         g = mi.Vector3f(0.0)
         for k in range(4):
@@ -133,20 +179,11 @@ class TetIsosurface:
             g += gk * bary[k]
         return g
 
-    def barycentric(self, p: mi.Point3f, tet, active=True) -> list:
-        """Barycentric coordinates of the local-coordinate point ``p`` in tetrahedron ``tet`` (four weights)."""
-        ids = [dr.gather(mi.UInt32, self.data.tets, 4 * tet + k, active) for k in range(4)]
-        q = [tet_kernel._point(self.data, ids[k], active) for k in range(4)]
-        e1, e2, e3 = q[1] - q[0], q[2] - q[0], q[3] - q[0]
-        edges = mi.Matrix3f(e1.x, e2.x, e3.x, e1.y, e2.y, e3.y, e1.z, e2.z, e3.z)  # columns: the edges
-        lam = dr.inverse(edges) @ mi.Vector3f(p - q[0])
-        return [1.0 - lam.x - lam.y - lam.z, lam.x, lam.y, lam.z]
-
     # -- numpy level -------------------------------------------------------
     def intersect(self, origins, directions, tmin=0.0, tmax=np.inf) -> Hits:
         """First crossings of world-space rays ``origins + t * directions`` (float32).
 
-        Returns :class:`~mitsuba_trilinear.grid.isosurface.Hits` with ``cell`` the
+        Returns :class:`~mitsuba_trilinear.hits.Hits` with ``cell`` the
         hit tetrahedron and ``local`` its barycentric coordinates 1..3.
         """
         o, d, lo, hi = validated_rays(origins, directions, tmin, tmax)
@@ -155,11 +192,11 @@ class TetIsosurface:
         local = (o - self.origin).astype(np.float32)  # in float64 first
         o_mi = mi.Point3f(*(mi.Float(local[:, a]) for a in range(3)))
         d_mi = mi.Vector3f(*(mi.Float(d[:, a].astype(np.float32)) for a in range(3)))
-        hit = self.intersect_local(o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)))
+        hit = self.intersect_kernel(o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)))
         valid = hit.is_valid()
-        g = self.gradient(o_mi, d_mi, hit, valid)
+        g = self.gradient_kernel(o_mi, d_mi, hit, valid)
         normal = dr.select(valid, -dr.normalize(g), 0.0)
-        bary = self.barycentric(o_mi + hit.t * d_mi, hit.tet, valid)
+        bary = tet_kernel.barycentric(self.data, o_mi + hit.t * d_mi, hit.tet, valid)
         dr.eval(hit, normal, bary)
         t = np.array(hit.t)
         ok = np.isfinite(t)
@@ -170,6 +207,21 @@ class TetIsosurface:
             cell=np.where(ok, np.array(hit.tet).astype(np.int64), -1),
             local=np.where(ok[:, None], local, 0.0).astype(np.float32),
         )
+
+
+def _clipped_hits(data, clip, o, d, tmin, tmax, active, any_hit):
+    """The walk on the parts of ``[tmin, tmax]`` outside the cut regions (one or two calls)."""
+    return clipping.clipped(lambda lo, hi, on: tet_kernel.intersect_tets(data, o, d, lo, hi, on, any_hit),
+                            clip, o, d, tmin, tmax, active)
+
+
+# As for grids (see grid/isosurface.py): a module-level function, so that no
+# isosurface owns a recording. The boundary's Embree scene is an input that
+# drjit traverses; a new iso value (a new scene) records anew (drjit 1.5), as a
+# new number of rays does, so re-recording is not warned about.
+@dr.freeze(limit=16, warn_after=2**31 - 1)
+def _frozen_hits(data, clip, cuts, o, d, tmin, tmax, active, any_hit):
+    return _clipped_hits(data, clip, o, d, tmin, tmax, active, any_hit)
 
 
 def triangle_scene(points: np.ndarray, triangles: np.ndarray) -> mi.Scene:

@@ -101,15 +101,41 @@ class TetData:
     grads: mi.Float  # (T, 3) the field's gradient in each tetrahedron
 
 
-def _point(data: TetData, index, active) -> mi.Point3f:
+def vertex_position(data: TetData, index, active) -> mi.Point3f:
+    """Position of vertex ``index`` (kernel coordinates)."""
     return mi.Point3f(*(dr.gather(mi.Float, data.points, 3 * index + a, active) for a in range(3)))
 
 
-def _tet_step(data: TetData, o: mi.Point3f, d: mi.Vector3f, tet, entry, sigma, active):
+def barycentric(data: TetData, p: mi.Point3f, tet, active) -> list:
+    """Barycentric coordinates of the point ``p`` (kernel coordinates) in tetrahedron ``tet``: four weights."""
+    ids = [dr.gather(mi.UInt32, data.tets, 4 * tet + k, active) for k in range(4)]
+    q = [vertex_position(data, ids[k], active) for k in range(4)]
+    e1, e2, e3 = q[1] - q[0], q[2] - q[0], q[3] - q[0]
+    edges = mi.Matrix3f(e1.x, e2.x, e3.x, e1.y, e2.y, e3.y, e1.z, e2.z, e3.z)  # columns: the edges
+    lam = dr.rcp(edges) @ mi.Vector3f(p - q[0])  # the matrix inverse
+    return [1.0 - lam.x - lam.y - lam.z, lam.x, lam.y, lam.z]
+
+
+@dataclass
+class _Step:
+    """What :func:`_tet_step` finds in one tetrahedron of the walk."""
+
+    exit_face: mi.UInt32  # local face the ray leaves by (4: none pierced)
+    t_exit: mi.Float  # t where it leaves ...
+    f_exit: mi.Float  # ... and the field value there (minus iso)
+    exit_ok: mi.Bool  # the exit weights are usable (not so when the ray lies in the face)
+    t_entry: mi.Float  # t and field value at the entry face (for a fresh entry)
+    f_entry: mi.Float
+    entry_ok: mi.Bool  # the entry face is pierced from outside
+    slope: mi.Float  # the tetrahedron's field along the ray: slope * t - lift
+    lift: mi.Float
+
+
+def _tet_step(data: TetData, o: mi.Point3f, d: mi.Vector3f, tet, entry, sigma, active) -> _Step:
     """Exit face, its t and field value for the ray walking through ``tet`` (direction ``sigma``),
     and the same for the entry face ``entry`` (for a fresh entry)."""
     ids = [dr.gather(mi.UInt32, data.tets, 4 * tet + k, active) for k in range(4)]
-    rel = [_point(data, ids[k], active) - o for k in range(4)]
+    rel = [vertex_position(data, ids[k], active) - o for k in range(4)]
     vals = [dr.gather(mi.Float, data.values, ids[k], active) - data.iso for k in range(4)]
     # Plücker side of the ray and each edge, the edge directed from the lower to the
     # higher global vertex index: identical in every tetrahedron that has the edge.
@@ -175,7 +201,7 @@ def _tet_step(data: TetData, o: mi.Point3f, d: mi.Vector3f, tet, entry, sigma, a
 
     t_exit, f_exit, exit_ok = point_on(exit_face)
     t_entry, f_entry, _ = point_on(entry)  # all its weights have the other sign: the same point
-    return exit_face, t_exit, f_exit, exit_ok, t_entry, f_entry, entry_ok, slope, lift
+    return _Step(exit_face, t_exit, f_exit, exit_ok, t_entry, f_entry, entry_ok, slope, lift)
 
 
 def _crossing(t_a, f_a, t_b, f_b, lo, hi):
@@ -261,11 +287,11 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
         if walking:
             current = mi.UInt32(tet)
             step = _tet_step(data, o, d, current, entry, sigma, walking)
-            exit_face, t_x, f_x, exit_ok, t_e, f_e, entry_ok, slope, lift = step
+            exit_face, t_x, f_x = step.exit_face, step.t_exit, step.f_exit
             # Embree's triangle at an edge or vertex need not be the one the (perturbed)
             # ray enters by: then the ray is moved by a tiny jitter, which makes it
             # generic, and traced again from the start
-            restart = walking & fresh & ~entry_ok & (tries < 3)
+            restart = walking & fresh & ~step.entry_ok & (tries < 3)
             tries[restart] += 1
             o[restart] = o + (data.extent * 2.0**-18 * mi.Float(tries)) * _E1
             d[restart] = d + dr.norm(d) * (2.0**-18 * mi.Float(tries)) * _E2
@@ -276,20 +302,20 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
             best_t[restart] = dr.inf
             walking &= ~restart
             # a fresh entry through a face the ray lies in: its t is the query's
-            t_in[walking & fresh] = dr.select(dr.isfinite(t_e), t_e, t_in)
-            f_in[walking & fresh] = dr.select(dr.isfinite(f_e), f_e, f_in)
+            t_in[walking & fresh] = dr.select(dr.isfinite(step.t_entry), step.t_entry, t_in)
+            f_in[walking & fresh] = dr.select(dr.isfinite(step.f_entry), step.f_entry, f_in)
             fresh[walking] = False
             # the ray lies in the exit face (exact weights vanish): the segment ends where
             # it leaves the face's plane, here no further than the entry; the field follows
             # the tetrahedron's gradient
-            t_x = dr.select(exit_ok, t_x, t_in)
-            f_x = dr.select(exit_ok, f_x, f_in + (t_x - t_in) * slope)
+            t_x = dr.select(step.exit_ok, t_x, t_in)
+            f_x = dr.select(step.exit_ok, f_x, f_in + (t_x - t_in) * step.slope)
             stuck = walking & (exit_face == 4)  # no face pierced (cannot happen with the perturbation)
             ok, root = _crossing(t_in, f_in, t_x, f_x, tmin, tmax)
             ok &= walking & ~stuck
             # where the end values say there is a crossing, place it by the field itself,
             # within the segment (and the ray's range)
-            direct = lift / slope
+            direct = step.lift / step.slope
             seg_lo = fmax(fmin(t_in, t_x), tmin)
             seg_hi = fmin(fmax(t_in, t_x), tmax)
             root = dr.select(dr.isfinite(direct), fmin(fmax(direct, seg_lo), seg_hi), root)
@@ -339,6 +365,6 @@ def _faces_away(data: TetData, code, d, active) -> mi.Bool:
     ids = [dr.gather(mi.UInt32, data.tets, 4 * tet + k, active) for k in range(4)]
     normal = mi.Vector3f(0.0)
     for f, (a, b, c) in enumerate(FACES):
-        pa, pb, pc = (_point(data, ids[k], active) for k in (a, b, c))
+        pa, pb, pc = (vertex_position(data, ids[k], active) for k in (a, b, c))
         normal = dr.select(face == f, dr.cross(pb - pa, pc - pa), normal)
     return dr.dot(normal, d) > 0

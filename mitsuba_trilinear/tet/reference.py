@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..hits import validated_rays
 from ..volume import validate_iso
-from .mesh import FACE_VERTICES, TetMesh, TetMeshError
+from .mesh import FACE_VERTICES, TetMesh
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -13,23 +14,13 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
-def _ray_array(x, name: str) -> np.ndarray:
-    arr = np.asarray(x, dtype=np.float64)
-    if arr.ndim == 1:
-        arr = arr[None, :]
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise TetMeshError(f"{name}: expected shape (N, 3) or (3,), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise TetMeshError(f"{name}: expected finite numbers")
-    return arr
-
-
 def reference_first_hits(mesh: TetMesh, iso: float, origins, directions, tmin=0.0, tmax=np.inf,
                          chunk: int = 1 << 18) -> tuple[np.ndarray, np.ndarray]:
     """Float64 brute force: the first crossing of ``f = iso`` along each ray.
 
-    ``origins``/``directions`` are (N, 3) (or (3,), broadcast); ``tmin``/``tmax``
-    scalars or (N,). Returns ``(t (N,) float64, inf on a miss; tet (N,)
+    ``origins``/``directions`` are (N, 3) (or (3,) for one ray), checked by
+    :func:`~mitsuba_trilinear.hits.validated_rays`; ``tmin``/``tmax`` scalars
+    or (N,). Returns ``(t (N,) float64, inf on a miss; tet (N,)
     int64, -1 on a miss)``.
 
     Every ray is clipped against every tet by the tet's 4 face half-spaces to
@@ -42,23 +33,10 @@ def reference_first_hits(mesh: TetMesh, iso: float, origins, directions, tmin=0.
     ``chunk`` bounds the ray-tet pairs handled at once.
     """
     iso = validate_iso(iso)
-    o = _ray_array(origins, "origins")
-    d = _ray_array(directions, "directions")
-    try:
-        o, d = np.broadcast_arrays(o, d)
-    except ValueError:
-        raise TetMeshError(f"origins, directions: expected equal lengths, got {len(o)} and {len(d)}") from None
+    o, d, tmin_a, tmax_a = validated_rays(origins, directions, tmin, tmax)
     if np.any(np.all(d == 0, axis=1)):
-        raise TetMeshError("directions: expected non-zero vectors, got a zero direction")
+        raise ValueError("directions: expected non-zero vectors, got a zero direction")
     N = o.shape[0]
-    bounds = []
-    for name, value in (("tmin", tmin), ("tmax", tmax)):
-        try:
-            bounds.append(np.broadcast_to(np.asarray(value, dtype=np.float64), (N,)))
-        except ValueError:
-            raise TetMeshError(f"{name}: expected a number or {N} numbers (one per ray), got shape "
-                               f"{np.shape(value)}") from None
-    tmin_a, tmax_a = bounds
     best_t = np.full(N, np.inf)
     best_tet = np.full(N, -1, dtype=np.int64)
 

@@ -21,6 +21,8 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from ...checks import as_int
+
 
 # --------------------------------------------------------------------------
 # Scene queries
@@ -166,13 +168,7 @@ class PropertyReader:
         return name in self.props
 
     def int(self, name: str, default: int, minimum: int | None = None) -> int:
-        value = self._raw(name, default)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value:
-            raise ValueError(f"{self.plugin}: {name!r} must be an integer, got {value!r}")
-        value = int(value)
-        if minimum is not None and value < minimum:
-            raise ValueError(f"{self.plugin}: {name!r} must be >= {minimum}, got {value}")
-        return value
+        return as_int(self._raw(name, default), f"{self.plugin}: {name!r}", minimum)
 
     def bool(self, name: str, default: bool) -> bool:
         value = self._raw(name, default)

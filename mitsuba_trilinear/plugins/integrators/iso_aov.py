@@ -2,61 +2,12 @@
 
 from __future__ import annotations
 
-import re
-
 import drjit as dr
 import mitsuba as mi
 
 from . import common
 from ..base import iso_shapes
-
-#: AOV type -> channel suffixes, in output order.
-AOV_TYPES: dict[str, tuple[str, ...]] = {
-    "albedo": ("R", "G", "B"),
-    "depth": ("T",),
-    "position": ("X", "Y", "Z"),
-    "uv": ("U", "V"),
-    "geo_normal": ("X", "Y", "Z"),
-    "sh_normal": ("X", "Y", "Z"),
-    "dp_du": ("X", "Y", "Z"),
-    "dp_dv": ("X", "Y", "Z"),
-    "duv_dx": ("U", "V"),
-    "duv_dy": ("U", "V"),
-    "prim_index": ("I",),
-    "shape_index": ("I",),
-    "cell": ("I",),
-}
-
-
-def parse_aovs(spec: str) -> list[tuple[str, str]]:
-    """Parse ``"name:type, name:type, ..."`` into ``[(name, type), ...]``.
-
-    Entries are separated by commas and/or whitespace. Raises ``ValueError``
-    naming the offending entry for a malformed pair, an unknown type or a
-    repeated name.
-    """
-    if not isinstance(spec, str):
-        raise ValueError(f"iso_aov: 'aovs' must be a string, got {spec!r}")
-    entries = []
-    seen: set[str] = set()
-    for token in (t for t in re.split(r"[,\s]+", spec) if t):
-        parts = token.split(":")
-        if len(parts) != 2 or not parts[0] or not parts[1]:
-            raise ValueError(
-                f"iso_aov: invalid AOV entry {token!r} in aovs={spec!r}: "
-                "expected a <name>:<type> pair such as 'dd:depth'"
-            )
-        name, kind = parts
-        if kind not in AOV_TYPES:
-            raise ValueError(
-                f"iso_aov: unknown AOV type {kind!r} in entry {token!r}; "
-                f"known types: {', '.join(AOV_TYPES)}"
-            )
-        if name in seen:
-            raise ValueError(f"iso_aov: AOV name {name!r} is used twice in aovs={spec!r}")
-        seen.add(name)
-        entries.append((name, kind))
-    return entries
+from .aovs import AOV_TYPES, parse_aovs
 
 
 def _to_rgb(spec, ray, active):
@@ -83,8 +34,10 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
 
      * - aovs
        - |string|
-       - Comma-separated ``<name>:<type>`` pairs naming the AOVs to output,
-         e.g. ``"dd:depth,nn:sh_normal"``. (Default: none)
+       - Comma-separated ``<name>:<type>`` pairs (or a bare ``<type>``, named
+         after itself) naming the AOVs to output, e.g.
+         ``"dd:depth,nn:sh_normal"`` or ``"depth,normal"`` (see
+         :func:`~mitsuba_trilinear.plugins.integrators.aovs.parse_aovs`). (Default: none)
 
      * - (Nested plugin)
        - :paramtype:`integrator`
@@ -105,7 +58,7 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
     - ``uv``: texture coordinates (0 on isosurfaces)
     - ``geo_normal``, ``sh_normal``: geometric / shading normal (the shading
       frame of the interaction; BSDF-side normal perturbation such as
-      ``normalmap`` is not applied)
+      ``normalmap`` is not applied); ``normal`` stands for ``sh_normal``
     - ``dp_du``, ``dp_dv``: position partials w.r.t. UV (on isosurfaces,
       which have no UV parameterization: the shading frame's unit tangents)
     - ``duv_dx``, ``duv_dy``: UV partials w.r.t. screen space
@@ -140,7 +93,7 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
         super().__init__(props)
         common.check_variant("iso_aov")
         read = common.PropertyReader("iso_aov", props)
-        self.aovs = parse_aovs(read.string("aovs", ""))
+        self.aovs = parse_aovs(read.string("aovs", ""), "iso_aov parameter 'aovs'")
         self.integrators: list[tuple[str, mi.SamplingIntegrator]] = []
         for name, obj in props.objects():
             if not isinstance(obj, mi.SamplingIntegrator):

@@ -1,28 +1,29 @@
-"""Cutting regions away from an isosurface: a half-space and/or a box.
+"""Cutting regions away from an isosurface (grid or tetrahedral): a half-space and/or a box.
 
 Medical users cut the skin open to show what lies below. A cut region hides
 the surface inside it (no cap is drawn): rays pass through it and find the
 surface beyond. Along a ray, the kept part of ``[tmin, tmax]`` is the range
 outside the half-space minus the range inside the box, so at most two
-intervals, and the kernel is asked once per interval.
+intervals, and the kernel is asked once per interval (:func:`clipped`).
 
-Regions are given in some space related to grid coordinates by an affine map
-``x = M g + b`` (the volume's world space, or a shape's object space) and
-stored in grid space as planes ``dot(n, g) = c``; the ray parameter is the
-same in both spaces. Parameters change through opaque arrays, so moving a cut
-does not recompile kernels.
+Regions are given in some space related to an isosurface's kernel coordinates
+(grid coordinates, or mesh coordinates minus the mesh's origin) by an affine
+map ``x = M g + b`` (world space, or a shape's object space) and stored in
+kernel space as planes ``dot(n, g) = c``; the ray parameter is the same in
+both spaces. Parameters change through opaque arrays, so moving a cut does not
+recompile kernels.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .solvers import fmax, fmin
+from .grid.solvers import fmax, fmin
 
 
 def _vector(value, name: str) -> np.ndarray:
@@ -34,7 +35,7 @@ def _vector(value, name: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Clip:
-    """Cut regions in grid coordinates.
+    """Cut regions in kernel coordinates.
 
     ``plane = (n, c)`` cuts away ``dot(n, g) > c``; ``box = (N, lo, hi)``
     cuts away the points with ``lo < N @ g < hi`` in all three rows.
@@ -49,14 +50,14 @@ class Clip:
         plane_normal: Sequence[float] | None = None,
         box_min: Sequence[float] | None = None,
         box_max: Sequence[float] | None = None,
-        grid_to_space: np.ndarray | None = None,
+        kernel_to_space: np.ndarray | None = None,
     ) -> "Clip":
-        """Cut regions given in a space with ``x = M g + b`` (``grid_to_space``, 4x4).
+        """Cut regions given in a space with ``x = M g + b`` (``kernel_to_space``, 4x4).
 
         The half-space through ``plane_point`` into which ``plane_normal``
         points, and the box ``[box_min, box_max]``, are cut away.
         """
-        m = np.eye(4) if grid_to_space is None else np.asarray(grid_to_space, dtype=np.float64)
+        m = np.eye(4) if kernel_to_space is None else np.asarray(kernel_to_space, dtype=np.float64)
         linear, offset = m[:3, :3], m[:3, 3]
         plane = box = None
         if (plane_point is None) != (plane_normal is None):
@@ -79,10 +80,6 @@ class Clip:
             # lo_a < (M g + b)_a < hi_a: the rows of M are the slab normals
             box = (linear.copy(), lo - offset, hi - offset)
         return Clip(plane, box)
-
-    @property
-    def empty(self) -> bool:
-        return self.plane is None and self.box is None
 
 
 class ClipData:
@@ -111,6 +108,21 @@ class ClipData:
 
     def __eq__(self, other) -> bool:
         return isinstance(other, ClipData) and (self.has_plane, self.has_box) == (other.has_plane, other.has_box)
+
+
+def cut_regions(plane: tuple | None = None, box: tuple | None = None,
+                kernel_to_space: np.ndarray | None = None) -> ClipData:
+    """Device cut regions from an isosurface's ``set_clip`` arguments: ``plane = (point,
+    normal)`` cuts away the half-space into which ``normal`` points, ``box = (min_corner,
+    max_corner)`` the box; ``None`` for none. Coordinates are those of the space that
+    ``kernel_to_space`` (4x4, from kernel coordinates) leads to."""
+    for name, pair in (("plane", plane), ("box", box)):
+        if pair is not None and len(pair) != 2:
+            what = "(point, normal)" if name == "plane" else "(min_corner, max_corner)"
+            raise ValueError(f"clip {name}: expected a pair {what}, got {len(pair)} items")
+    point, normal = (None, None) if plane is None else plane
+    lo, hi = (None, None) if box is None else box
+    return ClipData(Clip.make(point, normal, lo, hi, kernel_to_space))
 
 
 def _slab(n: mi.Vector3f, lo, hi, o: mi.Point3f, d: mi.Vector3f):
@@ -149,3 +161,18 @@ def kept_intervals(clip: ClipData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float
     b1 = dr.select(crosses, b, -dr.inf)
     b0 = dr.select(crosses, fmin(b, t_in), b)
     return a, b0, a1, b1
+
+
+def clipped(query: Callable, clip: ClipData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float, tmax: mi.Float,
+            active: mi.Bool):
+    """``query(tmin, tmax, active)`` (a kernel call on the ray ``o + t d``, returning a hit
+    with ``is_valid()``) on the parts of ``[tmin, tmax]`` outside the cut regions: one
+    call, or two where a box splits the range and the first part holds no hit."""
+    if not (clip.has_plane or clip.has_box):
+        return query(tmin, tmax, active)
+    a0, b0, a1, b1 = kept_intervals(clip, o, d, tmin, tmax)
+    hit = query(a0, b0, active & (a0 <= b0))
+    if clip.has_box:
+        beyond = active & ~hit.is_valid() & (a1 <= b1)
+        hit = dr.select(beyond, query(a1, b1, beyond), hit)
+    return hit

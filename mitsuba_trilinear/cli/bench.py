@@ -1,0 +1,120 @@
+"""``mitsuba-trilinear bench``: speed against accuracy (default), ``--perf`` (speed only), ``--tet``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..bench import perf, tet
+from ..bench import run as bench_run
+from ..plugins import register
+from .common import CliError, check_counts, output_folder, say
+
+
+def _sizes(text: str) -> list[int]:
+    try:
+        sizes = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not sizes or any(n < 3 for n in sizes):
+        raise argparse.ArgumentTypeError(f"expected grid sizes >= 3, got {text!r}")
+    return sizes
+
+
+def _names(text: str) -> list[str]:
+    # commas separate entries, except inside one method's option list ("march:step=2,refine=4")
+    names: list[str] = []
+    for item in (part.strip() for part in text.split(",")):
+        if not item:
+            continue
+        if "=" in item and ":" not in item and names and ":" in names[-1]:
+            names[-1] += "," + item
+        else:
+            names.append(item)
+    if not names:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
+    return names
+
+
+def add_parser(sub) -> None:
+    """The ``bench`` subcommand's options."""
+    bench = sub.add_parser("bench", help="speed against accuracy of the methods and baselines")
+    bench.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    bench.add_argument("--quick", action="store_true", help="a smaller suite (a few minutes)")
+    bench.add_argument("--perf", action="store_true",
+                       help="speed only: ours vs sdfgrid vs a marching-cubes mesh, iso changes, a render (perf.json, perf.md)")
+    bench.add_argument("--tet", action="store_true",
+                       help="tetrahedral meshes: our walk vs a marching-tetrahedra mesh through Embree (tet.json, tet.md)")
+    bench.add_argument("--sizes", type=_sizes, metavar="N,M", help="--perf: blob grid sizes (default 64,128,256,512)")
+    bench.add_argument("--no-render", action="store_true", help="--perf: leave out the render comparison")
+    bench.add_argument("--no-ct", action="store_true", help="--perf: leave out the CT volume")
+    bench.add_argument("--volumes", type=_names, metavar="A,B", help="volumes to run (default: the suite)")
+    bench.add_argument("--methods", type=_names, metavar="M,M:opt=v",
+                       help="methods (each with its parameter sweep) or method:option=value configurations")
+    bench.add_argument("--baselines", type=_names, metavar="B,C", help="baselines (sdfgrid, mesh, mesh_lorensen; 'none')")
+    bench.add_argument("--families", type=_names, metavar="F,G", help="ray families (default: all)")
+    bench.add_argument("--rays", type=int, metavar="N", help="rays per family (camera: --camera-rays)")
+    bench.add_argument("--camera-rays", type=int, metavar="N", help="camera rays per volume")
+    bench.add_argument("--rounds", type=int, metavar="N", help="timed rounds per method")
+    bench.add_argument("--seed", type=int, default=0, help="ray seed (default 0)")
+    bench.add_argument("--variant", metavar="V", help="Mitsuba variant")
+    bench.set_defaults(run=run)
+
+
+def _refuse(args: argparse.Namespace, flags: tuple[str, ...], why: str) -> None:
+    for flag in flags:
+        if getattr(args, flag) not in (None, False):
+            raise CliError(f"--{flag.replace('_', '-')}: {why}")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark that the flags choose; write its outputs into ``args.out``."""
+    check_counts(args, "rays", "camera_rays", "rounds")
+    out = output_folder(args.out)
+    register(args.variant)
+    if args.perf and args.tet:
+        raise CliError("--perf and --tet: choose one")
+    if args.perf:
+        return _perf(args, out)
+    if args.tet:
+        return _tet(args, out)
+    _refuse(args, ("sizes", "no_render", "no_ct"), "only with --perf")
+    baselines = args.baselines
+    if baselines is not None and [b.lower() for b in baselines] == ["none"]:
+        baselines = []
+    try:
+        results = bench_run.run(
+            out, quick=args.quick, volumes_=args.volumes, methods=args.methods, families=args.families,
+            baselines=baselines, n_rays=args.rays, n_camera=args.camera_rays, rounds=args.rounds,
+            seed=args.seed,
+        )
+    except bench_run.BenchError as exc:
+        raise CliError(str(exc)) from None
+    for note in results["notes"]:
+        say("note", note)
+    elapsed = results["settings"]["elapsed_s"]
+    print(f"wrote results.json, results.md, accuracy_vs_speed.png and failures.png into {out} "
+          f"({len(results['results'])} records, {elapsed:.0f} s)")
+    return 0
+
+
+def _perf(args: argparse.Namespace, out: Path) -> int:
+    _refuse(args, ("volumes", "methods", "baselines", "families", "rays", "camera_rays"), "not used with --perf")
+    try:
+        results = perf.run_perf(out, quick=args.quick, sizes=args.sizes, rounds=args.rounds, ct=not args.no_ct,
+                                render=not args.no_render, seed=args.seed)
+    except bench_run.BenchError as exc:
+        raise CliError(str(exc)) from None
+    for note in results["notes"]:
+        say("note", note)
+    print(perf.perf_markdown(results))
+    print(f"wrote perf.json and perf.md into {out} ({results['settings']['elapsed_s']:.0f} s)")
+    return 0
+
+
+def _tet(args: argparse.Namespace, out: Path) -> int:
+    _refuse(args, ("volumes", "methods", "baselines", "families", "rays", "camera_rays", "sizes"), "not used with --tet")
+    results = tet.run_tet(out, quick=args.quick, rounds=args.rounds, seed=args.seed)
+    print(tet.tet_markdown(results))
+    print(f"wrote tet.json and tet.md into {out} ({results['settings']['elapsed_s']:.0f} s)")
+    return 0

@@ -1,0 +1,130 @@
+"""The ``mitsuba-trilinear`` command: the parser, :func:`main`, and how failures become one line.
+
+Each command lives in its own module (:mod:`.render`, :mod:`.demo`, :mod:`.bench`,
+:mod:`.volume_info`), which adds its options and runs it.
+
+``mitsuba-trilinear render SCENE.xml -o OUT.exr [--spp N] [-D name=value ...] [--iso [NAME=]VALUE ...] [--res W[xH]] [--aovs depth,position,normal,cell] [--allow-empty] [--keep-partial] [--quiet] [--seed S] [--exposure EV] [--variant V]``
+    Render a Mitsuba XML scene (with ``trilinear`` / ``tetrahedral`` shapes) to OUT.exr (float32
+    RGB(A) and AOV channels, metadata: iso values, method, spp, passes, render
+    time, versions) and a PNG preview OUT.png. The samples are rendered in
+    equal passes (at least 16 when spp allows, with the ``independent``
+    sampler) and averaged; on a terminal a progress bar with ETA is redrawn
+    on stderr (``--quiet``: none; when stderr is not a terminal nothing is
+    drawn). ``--iso VALUE`` sets every trilinear shape's iso value,
+    ``--iso NAME=VALUE`` the shape with that id; ``--res`` sets the first
+    sensor's film size and ``--aovs`` wraps the integrator in ``iso_aov``
+    (both edit the XML before loading). An iso value that gives an empty
+    surface is an error unless ``--allow-empty``.
+
+    Ctrl-C stops the render between passes and exits with status 130,
+    writing nothing; with ``--keep-partial`` the passes done so far are
+    written (metadata ``spp`` = samples rendered, ``interrupted = true``)
+    and the status is still 130, so scripts can tell the image is not the
+    one asked for.
+
+``mitsuba-trilinear demo --out DIR [--spp N] [--res N]``
+    Render the paper's blob scenes (built in, no data files) into DIR, their
+    contact sheet, and the stent CT scan when visvis is installed.
+
+``mitsuba-trilinear bench [--quick] --out DIR [--volumes A,B] [--methods M,M:opt=v] [--families F,G]``
+    Speed against accuracy of the intersection methods and the sdfgrid /
+    marching-cubes baselines: results.json, results.md,
+    accuracy_vs_speed.png and failures.png in DIR (needs the ``bench``
+    extra). ``--perf``: speed only, ours vs sdfgrid vs a marching-cubes mesh
+    (perf.json, perf.md). ``--tet``: tetrahedral meshes, our walk vs a
+    marching-tetrahedra mesh (tet.json, tet.md).
+
+``mitsuba-trilinear info FILE [--json]``
+    Size, placement, value statistics and suggested iso values of a volume file.
+
+Every failure prints one line ``mitsuba-trilinear: error: ...`` to stderr and
+exits with status 1 (130 when interrupted), leaving no output file;
+``--debug`` shows the traceback. Notices (e.g. an integrator replaced by its
+isosurface-aware version) are printed as ``mitsuba-trilinear: note: ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import re
+import sys
+import traceback
+import warnings
+from typing import Iterator, Sequence
+
+from . import bench, demo, render, volume_info
+from .common import INTERRUPTED, PROG, CliError, say
+
+_SOURCE_TAG = re.compile(r"\[[A-Za-z0-9_]+\.(?:cpp|h|py):\d+\] ")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # argparse would print usage and exit 2
+        raise CliError(f"{message} (see '{self.prog} --help')")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command's parser: one subcommand per command module."""
+    parser = _Parser(
+        prog=PROG,
+        description="Direct ray tracing of trilinear isosurfaces in Mitsuba 3.",
+    )
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for command in (render, demo, volume_info, bench):
+        command.add_parser(sub)
+    for subparser in sub.choices.values():  # --debug also after the command
+        subparser.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    return parser
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    if isinstance(exc, KeyError) and exc.args:
+        text = str(exc.args[0])
+    if isinstance(exc, OSError) and exc.strerror:
+        text = f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
+    text = " ".join(text.split())
+    return _SOURCE_TAG.sub("", text)  # Mitsuba's "[parser.cpp:451] " prefixes
+
+
+@contextlib.contextmanager
+def _notices() -> Iterator[None]:
+    """Print every Python warning raised inside as one ``note`` line."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            yield
+        finally:
+            seen = set()
+            for w in caught:
+                if issubclass(w.category, (DeprecationWarning, PendingDeprecationWarning)):
+                    continue  # for developers, not for users of the command
+                text = str(w.message)
+                if text not in seen:
+                    seen.add(text)
+                    say("note", text)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line ``argv`` (default: ``sys.argv[1:]``); return the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        args = build_parser().parse_args(argv)
+        debug = debug or args.debug
+        if args.command is None:
+            raise CliError(f"missing command: render, demo, bench or info (see '{PROG} --help')")
+        with _notices():
+            return args.run(args)
+    except KeyboardInterrupt:
+        say("error", "interrupted")
+        return INTERRUPTED
+    except SystemExit as exc:  # --help prints and exits 0
+        return exc.code if isinstance(exc.code, int) else 0
+    except Exception as exc:
+        if debug:
+            traceback.print_exc()
+        say("error", _one_line(exc))
+        return exc.status if isinstance(exc, CliError) else 1

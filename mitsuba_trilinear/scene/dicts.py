@@ -1,0 +1,173 @@
+"""Scene dicts with isosurface shapes: rewriting (see :mod:`.policy`) and :func:`load_dict`.
+
+Besides the integrator policy, :func:`rewrite_dict` turns what
+``mi.load_dict`` cannot take into what the shapes read: a ``trilinear``
+shape's numpy ``data`` becomes a ``mi.TensorXf``, and Python objects (a
+:class:`~mitsuba_trilinear.Volume` as ``data``, a
+:class:`~mitsuba_trilinear.TetMesh` as ``mesh``, or ``points`` / ``tets`` /
+``values`` arrays) become reference tokens (:mod:`~mitsuba_trilinear.plugins.refs`).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Mapping
+
+import mitsuba as mi
+import numpy as np
+
+from ..plugins import register
+from ..plugins.refs import object_reference
+from ..tet.mesh import TetMesh, tet_mesh
+from ..volume import Volume
+from .policy import ISO_INTEGRATORS, ISO_REPLACEMENTS, ISO_SHAPE_TYPES, integrator_name, is_ours, notice, refusal
+
+#: Integrator plugins written in Python by Mitsuba itself; the plugin manager
+#: does not know their kind until they are first instantiated.
+_PYTHON_INTEGRATORS = frozenset(
+    {"prb", "prb_basic", "prb_projective", "prbvolpath", "direct_projective", "volprim_rf_basic"}
+)
+
+#: Plugins that hold other objects (possibly isosurface shapes) as children.
+_CONTAINERS = frozenset({"shapegroup"})
+
+
+def _plugin_kind(name: str):
+    try:
+        return mi.PluginManager.instance().plugin_type(name)
+    except Exception:
+        return None
+
+
+def _is_integrator_dict(key: str, value) -> bool:
+    if not isinstance(value, Mapping) or not isinstance(value.get("type"), str):
+        return False
+    kind = value["type"]
+    if kind in ISO_INTEGRATORS or kind in _PYTHON_INTEGRATORS or key == "integrator":
+        return True
+    return _plugin_kind(kind) == mi.ObjectType.Integrator
+
+
+def _dict_has_iso(d: Mapping) -> bool:
+    """Does the dict hold isosurface shapes: entries of their plugin types, or shape objects
+    (already loaded) that say ``IS_ISOSURFACE``, also inside containers?"""
+    for key, value in d.items():
+        if key == "type":
+            continue
+        if isinstance(value, Mapping):
+            kind = value.get("type")
+            if kind in ISO_SHAPE_TYPES:
+                return True
+            if kind in _CONTAINERS and _dict_has_iso(value):
+                return True
+        elif getattr(value, "IS_ISOSURFACE", False):
+            return True
+    return False
+
+
+def _grid_data(value: Mapping) -> Mapping:
+    """A ``trilinear`` entry whose numpy ``data`` becomes a TensorXf, or whose Volume a reference."""
+    data = value.get("data")
+    if isinstance(data, np.ndarray) and data.dtype.kind in "biuf":
+        return {**value, "data": mi.TensorXf(np.ascontiguousarray(data, dtype=np.float32))}
+    if isinstance(data, Volume):
+        # Properties cannot hold Python objects: pass a reference the shape resolves
+        out = {k: v for k, v in value.items() if k != "data"}
+        out["volume_ref"] = object_reference(data)
+        return out
+    return value
+
+
+def _tet_mesh_reference(value: Mapping) -> Mapping:
+    """A ``tetrahedral`` entry whose ``mesh`` (a TetMesh) or ``points``/``tets``/``values``
+    arrays become a reference to one TetMesh."""
+    out = dict(value)
+    if isinstance(value.get("mesh"), TetMesh):
+        out["mesh_ref"] = object_reference(out.pop("mesh"))
+    elif any(k in value for k in ("points", "tets")) and not isinstance(value.get("values"), str):
+        missing = [k for k in ("points", "tets", "values") if k not in value]
+        if missing:
+            raise ValueError(f"tetrahedral shape: give points, tets and values together (missing {', '.join(missing)})")
+        mesh = tet_mesh(out.pop("points"), out.pop("tets"), out.pop("values"))
+        out["mesh_ref"] = object_reference(mesh, hold=True)  # nothing else holds it
+    return out
+
+
+#: Shape plugin -> how its dict entry becomes loadable.
+_CONVERT: dict[str, Callable[[Mapping], Mapping]] = {"trilinear": _grid_data, "tetrahedral": _tet_mesh_reference}
+
+
+def _convert_shape_data(d: Mapping) -> dict:
+    """A copy of ``d`` with its isosurface shape entries (also in containers) made loadable.
+
+    ``mi.load_dict`` accepts Dr.Jit tensors but neither numpy arrays nor Python objects.
+    """
+    out = dict(d)
+    for key, value in d.items():
+        if not isinstance(value, Mapping):
+            continue
+        kind = value.get("type")
+        if kind in _CONVERT:
+            out[key] = _CONVERT[kind](value)
+        elif kind in _CONTAINERS:
+            out[key] = _convert_shape_data(value)
+    return out
+
+
+def _rewrite_integrator_dict(value: Mapping, where: str) -> dict:
+    kind = value["type"]
+    out = dict(value)
+    if kind in ISO_REPLACEMENTS:
+        out["type"] = ISO_REPLACEMENTS[kind]
+        notice(kind, out["type"], where)
+    elif kind not in ISO_INTEGRATORS:
+        raise refusal(kind, where)
+    for key, child in value.items():
+        if key != "type" and _is_integrator_dict("", child):
+            out[key] = _rewrite_integrator_dict(child, f"'{key}' nested in '{kind}'")
+        elif isinstance(child, mi.Integrator) and not is_ours(child):
+            raise refusal(integrator_name(child), f"'{key}' nested in '{kind}'")
+    return out
+
+
+def rewrite_dict(d: Mapping) -> tuple[dict, bool]:
+    """Return a copy of a scene dict with its integrators made isosurface-aware, and whether it has isosurface shapes.
+
+    Only the entries that change are copied; shape data become what
+    ``mi.load_dict`` accepts (see the module notes). A lone shape dict only
+    has its data converted.
+    """
+    if not isinstance(d, Mapping):
+        raise TypeError(f"scene: expected a dict, got {type(d).__name__}")
+    if d.get("type") in ISO_SHAPE_TYPES:  # a lone shape: no integrator to look at
+        return _convert_shape_data({"shape": d})["shape"], False
+    if d.get("type") != "scene" or not _dict_has_iso(d):
+        return dict(d), False
+    out = _convert_shape_data(d)
+    found = False
+    for key, value in d.items():
+        if key == "type":
+            continue
+        where = "" if key == "integrator" else f"scene entry '{key}'"
+        if _is_integrator_dict(key, value):
+            out[key] = _rewrite_integrator_dict(value, where)
+            found = True
+        elif isinstance(value, mi.Integrator):
+            if not is_ours(value):
+                raise refusal(integrator_name(value), where)
+            found = True
+    if not found:
+        name = "integrator"
+        while name in out:
+            name += "_"
+        out[name] = {"type": "iso_path"}
+    return out, True
+
+
+def load_dict(d: Mapping, **kwargs) -> mi.Scene:
+    """``mi.load_dict`` for scene dicts with isosurface shapes (see :mod:`.policy`).
+
+    ``kwargs`` go to ``mi.load_dict`` (e.g. ``parallel=False``).
+    """
+    register()
+    scene_dict, _ = rewrite_dict(d)
+    return mi.load_dict(scene_dict, **kwargs)
