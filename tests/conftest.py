@@ -1,18 +1,10 @@
-"""Shared test setup: import paths, the package under test, cached volumes."""
+"""Shared fixtures: the package under test, cached synthetic volumes, per-test random
+generators. Shared builders that are not fixtures live in ``tests.helpers``."""
 
 from __future__ import annotations
 
-import os
-import sys
-
 import numpy as np
 import pytest
-
-_TESTS = os.path.dirname(os.path.abspath(__file__))
-_ROOT = os.path.dirname(_TESTS)
-for _p in (_ROOT, _TESTS):
-    if _p not in sys.path:
-        sys.path.insert(0, _p)
 
 
 @pytest.fixture(scope="session")

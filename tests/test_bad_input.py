@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from mitsuba_trilinear import cli
+from tests.helpers.dicom import ct_slice
 
 SCENE = """<scene version="3.0.0">
     <sensor type="perspective"><film type="hdrfilm"><integer name="width" value="8"/><integer name="height" value="8"/></film></sensor>
@@ -15,12 +16,10 @@ SCENE = """<scene version="3.0.0">
 
 
 def _two_series(folder):
-    from test_volume import _ct_slice  # the DICOM writer of the loader tests
-
     folder.mkdir()
     pixels = np.zeros((4, 4), np.int16)
     for k, series in enumerate(["1.2.3", "1.2.3", "4.5.6"]):
-        _ct_slice(folder / f"s{k}.dcm", float(k), pixels, series=series)
+        ct_slice(folder / f"s{k}.dcm", float(k), pixels, series=series)
 
 
 @pytest.fixture

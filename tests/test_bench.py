@@ -194,7 +194,7 @@ def test_pooled_weights_every_evaluation_alike():
 
 def test_near_tangent_is_the_accuracy_tests_definition(mt):
     """One definition of 'within float32 noise of tangency': the accuracy tests' must agree."""
-    import test_accuracy
+    from tests.helpers.accuracy import compare
 
     rng = np.random.default_rng(2)
     seen = np.zeros(2, dtype=int)
@@ -205,7 +205,7 @@ def test_near_tangent_is_the_accuracy_tests_definition(mt):
         iso = iso32(vol.iso)
         ref = reference_crossings(vol.values, iso, o, d, vol.spacing, vol.offset, tmin, tmax)
         hits = mt.Isosurface(vol.values, vol.iso, vol.spacing, vol.offset).intersect(o, d, tmin, tmax)
-        cmp = test_accuracy.compare(fam, hits, ref, vol.values, vol.iso, o, d, tmin, tmax)
+        cmp = compare(fam, hits, ref, vol.values, vol.iso, o, d, tmin, tmax)
         mine = near_tangent(ref, vol.values, iso).excluded
         assert np.array_equal(cmp.excluded, mine), fam
         seen += [int(mine.sum()), int((~mine).sum())]

@@ -35,9 +35,14 @@ def test_outputs_and_schema(tiny):
         for fam in ("primary", "secondary"):
             rates = r["mrays_per_s"][fam]
             assert set(rates) == {"ours", "sdfgrid", "mesh"} and all(v > 0 for v in rates.values())
-            assert r["ratios"][fam]["vs_mesh"] == pytest.approx(rates["ours"] / rates["mesh"])
-            assert r["ratios"][fam]["vs_sdfgrid"] == pytest.approx(rates["ours"] / rates["sdfgrid"])
+            # the three timed methods traced the same rays and found the same surface on them
+            # (the mesh differs from the interpolant by up to a cell near silhouettes)
+            agree = r["hit_agreement"][fam]
+            assert set(agree) == {"sdfgrid", "mesh"} and min(agree.values()) > 0.97, agree
+        # the timed kernel replay hits exactly where the public numpy call does
+        assert r["hit_fraction"]["primary"]["ours"] == r["primary_hit_fraction"]
         assert 0.05 < r["primary_hit_fraction"] < 0.9
+        assert r["hit_fraction"]["secondary"]["ours"] < 0.9  # bounces leave the surface, most escape
         change = r["iso_change"]
         assert change["isos"] == [perf.BLOB_ISO, perf.BLOB_NEW_ISO] and change["ours_s"] > 0 and change["mesh_s"] > 0
         assert 0 < r["bits_per_cell"] < 4 and r["triangles"] > 100
@@ -76,7 +81,9 @@ def test_secondary_rays_leave_the_surface(rng):
 def test_render_comparison_runs_both_integrators():
     r = perf._render_times(32, 2, 17, 1)
     assert r["res"] == 32 and r["triangles"] > 100
-    assert r["iso_path_s"] > 0 and r["path_mesh_s"] > 0 and r["ratio"] == pytest.approx(r["iso_path_s"] / r["path_mesh_s"])
+    assert r["iso_path_s"] > 0 and r["path_mesh_s"] > 0
+    # both integrators rendered the same lit scene (mean radiance within Monte Carlo noise at 2 spp)
+    assert min(r["mean_radiance"].values()) > 0.01 and r["mean_radiance_difference"] < 0.1, r
 
 
 def test_cli_perf(tmp_path, capsys):

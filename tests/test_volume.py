@@ -10,6 +10,7 @@ import pytest
 import mitsuba_trilinear as mt
 from mitsuba_trilinear.io.formats import write_vol
 from mitsuba_trilinear.io.volumes import VolumeFileError
+from tests.helpers.dicom import ct_slice, dicom_dataset
 
 
 def _vol_bytes(nx, ny, nz, channels=1, version=3, encoding=1, magic=b"VOL", data=None):
@@ -403,44 +404,11 @@ def test_nifti_files_shipped_with_nibabel():
     np.testing.assert_allclose(tilted.values, np.asarray(img.dataobj[..., 0]).transpose(2, 1, 0))
 
 
-def _dicom_dataset(sop_class, series):
-    """An empty CT dataset of ``sop_class`` in ``series``, with its file meta information."""
-    pydicom = pytest.importorskip("pydicom")
-    from pydicom.dataset import FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
-
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = sop_class
-    meta.MediaStorageSOPInstanceUID = generate_uid()
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds = pydicom.Dataset()
-    ds.file_meta = meta
-    ds.SOPClassUID, ds.SOPInstanceUID = sop_class, meta.MediaStorageSOPInstanceUID
-    ds.SeriesInstanceUID, ds.Modality = series, "CT"
-    return ds
-
-
-def _ct_slice(path, z, pixels, series="1.2.3.4", orientation=(1, 0, 0, 0, 1, 0), position=None):
-    pytest.importorskip("pydicom")
-    from pydicom.uid import CTImageStorage
-
-    ds = _dicom_dataset(CTImageStorage, series)
-    ds.Rows, ds.Columns = pixels.shape
-    ds.PixelSpacing = [0.6, 0.8]  # between rows, between columns
-    ds.ImageOrientationPatient = list(orientation)
-    ds.ImagePositionPatient = list(position if position is not None else (-50.0, -40.0, z))
-    ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
-    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
-    ds.RescaleSlope, ds.RescaleIntercept = 1.0, -1024.0
-    ds.PixelData = pixels.astype("<i2").tobytes()
-    ds.save_as(str(path), enforce_file_format=True)
-
-
 def test_dicom_series_in_hounsfield_units_placed_by_position(tmp_path, rng):
     stored = rng.integers(0, 2000, size=(5, 6, 7)).astype(np.int16)  # [slice, row, column]
     z_positions = [12.5 + 2.5 * k for k in range(5)]
     for k in rng.permutation(5):  # file order is not slice order
-        _ct_slice(tmp_path / f"im{k:03d}.dcm", z_positions[k], stored[k])
+        ct_slice(tmp_path / f"im{k:03d}.dcm", z_positions[k], stored[k])
     (tmp_path / "README.txt").write_text("not DICOM")
     vol = mt.load_volume(tmp_path)
     assert vol.shape == (5, 6, 7) and vol.spacing == pytest.approx((0.8, 0.6, 2.5))
@@ -453,21 +421,21 @@ def test_dicom_series_errors(tmp_path, rng):
     mixed = tmp_path / "mixed"
     mixed.mkdir()
     for k in range(3):
-        _ct_slice(mixed / f"a{k}.dcm", float(k), px)
-    _ct_slice(mixed / "b0.dcm", 0.0, px, series="9.9.9")
+        ct_slice(mixed / f"a{k}.dcm", float(k), px)
+    ct_slice(mixed / "b0.dcm", 0.0, px, series="9.9.9")
     with pytest.raises(VolumeFileError, match="mixed: holds 2 DICOM series"):
         mt.load_volume(mixed)
     gap = tmp_path / "gap"
     gap.mkdir()
     for k in (0, 1, 2, 4):
-        _ct_slice(gap / f"s{k}.dcm", 2.0 * k, px)
+        ct_slice(gap / f"s{k}.dcm", 2.0 * k, px)
     with pytest.raises(VolumeFileError, match=r"gap: uneven slice spacing \(2 to 4 mm\): missing slices\?"):
         mt.load_volume(gap)
     tilted = tmp_path / "tilted"
     tilted.mkdir()
     c, s = np.cos(0.2), np.sin(0.2)
     for k in range(3):
-        _ct_slice(tilted / f"t{k}.dcm", 0.0, px, orientation=(c, s, 0, -s, c, 0), position=(0.0, 0.0, 1.0 * k))
+        ct_slice(tilted / f"t{k}.dcm", 0.0, px, orientation=(c, s, 0, -s, c, 0), position=(0.0, 0.0, 1.0 * k))
     vol = mt.load_volume(tilted)  # oblique slices keep their orientation
     np.testing.assert_allclose(np.asarray(vol.orientation)[:, :2], [[c, -s], [s, c], [0, 0]], atol=1e-12)
     assert vol.spacing == pytest.approx((0.8, 0.6, 1.0)) and vol.placed
@@ -509,7 +477,7 @@ def _enhanced_ct(path, stored, positions, slopes, intercepts, orientation=(1, 0,
             setattr(ds, name, value)
         return Sequence([ds])
 
-    ds = _dicom_dataset(EnhancedCTImageStorage, "1.2.3.5")
+    ds = dicom_dataset(EnhancedCTImageStorage, "1.2.3.5")
     ds.NumberOfFrames, (ds.Rows, ds.Columns) = len(stored), stored.shape[1:]
     ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
     ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
@@ -629,20 +597,20 @@ def test_dicom_series_with_gantry_tilt_is_sheared(tmp_path, rng):
     voxels sit where the slices put them."""
     stored = rng.integers(0, 100, size=(4, 5, 6)).astype(np.int16)
     for k in range(4):
-        _ct_slice(tmp_path / f"t{k}.dcm", 0.0, stored[k], position=(-50.0, -40.0 + 0.5 * k, 3.0 * k))
+        ct_slice(tmp_path / f"t{k}.dcm", 0.0, stored[k], position=(-50.0, -40.0 + 0.5 * k, 3.0 * k))
     vol = mt.load_volume(tmp_path)
     expected = np.array([[0.8, 0, 0, -50.0], [0, 0.6, 0.5, -40.0], [0, 0, 3.0, 0.0], [0, 0, 0, 1]])
     assert not vol.axis_aligned
     np.testing.assert_allclose(vol.grid_to_world, expected, atol=1e-12)
     np.testing.assert_array_equal(vol.values, stored - 1024.0)
     (tmp_path / "t3.dcm").unlink()
-    _ct_slice(tmp_path / "t3.dcm", 0.0, stored[3], position=(-50.0, -40.0, 9.0))
+    ct_slice(tmp_path / "t3.dcm", 0.0, stored[3], position=(-50.0, -40.0, 9.0))
     with pytest.raises(VolumeFileError, match=r"slice positions do not lie on one line \(off by up to 1 mm\)"):
         mt.load_volume(tmp_path)
     # sideways jitter within rounding is no tilt: the grid stays axis-aligned
     level = tmp_path / "level"
     level.mkdir()
     for k in range(4):
-        _ct_slice(level / f"l{k}.dcm", 0.0, stored[k], position=(-50.0 + 2e-5 * (k % 2), -40.0, 3.0 * k))
+        ct_slice(level / f"l{k}.dcm", 0.0, stored[k], position=(-50.0 + 2e-5 * (k % 2), -40.0, 3.0 * k))
     vol = mt.load_volume(level)
     assert vol.axis_aligned and vol.spacing == pytest.approx((0.8, 0.6, 3.0)) and vol.offset == (-50.0, -40.0, 0.0)

@@ -122,6 +122,18 @@ def _round_robin(runners: dict, args: dict, rounds: int) -> dict:
     return {name: statistics.median(v) for name, v in times.items()}
 
 
+def _hit_t(runners: dict, args: dict) -> dict:
+    """Each runner's hit parameters on its prepared rays (inf on a miss), in ray units:
+    that the timed methods find the same surface on the same rays is checkable."""
+    return {name: runner.hit_t(runner.trace(args[name])[0], 0.0) for name, runner in runners.items()}
+
+
+def _agreement(t: dict) -> dict:
+    """Per baseline, the fraction of rays on which it and ours agree about hit or miss."""
+    ours = np.isfinite(t["ours"])
+    return {name: float(np.mean(np.isfinite(v) == ours)) for name, v in t.items() if name != "ours"}
+
+
 def _build(name: str, vol):
     """A runner for ``ours`` or a baseline, with its set-up time and resident-memory growth."""
     before = _rss()
@@ -184,15 +196,21 @@ def _render_times(res: int, spp: int, n: int, rounds: int) -> dict:
         dr.sync_thread()
         out[f"{label}_first_s"] = time.perf_counter() - start
     times: dict = {"iso_path": [], "path_mesh": []}
+    images: dict = {}
     for k in range(rounds):
         for label, scene in (("iso_path", ours), ("path_mesh", theirs)):
             start = time.perf_counter()
-            dr.eval(mi.render(scene, seed=k + 1))
+            images[label] = mi.render(scene, seed=k + 1)
+            dr.eval(images[label])
             dr.sync_thread()
             times[label].append(time.perf_counter() - start)
     out["iso_path_s"] = statistics.median(times["iso_path"])
     out["path_mesh_s"] = statistics.median(times["path_mesh"])
     out["ratio"] = out["iso_path_s"] / out["path_mesh_s"]
+    # The two renders must show the same picture for the ratio to compare like with like.
+    mean = {label: float(np.mean(np.array(img))) for label, img in images.items()}
+    out["mean_radiance"] = mean
+    out["mean_radiance_difference"] = abs(mean["iso_path"] - mean["path_mesh"]) / max(mean["path_mesh"], 1e-12)
     return out
 
 
@@ -258,11 +276,14 @@ def run_perf(out=None, quick: bool = False, sizes=None, rounds: int | None = Non
         surf = built["ours"].surf
         first = surf.intersect(o, d)
         sec = secondary_rays(vol, o, d, first.t, first.normal, o.shape[0], rng)
-        rates = {}
+        rates, hit_fraction, agreement = {}, {}, {}
         for family, ray_set in (("primary", (o, d, lo, hi)), ("secondary", sec)):
             args = {name: r.prepare(vol, *ray_set) for name, r in built.items()}
             medians = _round_robin(built, args, rounds)
             rates[family] = {name: ray_set[0].shape[0] / s / 1e6 for name, s in medians.items()}
+            hit_t = _hit_t(built, args)
+            hit_fraction[family] = {name: float(np.isfinite(v).mean()) for name, v in hit_t.items()}
+            agreement[family] = _agreement(hit_t)
             bar.step(f"{vol.name}: {family} rays")
             if family == "primary":
                 primary_args = args
@@ -277,6 +298,8 @@ def run_perf(out=None, quick: bool = False, sizes=None, rounds: int | None = Non
             "ratios": {fam: {"vs_mesh": r["ours"] / r["mesh"], "vs_sdfgrid": r["ours"] / r["sdfgrid"]}
                        for fam, r in rates.items()},
             "primary_hit_fraction": float(np.isfinite(first.t).mean()),
+            "hit_fraction": hit_fraction,
+            "hit_agreement": agreement,
             "setup_s": {name: r.setup_s for name, r in built.items()},
             "memory_bytes": {name: int(r.memory_bytes) for name, r in built.items()},
             "bits_per_cell": 8.0 * built["ours"].memory_bytes / cells,
