@@ -10,7 +10,7 @@ pytest.importorskip("mitsuba_trilinear")
 
 from mitsuba_trilinear.cache import SharedCache  # noqa: E402
 from mitsuba_trilinear.data import scans as datasets  # noqa: E402
-from mitsuba_trilinear.cli.info import suggest_iso_values  # noqa: E402
+from mitsuba_trilinear.analysis.summary import suggest_iso_values  # noqa: E402
 
 
 def _load_or_skip(name: str):

@@ -1,4 +1,4 @@
-"""Volume summaries and iso suggestions (mitsuba_trilinear.cli.info, ``mitsuba-trilinear info``)."""
+"""Volume summaries and iso suggestions (mitsuba_trilinear.analysis.summary, ``mitsuba-trilinear info``)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 import mitsuba_trilinear as mt
 from mitsuba_trilinear import cli
-from mitsuba_trilinear.cli.info import describe, suggest_iso_values
+from mitsuba_trilinear.analysis.summary import describe, suggest_iso_values
 
 
 def test_otsu_thresholds_separate_the_modes(rng):
@@ -77,7 +77,7 @@ def test_info_shows_oblique_axes_and_recorded_placement(capsys):
     path = Path(nib.__file__).parent / "tests" / "data" / "example4d.nii.gz"
     if not path.is_file():
         pytest.skip("this nibabel wheel ships no test data")
-    from mitsuba_trilinear.cli.info import describe, format_description
+    from mitsuba_trilinear.analysis.summary import describe, format_description
 
     text = format_description(describe(mt.load_volume(path, volume=0)))
     assert "axes        oblique: x, y, z along (-1, " in text

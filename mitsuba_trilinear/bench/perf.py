@@ -40,8 +40,8 @@ import numpy as np
 from . import baselines as _baselines
 from . import rays as _rays
 from . import volumes as _volumes
-from .run import (BaselineRunner, BenchError, Config, MethodRunner, _clean, _json_default, _sync, machine_info,
-                  progress_display)
+from .common import BenchError, json_bytes, machine_info, progress_display, sync
+from .run import BaselineRunner, Config, MethodRunner
 
 #: Samples per axis of the blob volumes (full run, --quick).
 SIZES = (64, 128, 256, 512)
@@ -113,11 +113,11 @@ def _round_robin(runners: dict, args: dict, rounds: int) -> dict:
     """Median seconds per call of each runner on its prepared rays, interleaved."""
     times: dict = {name: [] for name in runners}
     for name, runner in runners.items():  # untimed warm-up (compiles / records)
-        _sync(runner.trace(args[name])[1])
+        sync(runner.trace(args[name])[1])
     for _ in range(rounds):
         for name, runner in runners.items():
             start = time.perf_counter()
-            _sync(runner.trace(args[name])[1])
+            sync(runner.trace(args[name])[1])
             times[name].append(time.perf_counter() - start)
     return {name: statistics.median(v) for name, v in times.items()}
 
@@ -154,13 +154,13 @@ def _iso_change(vol, surf, ours_args, mesh_args, iso_pair, rounds: int) -> dict:
         start = time.perf_counter()
         surf.set_iso(iso)
         hit = surf.intersect_kernel(*ours_args, frozen=True)
-        _sync((hit.t, hit.cell, hit.local))
+        sync((hit.t, hit.cell, hit.local))
         ours.append(time.perf_counter() - start)
         changed = _volumes.BenchVolume(vol.name, vol.values, vol.spacing, vol.offset, iso, vol.description)
         start = time.perf_counter()
         base = _baselines.mesh(changed)
         pi = base.scene.ray_intersect_preliminary(mesh_args[0])
-        _sync((pi.t, pi.prim_index, pi.prim_uv))
+        sync((pi.t, pi.prim_index, pi.prim_uv))
         mesh.append(time.perf_counter() - start)
         del base
     surf.set_iso(iso_pair[0])
@@ -220,7 +220,8 @@ _COMPILE_SCRIPT = textwrap.dedent("""
     import mitsuba_trilinear as mt
     from mitsuba_trilinear.bench.perf import blob_volume
     from mitsuba_trilinear.bench import rays
-    from mitsuba_trilinear.bench.run import MethodRunner, Config, _sync
+    from mitsuba_trilinear.bench.common import sync
+    from mitsuba_trilinear.bench.run import MethodRunner, Config
     vol = blob_volume(int(sys.argv[1]))
     o, d, lo, hi = rays.camera(vol, 256 * 256, np.random.default_rng(0))
     runner = MethodRunner(Config("interval", {}, "method"), vol, frozen=True)
@@ -228,7 +229,7 @@ _COMPILE_SCRIPT = textwrap.dedent("""
     times = []
     for _ in range(4):
         start = time.perf_counter()
-        _sync(runner.trace(args)[1])
+        sync(runner.trace(args)[1])
         times.append(time.perf_counter() - start)
     print(json.dumps({"first_s": times[0], "replay_s": sorted(times[1:])[1]}))
 """)
@@ -353,8 +354,7 @@ def write_perf(out: Path, results: dict) -> list[Path]:
     from ..io.atomic import atomic_write_bytes
 
     out.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(_clean(results), indent=1, default=_json_default, allow_nan=False)
-    atomic_write_bytes(out / "perf.json", (text + "\n").encode())
+    atomic_write_bytes(out / "perf.json", json_bytes(results))
     atomic_write_bytes(out / "perf.md", perf_markdown(results).encode())
     return [out / "perf.json", out / "perf.md"]
 

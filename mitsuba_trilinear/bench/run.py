@@ -21,11 +21,8 @@ Outputs in ``out``: ``results.json``, ``results.md``,
 
 from __future__ import annotations
 
-import datetime as _dt
-import json
 import math
 import os
-import platform
 import statistics
 import time
 import zlib
@@ -36,9 +33,9 @@ from typing import Sequence
 import numpy as np
 
 from ..grid.reference import iso32, near_tangent, reference_crossings
-from ..progress import Progress
 from . import baselines as _baselines
 from . import metrics, rays, volumes
+from .common import BenchError, json_bytes, machine_info, progress_display, sync
 
 #: Parameter swept per method: (option name, full sweep, quick sweep).
 SWEEPS = {
@@ -60,8 +57,7 @@ RECORD_KEYS = ("method", "params", "family", "volume", "mrays_per_s", "fn", "fp"
                "p99_dt", "max_dt", "setup_s", "memory_bytes")
 
 
-class BenchError(ValueError):
-    """Bad harness arguments (unknown names, malformed method specs)."""
+
 
 
 # ---------------------------------------------------------------------------
@@ -166,13 +162,6 @@ def configs(methods: Sequence[str] | None = None, baselines: Sequence[str] | Non
 # ---------------------------------------------------------------------------
 
 
-def _sync(values) -> None:
-    import drjit as dr
-
-    dr.eval(*values)
-    dr.sync_thread()
-
-
 class MethodRunner:
     """One of our methods on one volume. ``frozen``: time replays of the recorded
     kernel (``bench --perf``) instead of traced calls (the accuracy bench)."""
@@ -236,58 +225,8 @@ class BaselineRunner:
 
 
 # ---------------------------------------------------------------------------
-# machine
-# ---------------------------------------------------------------------------
-
-
-def machine_info() -> dict:
-    import drjit as dr
-    import mitsuba as mi
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    versions = {"python": platform.python_version(), "mitsuba": mi.__version__, "drjit": dr.__version__,
-                "numpy": np.__version__}
-    for name in ("skimage", "matplotlib"):
-        try:
-            versions[name] = __import__(name).__version__
-        except ImportError:
-            versions[name] = None
-    from .. import __version__
-
-    versions["mitsuba_trilinear"] = __version__
-    info = {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "usable_cores": usable,
-        "platform": platform.platform(),
-        "variant": mi.variant(),
-        "versions": versions,
-        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-    }
-    info["drjit_threads"] = int(dr.thread_count())
-    return info
-
-
-# ---------------------------------------------------------------------------
 # the run
 # ---------------------------------------------------------------------------
-
-
-def progress_display(total: int, enabled: bool, stream=None) -> Progress:
-    """The benchmarks' progress: a bar on a terminal, else one plain line per step (a log)."""
-    return Progress("bench", "steps", total, stream=stream, show=None if enabled else False, lines=True)
 
 
 def _seed(seed: int, *names: str) -> int:
@@ -297,7 +236,7 @@ def _seed(seed: int, *names: str) -> int:
 def _timed(runner, args, coherent) -> float:
     start = time.perf_counter()
     _, values = runner.trace(args, coherent)
-    _sync(values)
+    sync(values)
     return time.perf_counter() - start
 
 
@@ -391,7 +330,7 @@ def run(
             for cfg, runner in runners:
                 args = prepared[cfg.kind]
                 res, values = runner.trace(args, coherent)  # warm-up: compiles, and is scored
-                _sync(values)
+                sync(values)
                 shift = args[1] if cfg.kind == "baseline" else None
                 acc = metrics.evaluate(runner.hit_t(res, shift), ref, values32, iso, tangency)
                 scored.append(acc)
@@ -488,32 +427,12 @@ def _require_matplotlib():
         raise BenchError("the charts need matplotlib: pip install \"mitsuba-trilinear[bench]\"") from None
 
 
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def _clean(o):
-    """NaN/inf -> None, recursively (JSON has neither)."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    return o
-
-
 def write_outputs(out: Path, results: dict, charts: bool = True) -> list[Path]:
     from ..io.atomic import atomic_write, atomic_write_bytes
 
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    text = json.dumps(_clean(results), indent=1, default=_json_default, allow_nan=False)
-    atomic_write_bytes(out / "results.json", (text + "\n").encode())
+    atomic_write_bytes(out / "results.json", json_bytes(results))
     written.append(out / "results.json")
     atomic_write_bytes(out / "results.md", markdown(results).encode())
     written.append(out / "results.md")

@@ -14,7 +14,6 @@ speed, and of the cost of changing the iso value.
 
 from __future__ import annotations
 
-import json
 import statistics
 import time
 from pathlib import Path
@@ -29,7 +28,7 @@ from ..tet.marching import marching_tetrahedra
 from ..tet.reference import reference_first_hits
 from ..tet.isosurface import TetIsosurface, triangle_scene
 from .baselines import Baseline
-from .run import _clean, _json_default, machine_info, progress_display
+from .common import json_bytes, machine_info, progress_display
 
 
 def tet_cases(quick: bool, seed: int = 0) -> list[tuple[str, object, float, str]]:
@@ -155,7 +154,7 @@ def run_tet(out=None, quick: bool = False, rounds: int | None = None, seed: int 
         out.mkdir(parents=True, exist_ok=True)
         from ..io.atomic import atomic_write_bytes
 
-        atomic_write_bytes(out / "tet.json", json.dumps(_clean(results), indent=1, default=_json_default).encode())
+        atomic_write_bytes(out / "tet.json", json_bytes(results))
         atomic_write_bytes(out / "tet.md", tet_markdown(results).encode())
     return results
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..bench import perf, tet
 from ..bench import run as bench_run
+from ..bench.common import BenchError
 from ..plugins import register
 from .common import CliError, check_counts, output_folder, say
 
@@ -88,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
             baselines=baselines, n_rays=args.rays, n_camera=args.camera_rays, rounds=args.rounds,
             seed=args.seed,
         )
-    except bench_run.BenchError as exc:
+    except BenchError as exc:
         raise CliError(str(exc)) from None
     for note in results["notes"]:
         say("note", note)
@@ -103,7 +104,7 @@ def _perf(args: argparse.Namespace, out: Path) -> int:
     try:
         results = perf.run_perf(out, quick=args.quick, sizes=args.sizes, rounds=args.rounds, ct=not args.no_ct,
                                 render=not args.no_render, seed=args.seed)
-    except bench_run.BenchError as exc:
+    except BenchError as exc:
         raise CliError(str(exc)) from None
     for note in results["notes"]:
         say("note", note)

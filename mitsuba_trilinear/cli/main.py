@@ -1,7 +1,7 @@
 """The ``mitsuba-trilinear`` command: the parser, :func:`main`, and how failures become one line.
 
 Each command lives in its own module (:mod:`.render`, :mod:`.demo`, :mod:`.bench`,
-:mod:`.volume_info`), which adds its options and runs it.
+:mod:`.info`), which adds its options and runs it.
 
 ``mitsuba-trilinear render SCENE.xml -o OUT.exr [--spp N] [-D name=value ...] [--iso [NAME=]VALUE ...] [--res W[xH]] [--aovs depth,position,normal,cell] [--allow-empty] [--keep-partial] [--quiet] [--seed S] [--exposure EV] [--variant V]``
     Render a Mitsuba XML scene (with ``trilinear`` / ``tetrahedral`` shapes) to OUT.exr (float32
@@ -53,7 +53,7 @@ import traceback
 import warnings
 from typing import Iterator, Sequence
 
-from . import bench, demo, render, volume_info
+from . import bench, demo, info, render
 from .common import INTERRUPTED, PROG, CliError, say
 
 _SOURCE_TAG = re.compile(r"\[[A-Za-z0-9_]+\.(?:cpp|h|py):\d+\] ")
@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for command in (render, demo, volume_info, bench):
+    for command in (render, demo, info, bench):
         command.add_parser(sub)
     for subparser in sub.choices.values():  # --debug also after the command
         subparser.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)

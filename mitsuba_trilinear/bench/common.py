@@ -1,0 +1,95 @@
+"""What the three benchmarks share: their error type, device synchronisation for timing,
+the machine description every figure carries, progress, and JSON output."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import platform
+
+import numpy as np
+
+from .._version import __version__
+from ..progress import Progress
+
+
+class BenchError(ValueError):
+    """Bad harness arguments (unknown names, malformed method specs)."""
+
+
+def sync(values) -> None:
+    """Evaluate drjit ``values`` and wait for the kernels (``dr.eval`` returns before LLVM kernels finish)."""
+    import drjit as dr
+
+    dr.eval(*values)
+    dr.sync_thread()
+
+
+def machine_info() -> dict:
+    """CPU, cores, variant, versions and date: named with every figure."""
+    import drjit as dr
+    import mitsuba as mi
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count()
+    versions = {"python": platform.python_version(), "mitsuba": mi.__version__, "drjit": dr.__version__,
+                "numpy": np.__version__}
+    for name in ("skimage", "matplotlib"):
+        try:
+            versions[name] = __import__(name).__version__
+        except ImportError:
+            versions[name] = None
+    versions["mitsuba_trilinear"] = __version__
+    info = {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "usable_cores": usable,
+        "platform": platform.platform(),
+        "variant": mi.variant(),
+        "versions": versions,
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    info["drjit_threads"] = int(dr.thread_count())
+    return info
+
+
+def progress_display(total: int, enabled: bool, stream=None) -> Progress:
+    """The benchmarks' progress: a bar on a terminal, else one plain line per step (a log)."""
+    return Progress("bench", "steps", total, stream=stream, show=None if enabled else False, lines=True)
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _clean(o):
+    """NaN/inf -> None, recursively (JSON has neither)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    return o
+
+
+def json_bytes(results: dict) -> bytes:
+    """``results`` as JSON text (NaN and inf as null, numpy values as numbers), newline-terminated."""
+    return (json.dumps(_clean(results), indent=1, default=_json_default, allow_nan=False) + "\n").encode()
