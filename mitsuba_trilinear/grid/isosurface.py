@@ -19,6 +19,7 @@ from ..checks import as_int
 from ..hits import Hits, validated_normals, validated_rays
 from .samples import shared_samples
 from ..volume import Volume, as_volume, validate_iso, warn_if_empty
+from ..frozen import frozen_kernel
 
 #: Macrocell (brick) side in cells for empty-space skipping.
 DEFAULT_MACROCELL = 4
@@ -235,12 +236,12 @@ def _clipped_hits(grid, clip, o, d, tmin, tmax, active, solver, any_hit):
 
 
 # ``cuts`` (which cut regions exist) is passed apart from ``clip`` so that it keys the recordings.
-@dr.freeze(limit=16, warn_after=_NO_WARNING)
+@frozen_kernel(limit=16, warn_after=_NO_WARNING)
 def _frozen_hits(grid, clip, cuts, o, d, tmin, tmax, active, solver, any_hit):
     return _clipped_hits(grid, clip, o, d, tmin, tmax, active, solver, any_hit)
 
 
-@dr.freeze(limit=16, warn_after=_NO_WARNING)
+@frozen_kernel(limit=16, warn_after=_NO_WARNING)
 def _frozen_hits_and_normals(grid, clip, cuts, o, d, tmin, tmax, normal_matrix, solver, normals):
     hit = _clipped_hits(grid, clip, o, d, tmin, tmax, mi.Bool(True), solver, False)
     valid = hit.is_valid()

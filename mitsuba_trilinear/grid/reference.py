@@ -79,15 +79,20 @@ def _corners(v: np.ndarray, cell: np.ndarray):
     return [[[v[k + dk, j + dj, i + di] for di in (0, 1)] for dj in (0, 1)] for dk in (0, 1)]
 
 
-def trilinear(values, g, cell=None) -> np.ndarray:
-    """Trilinear interpolant (float64) at grid points ``g`` (N, 3), in ``cell`` (default: containing cell)."""
+def _cell_and_local(values, g, cell=None):
+    """The corner values of the cell holding each grid point ``g`` (N, 3) (or of ``cell``) and
+    the point's local coordinates ``ux, uy, uz`` in that cell, in float64."""
     v = np.asarray(values, dtype=np.float64)
     g = np.asarray(g, dtype=np.float64)
     if cell is None:
         cell = cell_of_points(v.shape, g)
     u = g - cell
-    c = _corners(v, cell)
-    ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
+    return _corners(v, cell), u[:, 0], u[:, 1], u[:, 2]
+
+
+def trilinear(values, g, cell=None) -> np.ndarray:
+    """Trilinear interpolant (float64) at grid points ``g`` (N, 3), in ``cell`` (default: containing cell)."""
+    c, ux, uy, uz = _cell_and_local(values, g, cell)
     e = [[c[dk][dj][0] + (c[dk][dj][1] - c[dk][dj][0]) * ux for dj in (0, 1)] for dk in (0, 1)]
     q = [e[dk][0] + (e[dk][1] - e[dk][0]) * uy for dk in (0, 1)]
     return q[0] + (q[1] - q[0]) * uz
@@ -99,13 +104,7 @@ def trilinear_gradient(values, g, cell=None, spacing=(1, 1, 1)) -> np.ndarray:
     ``spacing`` converts d/d(grid) into d/d(world). With the default spacing the
     result is the gradient in grid (cell) units.
     """
-    v = np.asarray(values, dtype=np.float64)
-    g = np.asarray(g, dtype=np.float64)
-    if cell is None:
-        cell = cell_of_points(v.shape, g)
-    u = g - cell
-    c = _corners(v, cell)
-    ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
+    c, ux, uy, uz = _cell_and_local(values, g, cell)
     wx = (1 - ux, ux)
     wy = (1 - uy, uy)
     wz = (1 - uz, uz)

@@ -16,6 +16,7 @@ from .. import clipping
 from ..hits import Hits, validated_normals, validated_rays
 from .mesh import TetMesh, tet_mesh
 from ..volume import validate_iso, warn_if_empty
+from ..frozen import frozen_kernel
 
 
 def as_tet_mesh(mesh) -> TetMesh:
@@ -219,7 +220,7 @@ def _clipped_hits(data, clip, o, d, tmin, tmax, active, any_hit):
 # isosurface owns a recording. The boundary's Embree scene is an input that
 # drjit traverses; a new iso value (a new scene) records anew (drjit 1.5), as a
 # new number of rays does, so re-recording is not warned about.
-@dr.freeze(limit=16, warn_after=2**31 - 1)
+@frozen_kernel(limit=16, warn_after=2**31 - 1)
 def _frozen_hits(data, clip, cuts, o, d, tmin, tmax, active, any_hit):
     return _clipped_hits(data, clip, o, d, tmin, tmax, active, any_hit)
 

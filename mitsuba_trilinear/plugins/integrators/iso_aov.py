@@ -91,8 +91,8 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
 
     def __init__(self, props: mi.Properties):
         super().__init__(props)
-        common.check_variant("iso_aov")
-        read = common.PropertyReader("iso_aov", props)
+        common.check_variant(self.PLUGIN)
+        read = common.PropertyReader(self.PLUGIN, props)
         self.aovs = parse_aovs(read.string("aovs", ""), "iso_aov parameter 'aovs'")
         self.integrators: list[tuple[str, mi.SamplingIntegrator]] = []
         for name, obj in props.objects():

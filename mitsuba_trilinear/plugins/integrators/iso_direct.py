@@ -62,8 +62,8 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
 
     def __init__(self, props: mi.Properties):
         super().__init__(props)
-        common.check_variant("iso_direct")
-        read = common.PropertyReader("iso_direct", props)
+        common.check_variant(self.PLUGIN)
+        read = common.PropertyReader(self.PLUGIN, props)
         if read.has("shading_samples") and (read.has("emitter_samples") or read.has("bsdf_samples")):
             raise ValueError(
                 "iso_direct: 'shading_samples' cannot be combined with "

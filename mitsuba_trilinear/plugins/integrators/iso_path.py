@@ -63,8 +63,8 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
 
     def __init__(self, props: mi.Properties):
         super().__init__(props)
-        common.check_variant("iso_path")
-        read = common.PropertyReader("iso_path", props)
+        common.check_variant(self.PLUGIN)
+        read = common.PropertyReader(self.PLUGIN, props)
         max_depth = read.int("max_depth", -1, minimum=-1)
         self.max_depth = _UNBOUNDED if max_depth == -1 else max_depth
         self.rr_depth = read.int("rr_depth", 5, minimum=1)
