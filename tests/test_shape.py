@@ -227,3 +227,27 @@ def test_xml_loader_options_raw_and_npz(tmp_path):
     with pytest.raises(Exception, match="key: loader options need 'filename'"):
         mt.load_dict({"type": "scene", "s": {"type": "trilinear", "data": mi.TensorXf(vol.values), "iso": 0.4,
                                              "key": "density"}})
+
+
+def test_shapes_with_equal_bsdfs_are_not_merged_away(mt, tmp_path):
+    """Mitsuba's scene optimisation merges meshes of equal BSDFs into one plain mesh; the
+    isosurface shapes (stand-in meshes to it) must survive it, from dicts, XML and plain Mitsuba."""
+    vol = mt.data.blobs("cube", 12)
+
+    def shapes(data):
+        return {"type": "scene",
+                "a": {"type": "trilinear", "data": data, "iso": 0.3, "bsdf": {"type": "diffuse"}},
+                "b": {"type": "trilinear", "data": data, "iso": 0.5, "bsdf": {"type": "diffuse"}},
+                "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"}}}
+
+    def ids(scene):
+        return sorted(s.shape_id for s in mt.iso_shapes(scene))
+
+    assert ids(mt.load_dict(shapes(vol.values))) == ["a", "b"]
+    assert ids(mi.load_dict(shapes(mi.TensorXf(vol.values.astype(np.float32))))) == ["a", "b"]
+    np.save(tmp_path / "blobs.npy", vol.values)
+    xml = "".join(f'<shape type="trilinear" id="{name}"><string name="filename" value="blobs.npy"/>'
+                  f'<float name="iso" value="{iso}"/><bsdf type="diffuse"/></shape>'
+                  for name, iso in (("a", 0.3), ("b", 0.5)))
+    (tmp_path / "two.xml").write_text(f'<scene version="3.0.0">{xml}</scene>')
+    assert ids(mt.load_file(tmp_path / "two.xml")) == ["a", "b"]

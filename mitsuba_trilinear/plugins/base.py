@@ -72,6 +72,9 @@ class IsosurfaceShape(mi.Mesh):
         ``kernel_to_object``: 4x4 map from its kernel coordinates to object space;
         ``clip``: cut regions of :func:`clip_props`."""
         super().__init__(self.KIND, 8, 1, props)
+        # Mitsuba's scene optimisation merges meshes of equal BSDFs into one plain mesh, which
+        # would replace this shape (and hide the isosurface); meshes with attributes are kept.
+        self.add_attribute("face_isosurface", 1, [1.0])
         self.isosurface = isosurface
         self.shape_id = shape_id
         self.inside = inside
