@@ -40,6 +40,7 @@ import numpy as np
 from . import baselines as _baselines
 from . import rays as _rays
 from . import volumes as _volumes
+from ..checks import as_int
 from .common import BenchError, json_bytes, machine_info, progress_display, sync
 from .run import BaselineRunner, Config, MethodRunner
 
@@ -256,12 +257,11 @@ def run_perf(out=None, quick: bool = False, sizes=None, rounds: int | None = Non
 
     notes: list[str] = []
     sizes = tuple(sizes) if sizes is not None else (QUICK_SIZES if quick else SIZES)
-    for n in sizes:
-        if int(n) != n or n < 3:
-            raise BenchError(f"sizes: expected integers >= 3, got {n!r}")
-    rounds = int(rounds) if rounds is not None else ROUNDS[bool(quick)]
-    if rounds < 1:
-        raise BenchError(f"rounds: expected a positive number, got {rounds}")
+    try:
+        sizes = tuple(as_int(n, "sizes", minimum=3) for n in sizes)
+        rounds = as_int(rounds, "rounds", minimum=1) if rounds is not None else ROUNDS[bool(quick)]
+    except ValueError as exc:
+        raise BenchError(str(exc)) from None
     side = CAMERA_SIDE[bool(quick)]
     vols = perf_volumes(sizes, ct, notes)
     bar = progress_display(len(vols) * 4 + (1 if render else 0) + 1, progress, stream)
