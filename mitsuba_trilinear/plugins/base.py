@@ -17,6 +17,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .. import clipping
 from ..hits import NORMALS
 from ..volume import validate_iso
 
@@ -57,33 +58,74 @@ def clip_props(props: mi.Properties, describe: str) -> dict | None:
     return {"plane": plane, "box": box}
 
 
+#: Flags of the shapes' own scene parameters (differentiating them is not supported yet).
+_FLAGS = mi.ParamFlags.NonDifferentiable
+
+#: Cut-region parameters, in object space; NaN in all three components means "no cut".
+CLIP_PARAMS = ("clip_point", "clip_normal", "clip_min", "clip_max")
+
+
+def transform_matrix(value, describe: str) -> np.ndarray:
+    """The 4x4 float64 matrix of a ``to_world`` transform (scalar or a single JIT one);
+    ``ValueError`` unless it is finite, affine and invertible in float32."""
+    m = np.array(value.matrix, dtype=np.float64)
+    if m.shape == (4, 4, 1):
+        m = m[..., 0]
+    if m.shape != (4, 4):
+        raise ValueError(f"{describe}: expected one 4x4 transform, got matrix shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"{describe}: the matrix has non-finite entries")
+    if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError(f"{describe}: expected an affine transform (last row 0, 0, 0, 1), got {m[3].tolist()}")
+    # An inverse with no correct float32 digit is as good as none (rays are mapped by it).
+    if np.linalg.cond(m[:3, :3]) * np.finfo(np.float32).eps >= 1.0:
+        raise ValueError(f"{describe}: the transform is not invertible (singular linear part)")
+    return m
+
+
+def _vector3(value) -> np.ndarray:
+    arr = np.array(value, dtype=np.float64)
+    return arr.reshape(3) if arr.size == 3 else arr
+
+
 class IsosurfaceShape(mi.Mesh):
     """Base of the ``trilinear`` and ``tetrahedral`` shapes: the stand-in mesh, the
-    iso value, the side that is inside, the cut regions, and the interaction of a hit."""
+    iso value, the side that is inside, the cut regions, the placement, the scene
+    parameters, and the interaction of a hit.
+
+    Subclasses define :meth:`_move` (apply a ``to_world``) and, for their own
+    parameters (``OWN_PARAMS``), :meth:`_own_value` and :meth:`_stage_own`.
+    """
 
     IS_ISOSURFACE = True  # how iso_shapes() recognises the package's shapes
     KIND = "isosurface"  # the plugin name, for messages
+    OWN_PARAMS: tuple[str, ...] = ()  # scene parameters besides iso, to_world and the cuts
 
-    def __init__(self, props: mi.Properties, corners: np.ndarray, isosurface, shape_id: str, inside: str,
-                 kernel_to_object: np.ndarray, clip: dict | None = None) -> None:
-        """``corners``: (8, 3) world positions of the bounding-box corners; ``isosurface``:
-        the :class:`~mitsuba_trilinear.grid.isosurface.Isosurface` or
+    def __init__(self, props: mi.Properties, isosurface, shape_id: str, inside: str,
+                 kernel_to_object: np.ndarray, to_world: np.ndarray, clip: dict | None = None) -> None:
+        """``isosurface``: the :class:`~mitsuba_trilinear.grid.isosurface.Isosurface` or
         :class:`~mitsuba_trilinear.tet.isosurface.TetIsosurface` it intersects;
         ``kernel_to_object``: 4x4 map from its kernel coordinates to object space;
+        ``to_world``: 4x4 object -> world (see :func:`transform_matrix`);
         ``clip``: cut regions of :func:`clip_props`."""
         super().__init__(self.KIND, 8, 1, props)
         # Mitsuba's scene optimisation merges meshes of equal BSDFs into one plain mesh, which
         # would replace this shape (and hide the isosurface); meshes with attributes are kept.
         self.add_attribute("face_isosurface", 1, [1.0])
+        # While True, traverse() and parameters_changed() are the stand-in mesh's own
+        # (its buffers are written through them); the scene never sees those buffers.
+        self._mesh_buffers = False
+        # The objects traverse() offers, kept: params.update() writes into them.
+        self._params: dict[str, object] = {}
         self.isosurface = isosurface
         self.shape_id = shape_id
         self.inside = inside
         self._orientation = -1.0 if inside == "above" else 1.0  # normal = orientation * grad f
         self._kernel_to_object = kernel_to_object
-        params = mi.traverse(self)
-        params["vertex_positions"] = mi.Float(np.asarray(corners, dtype=np.float32).ravel())
-        params["faces"] = mi.UInt32([0, 0, 0])
-        params.update()
+        self._to_world_matrix = to_world
+        self._clip: dict = {"plane": None, "box": None}
+        self._write_faces()
+        self._move(to_world)
         if clip is not None:
             try:
                 self.set_clip(**clip)
@@ -101,11 +143,152 @@ class IsosurfaceShape(mi.Mesh):
     def set_iso(self, iso: float) -> None:
         """Change the iso value; the next render of the scene shows it."""
         self.isosurface.set_iso(validate_iso(iso, f"{self.describe()} parameter 'iso'"))
+        self._publish(("iso",))
 
     def set_clip(self, plane: tuple | None = None, box: tuple | None = None) -> None:
         """Cut regions in object space (see ``clip_point`` / ``clip_min``); ``None`` removes;
         the next render shows them."""
         self.isosurface.set_clip(plane, box, kernel_to_space=self._kernel_to_object)
+        self._clip = {"plane": plane, "box": box}
+        self._publish(CLIP_PARAMS)
+
+    @property
+    def to_world(self) -> np.ndarray:
+        """4x4 object -> world matrix in effect (float64, a copy)."""
+        return self._to_world_matrix.copy()
+
+    # -- stand-in mesh -----------------------------------------------------
+    def _mesh_params(self) -> mi.SceneParameters:
+        self._mesh_buffers = True
+        try:
+            return mi.traverse(self)
+        finally:
+            self._mesh_buffers = False
+
+    def _update_mesh(self, params: mi.SceneParameters) -> None:
+        self._mesh_buffers = True
+        try:
+            params.update()  # recomputes the mesh's bbox; the scene rebuilds its own on its update
+        finally:
+            self._mesh_buffers = False
+
+    def _write_faces(self) -> None:
+        params = self._mesh_params()
+        params["faces"] = mi.UInt32([0, 0, 0])  # degenerate: Embree never hits it
+        self._update_mesh(params)
+
+    def _write_corners(self, corners: np.ndarray) -> None:
+        """Place the stand-in's 8 vertices at ``corners`` ((8, 3) world positions)."""
+        params = self._mesh_params()
+        params["vertex_positions"] = mi.Float(np.asarray(corners, dtype=np.float32).ravel())
+        self._update_mesh(params)
+
+    def _move(self, to_world: np.ndarray) -> None:
+        """Apply ``to_world`` (4x4 float64): kernel transforms and stand-in corners."""
+        raise NotImplementedError
+
+    # -- scene parameters (mi.traverse / params.update) ----------------------
+    def _param_names(self) -> tuple[str, ...]:
+        return ("iso",) + self.OWN_PARAMS + ("to_world",) + CLIP_PARAMS
+
+    def _value(self, name: str):
+        """A new Mitsuba value of parameter ``name`` as in effect."""
+        if name == "iso":
+            return mi.Float(self.iso)
+        if name == "to_world":
+            return mi.Transform4f(self._to_world_matrix.astype(np.float32))
+        if name in CLIP_PARAMS:
+            pair = self._clip["plane" if name in ("clip_point", "clip_normal") else "box"]
+            if pair is None:
+                return mi.Point3f(dr.nan) if name != "clip_normal" else mi.Vector3f(dr.nan)
+            v = [float(x) for x in pair[0 if name in ("clip_point", "clip_min") else 1]]
+            return mi.Vector3f(*v) if name == "clip_normal" else mi.Point3f(*v)
+        return self._own_value(name)
+
+    def _own_value(self, name: str):
+        raise KeyError(name)
+
+    def _publish(self, names) -> None:
+        """Make the offered parameter objects (if any yet) show the state in effect."""
+        for name in names:
+            if name in self._params:
+                mi.set_property(self._params[name], self._value(name))
+
+    def traverse(self, cb) -> None:
+        if self._mesh_buffers:
+            super().traverse(cb)
+            return
+        for name in self._param_names():
+            if name not in self._params:  # made on first use (``data`` is a copy of the samples)
+                self._params[name] = self._value(name)
+            cb.put(name, self._params[name], _FLAGS)
+        if self.bsdf() is not None:
+            cb.put("bsdf", self.bsdf(), mi.ParamFlags.Differentiable)
+
+    def parameters_changed(self, keys: list[str] = []) -> None:
+        if self._mesh_buffers:
+            super().parameters_changed(keys)
+            return
+        changed = [name for name in self._param_names() if name in keys and name in self._params]
+        if not changed:
+            return
+        try:
+            staged = self._stage({name: self._params[name] for name in changed})
+        except ValueError:
+            self._publish(changed)  # nothing was applied: the objects show the previous state again
+            raise
+        self._commit(staged)
+
+    def _bad(self, names: str, message: str) -> ValueError:
+        return ValueError(f"{self.describe()} parameter {names}: {message}")
+
+    def _stage(self, new: dict) -> dict:
+        """Validated changes, built but not applied (``ValueError`` naming the parameter)."""
+        staged: dict = {}
+        if "iso" in new:
+            value = new["iso"]
+            if dr.width(value) != 1:
+                raise self._bad("'iso'", f"expected one value, got {dr.width(value)}")
+            staged["iso"] = validate_iso(float(np.array(value).ravel()[0]), f"{self.describe()} parameter 'iso'")
+        if "to_world" in new:
+            staged["to_world"] = transform_matrix(new["to_world"], f"{self.describe()} parameter 'to_world'")
+        if any(name in new for name in CLIP_PARAMS):
+            staged["clip"] = self._stage_clip()
+        self._stage_own(new, staged)
+        return staged
+
+    def _stage_clip(self) -> dict:
+        clip = {}
+        for kind, (a, b) in (("plane", ("clip_point", "clip_normal")), ("box", ("clip_min", "clip_max"))):
+            va, vb = (_vector3(self._params[n]) for n in (a, b))
+            off_a, off_b = (bool(np.all(np.isnan(v))) for v in (va, vb))
+            if off_a != off_b:
+                raise self._bad(f"'{a}', '{b}'", "go together: both NaN (no cut) or neither")
+            clip[kind] = None if off_a else (va, vb)
+        try:  # validates (kernel_to_object does not depend on to_world)
+            clip["data"] = self._cut_regions(clip["plane"], clip["box"])
+        except ValueError as exc:
+            raise self._bad(", ".join(f"'{n}'" for n in CLIP_PARAMS), str(exc)) from None
+        return clip
+
+    def _cut_regions(self, plane, box) -> clipping.ClipData:
+        return clipping.cut_regions(plane, box, self._kernel_to_object)
+
+    def _stage_own(self, new: dict, staged: dict) -> None:
+        """Validate (and build) the changes of ``OWN_PARAMS`` into ``staged``."""
+
+    def _commit(self, staged: dict) -> None:
+        """Apply validated changes; a subclass applies its own first (e.g. a new isosurface)."""
+        if "isosurface" in staged:  # built with the staged iso value and cuts
+            self.isosurface = staged["isosurface"]
+        elif "iso" in staged and staged["iso"] != self.iso:
+            self.isosurface.set_iso(staged["iso"])
+        if "clip" in staged:
+            self.isosurface.clip = staged["clip"]["data"]
+            self._clip = {"plane": staged["clip"]["plane"], "box": staged["clip"]["box"]}
+        if "to_world" in staged and not np.array_equal(staged["to_world"], self._to_world_matrix):
+            self._to_world_matrix = staged["to_world"]
+            self._move(self._to_world_matrix)
 
 
 def surface_interaction(shape: mi.Shape, ray: mi.Ray3f, t, p, n, prim_index, valid) -> mi.SurfaceInteraction3f:

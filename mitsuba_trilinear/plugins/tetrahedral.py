@@ -14,7 +14,7 @@ import numpy as np
 from ..io.meshes import load_tet_mesh
 from ..tet.isosurface import TetIsosurface
 from ..tet.mesh import TetMesh
-from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_interaction, surface_props
+from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_interaction, surface_props, transform_matrix
 from .refs import resolve_reference
 
 
@@ -68,6 +68,7 @@ class TetrahedralShape(IsosurfaceShape):
     """
 
     KIND = "tetrahedral"
+    OWN_PARAMS = ("values",)
 
     def __init__(self, props: mi.Properties) -> None:
         shape_id = props.id() or "<unnamed>"
@@ -85,24 +86,51 @@ class TetrahedralShape(IsosurfaceShape):
             raise _error(shape_id, str(exc)) from None
         clip = clip_props(props, f"tetrahedral shape {shape_id!r}")
         iso, inside, normals = surface_props(props, f"tetrahedral shape {shape_id!r}")
-        to_world = np.array(props.get("to_world", mi.ScalarTransform4f()).matrix, dtype=np.float64)
+        to_world = transform_matrix(props.get("to_world", mi.ScalarTransform4f()),
+                                    f"tetrahedral shape {shape_id!r} parameter 'to_world'")
 
         try:
             isosurface = TetIsosurface(mesh, iso, normals=normals)
         except ValueError as exc:
             raise _error(shape_id, str(exc)) from None
-        lo, hi = mesh.points.min(axis=0), mesh.points.max(axis=0)
-        corners = [(to_world @ np.array([(lo, hi)[x][0], (lo, hi)[y][1], (lo, hi)[z][2], 1.0]))[:3]
-                   for z in (0, 1) for y in (0, 1) for x in (0, 1)]
         # object space is the mesh's coordinates, kernel space the same minus the isosurface's origin
         to_object = np.eye(4)
         to_object[:3, 3] = isosurface.origin
-        super().__init__(props, np.array(corners), isosurface, shape_id, inside, to_object, clip)
+        super().__init__(props, isosurface, shape_id, inside, to_object, to_world, clip)
+
+    def _move(self, to_world: np.ndarray) -> None:
+        lo, hi = self.isosurface.mesh.points.min(axis=0), self.isosurface.mesh.points.max(axis=0)
+        corners = [(to_world @ np.array([(lo, hi)[x][0], (lo, hi)[y][1], (lo, hi)[z][2], 1.0]))[:3]
+                   for z in (0, 1) for y in (0, 1) for x in (0, 1)]
+        self._write_corners(np.array(corners))
         self._to_world = mi.Transform4f(to_world.astype(np.float32))
         # world -> kernel space, in double precision
         to_local = np.eye(4)
-        to_local[:3, 3] = -isosurface.origin
+        to_local[:3, 3] = -self.isosurface.origin
         self._to_local = mi.Transform4f((to_local @ np.linalg.inv(to_world)).astype(np.float32))
+        # Opaque, so that moving the shape (params.update) does not recompile the kernels.
+        dr.make_opaque(self._to_world, self._to_local)
+
+    # -- scene parameter ``values`` (see IsosurfaceShape.traverse) -----------
+    def _own_value(self, name: str):
+        return mi.Float(self.isosurface.mesh.values.astype(np.float32))
+
+    def _stage_own(self, new: dict, staged: dict) -> None:
+        if "values" not in new:
+            return
+        value, old = new["values"], self.isosurface.mesh
+        if not isinstance(value, mi.Float):
+            raise self._bad("'values'", f"expected a mi.Float, got {type(value).__name__}")
+        if dr.width(value) != old.num_points:
+            raise self._bad("'values'", f"expected {old.num_points} values (one per vertex), got {dr.width(value)}")
+        surface = self.isosurface
+        try:  # a mesh of its own: shapes that shared the old mesh keep it
+            mesh = TetMesh(old.points, old.tets, np.array(value), source=old.source)
+            rebuilt = TetIsosurface(mesh, staged.get("iso", self.iso), normals=surface.normals)
+        except ValueError as exc:
+            raise self._bad("'values'", str(exc)) from None
+        rebuilt.clip = staged["clip"]["data"] if "clip" in staged else surface.clip
+        staged["isosurface"] = rebuilt
 
     def to_string(self) -> str:
         m = self.isosurface.mesh

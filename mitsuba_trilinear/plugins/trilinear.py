@@ -16,7 +16,7 @@ from ..grid import kernel
 from ..grid.isosurface import METHODS, Isosurface
 from ..io.formats import parse_dims
 from ..volume import Volume
-from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_interaction, surface_props
+from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_interaction, surface_props, transform_matrix
 from .refs import resolve_reference
 
 #: What :meth:`TrilinearShape.intersect_preliminary` returns.
@@ -159,6 +159,7 @@ class TrilinearShape(IsosurfaceShape):
     """
 
     KIND = "trilinear"
+    OWN_PARAMS = ("data",)
 
     def __init__(self, props: mi.Properties) -> None:
         shape_id = props.id() or "<unnamed>"
@@ -186,20 +187,49 @@ class TrilinearShape(IsosurfaceShape):
             grid_to_object = np.diag([1.0 / (nx - 1), 1.0 / (ny - 1), 1.0 / (nz - 1), 1.0])
         else:
             grid_to_object = volume.grid_to_world
+        to_world = transform_matrix(to_world, f"trilinear shape {shape_id!r} parameter 'to_world'")
+        super().__init__(props, isosurface, shape_id, inside, grid_to_object, to_world, clip)
+        self.placement = placement
+
+    def _move(self, to_world: np.ndarray) -> None:
         # Composed in double precision, then handed to the float32 kernels.
-        grid_to_world = np.array(to_world.matrix, dtype=np.float64) @ grid_to_object
+        grid_to_world = to_world @ self._kernel_to_object
+        nx, ny, nz = self.isosurface.grid.res
         corners = [(grid_to_world @ np.array([x * (nx - 1), y * (ny - 1), z * (nz - 1), 1.0]))[:3]
                    for z in (0, 1) for y in (0, 1) for x in (0, 1)]
-        super().__init__(props, np.array(corners), isosurface, shape_id, inside, grid_to_object, clip)
-        self.placement = placement
+        self._write_corners(np.array(corners))
         linear = np.eye(4)
         linear[:3, :3] = grid_to_world[:3, :3]
+        # Opaque, so that moving the shape (params.update) does not recompile the kernels.
         self._grid_to_world = mi.Transform4f(linear.astype(np.float32))
         self._world_to_grid = mi.Transform4f(np.linalg.inv(linear).astype(np.float32))
         # Rays are moved to the grid's corner before the linear map: for a volume
         # far from the world origin, subtracting nearby points is exact, whereas
         # the full matrix product would round the large translation (~ulp(1e5)).
         self._grid_corner = mi.Point3f(*(float(v) for v in grid_to_world[:3, 3]))
+        dr.make_opaque(self._grid_to_world, self._world_to_grid, self._grid_corner)
+
+    # -- scene parameter ``data`` (see IsosurfaceShape.traverse) -------------
+    def _own_value(self, name: str):
+        return mi.TensorXf(self.isosurface.volume.values.astype(np.float32))
+
+    def _stage_own(self, new: dict, staged: dict) -> None:
+        if "data" not in new:
+            return
+        value, old = new["data"], self.isosurface.volume
+        if not isinstance(value, mi.TensorXf):
+            raise self._bad("'data'", f"expected a mi.TensorXf, got {type(value).__name__}")
+        if tuple(value.shape) != old.shape:
+            raise self._bad("'data'", f"expected shape (nz, ny, nx) = {old.shape}, got {tuple(value.shape)}")
+        surface = self.isosurface
+        try:  # a Volume of its own: shapes that shared the old samples keep them
+            volume = Volume(np.array(value), spacing=old.spacing, offset=old.offset, orientation=old.orientation,
+                            source=old.source, placed=old.placed)
+            rebuilt = Isosurface(volume, staged.get("iso", self.iso), method=surface.method, **surface.options)
+        except ValueError as exc:
+            raise self._bad("'data'", str(exc)) from None
+        rebuilt.clip = staged["clip"]["data"] if "clip" in staged else surface.clip
+        staged["isosurface"] = rebuilt
 
     def to_string(self) -> str:
         nx, ny, nz = self.isosurface.grid.res

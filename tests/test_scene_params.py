@@ -1,0 +1,155 @@
+"""Scene parameters of the isosurface shapes: ``mi.traverse`` lists them, ``params.update()``
+applies them (equal to a freshly loaded scene), and bad values leave the scene as it was."""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import mitsuba_trilinear as mt
+from mitsuba_trilinear import data
+from mitsuba_trilinear.plugins.base import iso_shapes
+
+STAND_IN = ("faces", "vertex_positions", "vertex_normals", "vertex_texcoords")
+VALUES = data.blobs("cube", 16).values.astype(np.float32)
+MOVED = np.array([[1.2, 0.1, 0.0, -0.2], [0.0, 0.9, 0.2, 0.1], [0.1, 0.0, 1.1, -0.1], [0, 0, 0, 1]], dtype=np.float32)
+
+
+def _scene(iso: float = 0.4, values: np.ndarray = VALUES, to_world: np.ndarray | None = None, **extra) -> mi.Scene:
+    shape = {"type": "trilinear", "data": mi.TensorXf(values), "iso": iso, "bsdf": {"type": "diffuse"}, **extra}
+    if to_world is not None:
+        shape["to_world"] = mi.ScalarTransform4f(to_world)
+    return mt.load_dict({
+        "type": "scene", "integrator": {"type": "iso_path", "max_depth": 3},
+        # a box filter: no splat reaches two pixels, so renders are bit-reproducible
+        "sensor": {"type": "perspective",
+                   "to_world": mi.ScalarTransform4f().look_at([2.2, 1.6, 2.6], [0.5, 0.5, 0.5], [0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}}},
+        "light": {"type": "constant"},
+        "blob": shape,
+    })
+
+
+def _render(scene: mi.Scene) -> np.ndarray:
+    return np.array(mt.render(scene, spp=4, seed=3))
+
+
+def _kernel_hashes(fn) -> set[str]:
+    """Hashes of the JIT kernels that ``fn()`` launches."""
+    dr.eval()
+    dr.kernel_history()  # clears it
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        fn()
+        dr.sync_thread()
+        history = dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    return {k["hash"] for k in history if k["type"] == dr.KernelType.JIT}
+
+
+def _renders_without_recompiling(scene: mi.Scene, update) -> None:
+    """``update()`` changes ``scene``; the render after it runs the kernels of the render before."""
+    before = _kernel_hashes(lambda: _render(scene))
+    update()
+    assert _kernel_hashes(lambda: _render(scene)) <= before
+
+
+def test_trilinear_parameters_are_listed():
+    scene = _scene(clip_point=[0.5, 0.5, 0.5], clip_normal=[1, 0, 0])
+    params = mi.traverse(scene)
+    keys = [k for k in params.keys() if k.startswith("blob.")]
+    for name in ("iso", "data", "to_world", "clip_point", "clip_normal", "clip_min", "clip_max",
+                 "bsdf.reflectance.value"):
+        assert f"blob.{name}" in keys
+    assert not any(k.endswith(name) for k in keys for name in STAND_IN)
+    assert isinstance(params["blob.iso"], mi.Float) and dr.width(params["blob.iso"]) == 1
+    assert float(params["blob.iso"][0]) == pytest.approx(0.4)
+    tensor = params["blob.data"]
+    assert isinstance(tensor, mi.TensorXf) and tuple(tensor.shape) == VALUES.shape
+    np.testing.assert_array_equal(np.array(tensor), VALUES)
+    np.testing.assert_array_equal(np.array(params["blob.clip_normal"]).ravel(), [1, 0, 0])
+    # no box: NaN corners
+    assert np.all(np.isnan(np.array(params["blob.clip_min"]))) and np.all(np.isnan(np.array(params["blob.clip_max"])))
+
+
+def test_trilinear_iso_update_equals_a_fresh_scene_without_recompiling():
+    scene = _scene(0.4)
+    before = _render(scene)
+    params = mi.traverse(scene)
+    params["blob.iso"] = 0.3
+    _renders_without_recompiling(scene, params.update)
+    assert iso_shapes(scene)[0].iso == pytest.approx(0.3)
+    after = _render(scene)
+    assert not np.array_equal(after, before)
+    np.testing.assert_array_equal(after, _render(_scene(0.3)))
+
+
+def test_trilinear_data_update_equals_a_fresh_scene_without_recompiling():
+    scene = _scene()
+    new = np.ascontiguousarray(VALUES[::-1, :, ::-1]) * np.float32(1.1)
+    params = mi.traverse(scene)
+    params["blob.data"] = mi.TensorXf(new)
+    _renders_without_recompiling(scene, params.update)
+    np.testing.assert_array_equal(_render(scene), _render(_scene(values=new)))
+    np.testing.assert_array_equal(np.array(mi.traverse(scene)["blob.data"]), new)
+
+
+def test_trilinear_to_world_update_moves_surface_and_bbox():
+    scene = _scene()
+    params = mi.traverse(scene)
+    params["blob.to_world"] = mi.Transform4f(MOVED)
+    _renders_without_recompiling(scene, params.update)
+    fresh = _scene(to_world=MOVED)
+    bbox, ref = scene.bbox(), fresh.bbox()
+    np.testing.assert_array_equal([bbox.min, bbox.max], [ref.min, ref.max])
+    np.testing.assert_array_equal(_render(scene), _render(fresh))
+
+
+def test_trilinear_clip_and_bsdf_updates():
+    scene = _scene()
+    params = mi.traverse(scene)
+    params["blob.clip_point"] = mi.Point3f(0.5, 0.5, 0.5)
+    params["blob.clip_normal"] = mi.Vector3f(0, 0, 1)
+    params["blob.clip_min"] = mi.Point3f(-1, -1, -1)
+    params["blob.clip_max"] = mi.Point3f(0.4, 0.5, 2)
+    params["blob.bsdf.reflectance.value"] = 0.25
+    params.update()
+    fresh = _scene(clip_point=[0.5, 0.5, 0.5], clip_normal=[0, 0, 1], clip_min=[-1, -1, -1], clip_max=[0.4, 0.5, 2],
+                   bsdf={"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.25}})
+    np.testing.assert_array_equal(_render(scene), _render(fresh))
+    # NaN removes a cut
+    params["blob.clip_point"] = mi.Point3f(dr.nan)
+    params["blob.clip_normal"] = mi.Vector3f(dr.nan)
+    params["blob.clip_min"] = mi.Point3f(dr.nan)
+    params["blob.clip_max"] = mi.Point3f(dr.nan)
+    params["blob.bsdf.reflectance.value"] = 0.5
+    params.update()
+    np.testing.assert_array_equal(_render(scene), _render(_scene()))
+
+
+@pytest.mark.parametrize("name, value, message", [
+    ("data", mi.TensorXf(np.zeros((3, 3), np.float32)),
+     r"^trilinear shape 'blob' parameter 'data': expected shape \(nz, ny, nx\) = \(16, 16, 16\), got \(3, 3\)$"),
+    ("data", mi.TensorXf(np.zeros((16, 16, 15), np.float32)), r"parameter 'data': expected shape"),
+    ("iso", mi.Float(dr.nan), r"^trilinear shape 'blob' parameter 'iso': expected a finite number, got nan$"),
+    ("to_world", mi.Transform4f().scale([1, 0, 1]), r"^trilinear shape 'blob' parameter 'to_world': .*not invertible"),
+    ("clip_normal", mi.Vector3f(0, 0, 0), r"^trilinear shape 'blob' parameter .*'clip_normal'.*"),
+])
+def test_trilinear_bad_update_is_refused_and_changes_nothing(name, value, message):
+    scene = _scene()
+    before = _render(scene)
+    bbox = scene.bbox()
+    params = mi.traverse(scene)
+    params["blob.iso"] = 0.3 if name != "iso" else params["blob.iso"]  # a good change in the same update
+    params[f"blob.{name}"] = value
+    with pytest.raises(ValueError, match=message) as info:
+        params.update()
+    assert "\n" not in str(info.value)
+    np.testing.assert_array_equal(_render(scene), before)
+    assert scene.bbox() == bbox
+    fresh = mi.traverse(scene)
+    assert float(fresh["blob.iso"][0]) == pytest.approx(0.4)
+    assert tuple(fresh["blob.data"].shape) == VALUES.shape
