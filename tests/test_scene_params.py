@@ -11,16 +11,21 @@ import pytest
 import mitsuba_trilinear as mt
 from mitsuba_trilinear import data
 from mitsuba_trilinear.plugins.base import iso_shapes
+from mitsuba_trilinear.tet.build import cube_grid_tets
+from mitsuba_trilinear.tet.mesh import TetMesh
 
 STAND_IN = ("faces", "vertex_positions", "vertex_normals", "vertex_texcoords")
 VALUES = data.blobs("cube", 16).values.astype(np.float32)
 MOVED = np.array([[1.2, 0.1, 0.0, -0.2], [0.0, 0.9, 0.2, 0.1], [0.1, 0.0, 1.1, -0.1], [0, 0, 0, 1]], dtype=np.float32)
 
 
-def _scene(iso: float = 0.4, values: np.ndarray = VALUES, to_world: np.ndarray | None = None, **extra) -> mi.Scene:
-    shape = {"type": "trilinear", "data": mi.TensorXf(values), "iso": iso, "bsdf": {"type": "diffuse"}, **extra}
-    if to_world is not None:
-        shape["to_world"] = mi.ScalarTransform4f(to_world)
+def _scene(iso: float = 0.4, values: np.ndarray = VALUES, to_world: np.ndarray | None = None,
+           shape: dict | None = None, **extra) -> mi.Scene:
+    """A trilinear shape ``blob`` (``extra``: more of its properties), or ``shape`` instead."""
+    if shape is None:
+        shape = {"type": "trilinear", "data": mi.TensorXf(values), "iso": iso, "bsdf": {"type": "diffuse"}, **extra}
+        if to_world is not None:
+            shape["to_world"] = mi.ScalarTransform4f(to_world)
     return mt.load_dict({
         "type": "scene", "integrator": {"type": "iso_path", "max_depth": 3},
         # a box filter: no splat reaches two pixels, so renders are bit-reproducible
@@ -153,3 +158,73 @@ def test_trilinear_bad_update_is_refused_and_changes_nothing(name, value, messag
     fresh = mi.traverse(scene)
     assert float(fresh["blob.iso"][0]) == pytest.approx(0.4)
     assert tuple(fresh["blob.data"].shape) == VALUES.shape
+
+
+# -- tetrahedral ---------------------------------------------------------------
+TET_MESH = cube_grid_tets(data.blobs("cube", 8).values, spacing=(1 / 7, 1 / 7, 1 / 7))
+
+
+def _tet_scene(iso: float = 0.4, values: np.ndarray | None = None, to_world: np.ndarray | None = None) -> mi.Scene:
+    mesh = TET_MESH if values is None else TetMesh(TET_MESH.points, TET_MESH.tets, values)
+    scene = {"type": "tetrahedral", "mesh": mesh, "iso": iso, "bsdf": {"type": "diffuse"}}
+    if to_world is not None:
+        scene["to_world"] = mi.ScalarTransform4f(to_world)
+    return _scene(shape=scene)
+
+
+def test_tetrahedral_parameters_are_listed():
+    params = mi.traverse(_tet_scene())
+    keys = [k for k in params.keys() if k.startswith("blob.")]
+    for name in ("iso", "values", "to_world", "clip_point", "clip_normal", "clip_min", "clip_max",
+                 "bsdf.reflectance.value"):
+        assert f"blob.{name}" in keys
+    assert not any(k.endswith(name) for k in keys for name in STAND_IN)
+    values = params["blob.values"]
+    assert isinstance(values, mi.Float) and dr.width(values) == TET_MESH.num_points
+    np.testing.assert_array_equal(np.array(values), TET_MESH.values.astype(np.float32))
+
+
+def test_tetrahedral_updates_equal_a_fresh_scene():
+    scene = _tet_scene()
+    params = mi.traverse(scene)
+    params["blob.iso"] = 0.3
+    # not asserted without recompiling: a new iso value builds a new Embree scene of the
+    # active region's boundary, which the walk's kernel is compiled with (TetIsosurface.set_iso)
+    params.update()
+    np.testing.assert_array_equal(_render(scene), _render(_tet_scene(0.3)))
+    params["blob.to_world"] = mi.Transform4f(MOVED)
+    _renders_without_recompiling(scene, params.update)
+    np.testing.assert_array_equal(_render(scene), _render(_tet_scene(0.3, to_world=MOVED)))
+    new = (TET_MESH.values[::-1] * 1.1).astype(np.float32)
+    params["blob.values"] = mi.Float(new)
+    params.update()
+    fresh = _tet_scene(0.3, new, MOVED)
+    assert scene.bbox() == fresh.bbox()
+    np.testing.assert_array_equal(_render(scene), _render(fresh))
+
+
+@pytest.mark.parametrize("name, value, message", [
+    ("values", mi.Float(1.0, 2.0), r"^tetrahedral shape 'blob' parameter 'values': expected \d+ values .*got 2$"),
+    ("iso", mi.Float(dr.nan), r"^tetrahedral shape 'blob' parameter 'iso': expected a finite number, got nan$"),
+    ("to_world", mi.Transform4f().scale([0, 0, 0]), r"^tetrahedral shape 'blob' parameter 'to_world': "),
+])
+def test_tetrahedral_bad_update_is_refused_and_changes_nothing(name, value, message):
+    scene = _tet_scene()
+    before = _render(scene)
+    params = mi.traverse(scene)
+    params[f"blob.{name}"] = value
+    with pytest.raises(ValueError, match=message):
+        params.update()
+    np.testing.assert_array_equal(_render(scene), before)
+
+
+def test_python_api_changes_show_in_the_parameters():
+    scene = _scene()
+    params = mi.traverse(scene)
+    (shape,) = iso_shapes(scene)
+    shape.set_iso(0.35)
+    shape.set_clip(box=([0, 0, 0], [0.5, 0.5, 0.5]))
+    for p in (params, mi.traverse(scene)):
+        assert float(p["blob.iso"][0]) == pytest.approx(0.35)
+        np.testing.assert_array_equal(np.array(p["blob.clip_max"]).ravel(), [0.5, 0.5, 0.5])
+        assert np.all(np.isnan(np.array(p["blob.clip_normal"])))
