@@ -63,8 +63,31 @@ class TetrahedralShape(IsosurfaceShape):
          - |bsdf| Material of the surface.
 
     Python: ``shape.iso``, ``shape.set_iso(value)``, ``shape.set_clip(plane=(point,
-    normal), box=(lo, hi))`` (object space; ``None`` removes), ``shape.isosurface``
-    (the :class:`~mitsuba_trilinear.tet.isosurface.TetIsosurface`).
+    normal), box=(lo, hi))`` (object space; ``None`` removes), ``shape.to_world``,
+    ``shape.isosurface`` (the :class:`~mitsuba_trilinear.tet.isosurface.TetIsosurface`).
+
+    Scene parameters (``mi.traverse(scene)``, keys ``<id>.<name>``, applied by
+    ``params.update()``) as for ``trilinear``, with ``values`` in place of ``data``:
+
+    .. list-table::
+       :widths: 20 80
+
+       * - iso
+         - ``mi.Float`` of one value; applied as ``set_iso`` (which builds a new
+           boundary of the active region, so the next render compiles anew).
+       * - values
+         - ``mi.Float``, one value per vertex, float32. New values (as many)
+           rebuild this shape's mesh data; points and tetrahedra stay.
+       * - to_world
+         - |transform| Moves the surface and its bounding box (no recompiling).
+       * - clip_point, clip_normal, clip_min, clip_max
+         - The cuts in object space; NaN in all components of both of a pair:
+           no cut.
+       * - bsdf.*
+         - The nested BSDF's own parameters.
+
+    A bad value raises a one-line ``ValueError`` naming the parameter; the
+    shape keeps its previous state.
     """
 
     KIND = "tetrahedral"

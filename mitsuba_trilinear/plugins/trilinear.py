@@ -154,8 +154,36 @@ class TrilinearShape(IsosurfaceShape):
 
     Python: ``shape.iso``, ``shape.set_iso(value)`` (the next render uses
     it; no scene reload), ``shape.set_clip(plane=(point, normal),
-    box=(lo, hi))`` (object space; ``None`` removes), ``shape.isosurface``
-    (the :class:`Isosurface`).
+    box=(lo, hi))`` (object space; ``None`` removes), ``shape.to_world``
+    (4x4), ``shape.isosurface`` (the :class:`Isosurface`).
+
+    Scene parameters (``params = mi.traverse(scene)``, keys ``<id>.<name>``;
+    ``params.update()`` applies them; new values recompile no kernel, except
+    that adding or removing a cut changes the kernel):
+
+    .. list-table::
+       :widths: 20 80
+
+       * - iso
+         - ``mi.Float`` of one value; applied as ``set_iso``.
+       * - data
+         - ``mi.TensorXf`` ``[nz, ny, nx]``: the samples, float32 (a copy,
+           made on the first traversal). A tensor of the same shape replaces
+           them for this shape only and rebuilds its acceleration data.
+       * - to_world
+         - |transform| Moves the surface and its bounding box.
+       * - clip_point, clip_normal, clip_min, clip_max
+         - ``mi.Point3f`` / ``mi.Vector3f`` The cuts, object space. No cut:
+           all three components NaN, for both of a pair (point and normal,
+           or both corners); NaN removes a cut, finite values set one.
+       * - bsdf.*
+         - The nested BSDF's own parameters.
+
+    The stand-in mesh's buffers are not offered. A bad value (another shape
+    of ``data``, a non-finite ``iso``, a non-invertible ``to_world``, a zero
+    clip normal ...) raises a one-line ``ValueError`` naming the parameter,
+    and the shape keeps its previous state. They are not differentiable yet
+    (``NonDifferentiable``).
     """
 
     KIND = "trilinear"
