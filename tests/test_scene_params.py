@@ -228,3 +228,33 @@ def test_python_api_changes_show_in_the_parameters():
         assert float(p["blob.iso"][0]) == pytest.approx(0.35)
         np.testing.assert_array_equal(np.array(p["blob.clip_max"]).ravel(), [0.5, 0.5, 0.5])
         assert np.all(np.isnan(np.array(p["blob.clip_normal"])))
+
+
+def test_new_data_leaves_shapes_sharing_the_volume_alone():
+    vol = mt.Volume(VALUES)
+    # optimize=False: Mitsuba's loader would merge two stand-ins of equal BSDFs into one plain mesh
+    scene = mt.load_dict({"type": "scene", "a": {"type": "trilinear", "data": vol, "iso": 0.4},
+                          "b": {"type": "trilinear", "data": vol, "iso": 0.4}}, optimize=False)
+    params = mi.traverse(scene)
+    params["a.data"] = mi.TensorXf(VALUES * np.float32(2))
+    params.update()
+    a, b = sorted(iso_shapes(scene), key=lambda s: s.shape_id)
+    np.testing.assert_array_equal(a.isosurface.volume.values, VALUES * np.float32(2))
+    assert b.isosurface.volume is vol
+    # the placement (a Volume's own) is kept
+    np.testing.assert_array_equal(a.isosurface.volume.grid_to_world, vol.grid_to_world)
+
+
+@pytest.mark.parametrize("kind", ["trilinear", "tetrahedral"])
+def test_singular_to_world_at_load_names_the_parameter(kind):
+    source = {"data": mi.TensorXf(VALUES)} if kind == "trilinear" else {"mesh": TET_MESH}
+    shear = np.eye(4)
+    shear[:2, :2] = [[1, 1], [1, 1 + 1e-9]]  # singular once rounded to float32
+    for matrix in (np.diag([1.0, 0.0, 1.0, 1.0]), shear):
+        # (Mitsuba's loader re-raises a plugin's ValueError as a RuntimeError with its message)
+        with pytest.raises(Exception, match=rf"ValueError: {kind} shape 's' parameter 'to_world': .*not invertible"):
+            mt.load_dict({"type": "scene", "s": {"type": kind, "iso": 0.4, **source,
+                                                 "to_world": mi.ScalarTransform4f(matrix.astype(np.float32))}})
+    # wildly different but exact scales are fine
+    mt.load_dict({"type": "scene", "s": {"type": kind, "iso": 0.4, **source,
+                                         "to_world": mi.ScalarTransform4f().scale([1e-4, 1, 1e4])}})

@@ -7,6 +7,10 @@ counts in the scene's bounds) with one degenerate face (so that Embree never
 hits it); the package's integrators find it with :func:`iso_shapes` and call
 its ``intersect_preliminary`` / ``ray_test`` / ``compute_interaction``.
 
+The shapes' scene parameters (``mi.traverse``) are their own (iso value,
+samples, ``to_world``, cuts) and the BSDF's; the stand-in's buffers are hidden
+from the scene and written through the mesh's own ``traverse`` internally.
+
 This module is re-imported for every newly selected variant (see
 :mod:`mitsuba_trilinear.plugins`), before the shapes that derive from it.
 """
@@ -77,9 +81,16 @@ def transform_matrix(value, describe: str) -> np.ndarray:
         raise ValueError(f"{describe}: the matrix has non-finite entries")
     if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
         raise ValueError(f"{describe}: expected an affine transform (last row 0, 0, 0, 1), got {m[3].tolist()}")
-    # An inverse with no correct float32 digit is as good as none (rays are mapped by it).
-    if np.linalg.cond(m[:3, :3]) * np.finfo(np.float32).eps >= 1.0:
-        raise ValueError(f"{describe}: the transform is not invertible (singular linear part)")
+    # Rays are mapped by the float32 inverse: it must exist and undo the float32 matrix
+    # (diagonal scales of any spread pass; nearly singular matrices do not).
+    linear = m[:3, :3]
+    invertible = np.linalg.det(linear) != 0
+    if invertible:
+        inverse = np.linalg.inv(linear)
+        residual = inverse.astype(np.float32) @ linear.astype(np.float32) - np.eye(3)
+        invertible = bool(np.all(np.isfinite(inverse)) and np.abs(residual).max() < 1e-3)
+    if not invertible:
+        raise ValueError(f"{describe}: the transform is not invertible in float32 (singular or nearly so)")
     return m
 
 
@@ -225,7 +236,8 @@ class IsosurfaceShape(mi.Mesh):
         if self.bsdf() is not None:
             cb.put("bsdf", self.bsdf(), mi.ParamFlags.Differentiable)
 
-    def parameters_changed(self, keys: list[str] = []) -> None:
+    def parameters_changed(self, keys: list[str] | None = None) -> None:
+        keys = keys or []
         if self._mesh_buffers:
             super().parameters_changed(keys)
             return
