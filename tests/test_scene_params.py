@@ -141,7 +141,9 @@ def test_trilinear_clip_and_bsdf_updates():
     ("data", mi.TensorXf(np.zeros((16, 16, 15), np.float32)), r"parameter 'data': expected shape"),
     ("iso", mi.Float(dr.nan), r"^trilinear shape 'blob' parameter 'iso': expected a finite number, got nan$"),
     ("to_world", mi.Transform4f().scale([1, 0, 1]), r"^trilinear shape 'blob' parameter 'to_world': .*not invertible"),
-    ("clip_normal", mi.Vector3f(0, 0, 0), r"^trilinear shape 'blob' parameter .*'clip_normal'.*"),
+    ("clip_normal", {"clip_point": mi.Point3f(0.5, 0.5, 0.5), "clip_normal": mi.Vector3f(0, 0, 0)},
+     r"^trilinear shape 'blob' parameter 'clip_point', 'clip_normal': clip normal: must not be zero$"),
+    ("clip_min", mi.Point3f(0, 0, 0), r"^trilinear shape 'blob' parameter 'clip_min', 'clip_max': go together"),
 ])
 def test_trilinear_bad_update_is_refused_and_changes_nothing(name, value, message):
     scene = _scene()
@@ -149,15 +151,24 @@ def test_trilinear_bad_update_is_refused_and_changes_nothing(name, value, messag
     bbox = scene.bbox()
     params = mi.traverse(scene)
     params["blob.iso"] = 0.3 if name != "iso" else params["blob.iso"]  # a good change in the same update
-    params[f"blob.{name}"] = value
+    for key, v in (value if isinstance(value, dict) else {name: value}).items():
+        params[f"blob.{key}"] = v
     with pytest.raises(ValueError, match=message) as info:
         params.update()
     assert "\n" not in str(info.value)
     np.testing.assert_array_equal(_render(scene), before)
     assert scene.bbox() == bbox
-    fresh = mi.traverse(scene)
-    assert float(fresh["blob.iso"][0]) == pytest.approx(0.4)
-    assert tuple(fresh["blob.data"].shape) == VALUES.shape
+    assert _shape_params(scene) == _shape_params(_scene())  # the parameters show the state in effect
+
+
+def _shape_params(scene: mi.Scene) -> dict[str, list]:
+    """The values of the shape's own parameters (NaN as None), comparable with ``==``."""
+    out = {}
+    for key, value in mi.traverse(scene).items():
+        if key.startswith("blob.") and not key.startswith("blob.bsdf"):
+            arr = np.array(value.matrix if isinstance(value, mi.Transform4f) else value, dtype=np.float64)
+            out[key] = [None if np.isnan(x) else x for x in arr.ravel()]
+    return out
 
 
 # -- tetrahedral ---------------------------------------------------------------

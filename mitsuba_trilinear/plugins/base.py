@@ -277,20 +277,19 @@ class IsosurfaceShape(mi.Mesh):
             if off_a != off_b:
                 raise self._bad(f"'{a}', '{b}'", "go together: both NaN (no cut) or neither")
             clip[kind] = None if off_a else (va, vb)
-        try:  # validates (kernel_to_object does not depend on to_world)
-            clip["data"] = self._cut_regions(clip["plane"], clip["box"])
-        except ValueError as exc:
-            raise self._bad(", ".join(f"'{n}'" for n in CLIP_PARAMS), str(exc)) from None
+            try:  # each pair alone first, so that the message names the pair at fault
+                clipping.cut_regions(**{kind: clip[kind]}, kernel_to_space=self._kernel_to_object)
+            except ValueError as exc:
+                raise self._bad(f"'{a}', '{b}'", str(exc)) from None
+        # kernel_to_object does not depend on to_world: a staged to_world changes nothing here
+        clip["data"] = clipping.cut_regions(clip["plane"], clip["box"], self._kernel_to_object)
         return clip
-
-    def _cut_regions(self, plane, box) -> clipping.ClipData:
-        return clipping.cut_regions(plane, box, self._kernel_to_object)
 
     def _stage_own(self, new: dict, staged: dict) -> None:
         """Validate (and build) the changes of ``OWN_PARAMS`` into ``staged``."""
 
     def _commit(self, staged: dict) -> None:
-        """Apply validated changes; a subclass applies its own first (e.g. a new isosurface)."""
+        """Apply validated changes (an isosurface rebuilt by :meth:`_stage_own` replaces the old one)."""
         if "isosurface" in staged:  # built with the staged iso value and cuts
             self.isosurface = staged["isosurface"]
         elif "iso" in staged and staged["iso"] != self.iso:
