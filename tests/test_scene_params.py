@@ -159,6 +159,9 @@ def test_trilinear_bad_update_is_refused_and_changes_nothing(name, value, messag
     np.testing.assert_array_equal(_render(scene), before)
     assert scene.bbox() == bbox
     assert _shape_params(scene) == _shape_params(_scene())  # the parameters show the state in effect
+    # Mitsuba still holds the keys as changed: the next update re-applies the restored values
+    params.update()
+    np.testing.assert_array_equal(_render(scene), before)
 
 
 def _shape_params(scene: mi.Scene) -> dict[str, list]:

@@ -94,6 +94,15 @@ def transform_matrix(value, describe: str) -> np.ndarray:
     return m
 
 
+def _same_cuts(a: dict, b: dict) -> bool:
+    """Whether two ``{"plane": pair | None, "box": pair | None}`` describe the same cuts."""
+    def same(p, q) -> bool:
+        if p is None or q is None:
+            return p is None and q is None
+        return all(np.array_equal(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)) for x, y in zip(p, q))
+    return same(a["plane"], b["plane"]) and same(a["box"], b["box"])
+
+
 def _vector3(value) -> np.ndarray:
     arr = np.array(value, dtype=np.float64)
     return arr.reshape(3) if arr.size == 3 else arr
@@ -294,6 +303,8 @@ class IsosurfaceShape(mi.Mesh):
             self.isosurface = staged["isosurface"]
         elif "iso" in staged and staged["iso"] != self.iso:
             self.isosurface.set_iso(staged["iso"])
+        if "clip" in staged and "isosurface" not in staged and _same_cuts(staged["clip"], self._clip):
+            del staged["clip"]  # e.g. the values restored after a refused update, applied again
         if "clip" in staged:
             self.isosurface.clip = staged["clip"]["data"]
             self._clip = {"plane": staged["clip"]["plane"], "box": staged["clip"]["box"]}
