@@ -74,7 +74,7 @@ def test_load_dict_without_integrator_gets_iso_path():
     assert not _substitutions(record)  # nothing was replaced, so no notice
 
 
-@pytest.mark.parametrize("builtin, ours", [("path", "iso_path"), ("direct", "iso_direct")])
+@pytest.mark.parametrize("builtin, ours", [("path", "iso_path"), ("direct", "iso_direct"), ("prb", "iso_prb")])
 def test_load_dict_replaces_builtin_integrator_with_notice(builtin, ours):
     with pytest.warns(msc.IntegratorSubstitution, match=rf"'{builtin}' replaced by '{ours}'"):
         scene = mt.load_dict(_tiny_dict({"type": builtin}))
@@ -111,7 +111,7 @@ def test_load_dict_replaces_aov_and_its_nested_integrator():
     assert d["integrator"]["type"] == "aov" and d["integrator"]["img"]["type"] == "path"
 
 
-@pytest.mark.parametrize("kind", ["volpath", "prb", "depth", "moment"])
+@pytest.mark.parametrize("kind", ["volpath", "prb_basic", "depth", "moment"])
 def test_load_dict_refuses_integrators_that_cannot_see_isosurfaces(kind):
     with pytest.raises(msc.IsoIntegratorError, match=rf"integrator '{kind}'.*cannot see trilinear"):
         mt.load_dict(_tiny_dict({"type": kind}))
@@ -287,7 +287,7 @@ def test_load_file_nested_aov(xml_scene):
     assert _integrator_plugin(scene) == "iso_aov"
 
 
-@pytest.mark.parametrize("kind", ["volpath", "prb"])
+@pytest.mark.parametrize("kind", ["volpath", "prb_basic"])
 def test_load_file_refuses_integrators_that_cannot_see_isosurfaces(xml_scene, kind):
     with pytest.raises(msc.IsoIntegratorError, match=rf"integrator '{kind}'"):
         mt.load_file(xml_scene(f'<integrator type="{kind}"/>'))

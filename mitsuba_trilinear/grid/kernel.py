@@ -394,11 +394,8 @@ def cell_coordinates(res, cell: mi.UInt32) -> mi.Vector3i:
     return mi.Vector3i(mi.Int32(i), mi.Int32(rest % (ny - 1)), mi.Int32(rest // (ny - 1)))
 
 
-def analytic_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
-    """Gradient of the trilinear interpolant at ``hit``, in grid units."""
-    c = _gather_corners(grid, cell_coordinates(grid.res, hit.cell), active)
-    u, v, w = hit.local.x, hit.local.y, hit.local.z
-
+def _corner_gradient(c: list, u, v, w) -> mi.Vector3f:
+    """Gradient of the trilinear interpolant of corners ``c`` (bit order) at local ``(u, v, w)``."""
     def bilerp(c00, c10, c01, c11, s, r):
         return lerp(lerp(c00, c10, s), lerp(c01, c11, s), r)
 
@@ -407,6 +404,29 @@ def analytic_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
     gy = bilerp(c[2] - c[0], c[3] - c[1], c[6] - c[4], c[7] - c[5], u, w)
     gz = bilerp(c[4] - c[0], c[5] - c[1], c[6] - c[2], c[7] - c[3], u, v)
     return mi.Vector3f(gx, gy, gz)
+
+
+def analytic_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
+    """Gradient of the trilinear interpolant at ``hit``, in grid units."""
+    c = _gather_corners(grid, cell_coordinates(grid.res, hit.cell), active)
+    return _corner_gradient(c, hit.local.x, hit.local.y, hit.local.z)
+
+
+def interpolant(values: mi.Float, res, cell: mi.Vector3i, local: mi.Vector3f, active) -> tuple[mi.Float, mi.Vector3f]:
+    """Value and gradient (grid units) of the trilinear interpolant in ``cell`` at ``local``.
+
+    ``values``: the raw samples, flat in ``[z, y, x]`` order (not the kernel's
+    blocked, centred copy); ``res = (nx, ny, nz)``. Plain gathers and
+    arithmetic, so that drjit's AD differentiates the result in the samples and
+    in ``local`` (how hits are attached to scene parameters).
+    """
+    nx, ny, _ = res
+    base = mi.UInt32((cell.z * ny + cell.y) * nx + cell.x)
+    c = [dr.gather(mi.Float, values, base + (k & 1) + ((k >> 1) & 1) * nx + (k >> 2) * nx * ny, active)
+         for k in range(8)]
+    u, v, w = local.x, local.y, local.z
+    value = lerp(lerp(lerp(c[0], c[1], u), lerp(c[2], c[3], u), v), lerp(lerp(c[4], c[5], u), lerp(c[6], c[7], u), v), w)
+    return value, _corner_gradient(c, u, v, w)
 
 
 def smooth_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:

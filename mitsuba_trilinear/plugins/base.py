@@ -62,8 +62,9 @@ def clip_props(props: mi.Properties, describe: str) -> dict | None:
     return {"plane": plane, "box": box}
 
 
-#: Flags of the shapes' own scene parameters (differentiating them is not supported yet).
-_FLAGS = mi.ParamFlags.NonDifferentiable
+#: Flags of the parameters that move the surface (its iso value, samples, placement): like
+#: Mitsuba's vertex positions, differentiable, and moving silhouettes (discontinuous).
+_MOVING = mi.ParamFlags.Differentiable | mi.ParamFlags.Discontinuous
 
 #: Cut-region parameters, in object space; NaN in all three components means "no cut".
 CLIP_PARAMS = ("clip_point", "clip_normal", "clip_min", "clip_max")
@@ -241,7 +242,7 @@ class IsosurfaceShape(mi.Mesh):
         for name in self._param_names():
             if name not in self._params:  # made on first use (``data`` is a copy of the samples)
                 self._params[name] = self._value(name)
-            cb.put(name, self._params[name], _FLAGS)
+            cb.put(name, self._params[name], mi.ParamFlags.NonDifferentiable if name in CLIP_PARAMS else _MOVING)
         if self.bsdf() is not None:
             cb.put("bsdf", self.bsdf(), mi.ParamFlags.Differentiable)
 
@@ -311,6 +312,72 @@ class IsosurfaceShape(mi.Mesh):
         if "to_world" in staged and not np.array_equal(staged["to_world"], self._to_world_matrix):
             self._to_world_matrix = staged["to_world"]
             self._move(self._to_world_matrix)
+
+    # -- derivatives (hits attached to the AD graph of the scene parameters) ----
+    def _moving_params(self) -> bool:
+        """Does any parameter that moves the surface track derivatives now? (Checked when a
+        kernel is traced: inside ``dr.suspend_grad`` -- primal passes -- it is ``False``.)"""
+        return any(name not in CLIP_PARAMS and dr.grad_enabled(value) for name, value in self._params.items())
+
+    def _kernel_to_world(self) -> mi.Transform4f:
+        """Kernel -> world with the derivatives of the ``to_world`` parameter (if offered)."""
+        to_world = self._params.get("to_world")
+        if to_world is None:
+            to_world = mi.Transform4f(self._to_world_matrix.astype(np.float32))
+        return mi.Transform4f(to_world) @ mi.Transform4f(self._kernel_to_object.astype(np.float32))
+
+    def _field(self, hit, q: mi.Point3f, active) -> tuple[mi.Float, mi.Vector3f]:
+        """Field minus iso value, and its gradient, at kernel point ``q`` in the hit's cell,
+        differentiable in the parameters offered and in ``q``."""
+        raise NotImplementedError
+
+    def _attach(self, si: mi.SurfaceInteraction3f, ray: mi.Ray3f, hit, q0: mi.Point3f, valid: mi.Bool,
+                ray_flags) -> mi.SurfaceInteraction3f:
+        """Attach ``si`` (the detached hit at kernel point ``q0``) to the parameters' AD graph.
+
+        Implicit differentiation of ``f(p) = iso``: a change of the samples, the iso
+        value or the placement moves the surface at the hit, to first order, by
+        ``-f g / |g|^2`` along the field gradient ``g``. Following Mitsuba's ray
+        flags, the point follows that motion (``FollowShape``) or stays on the ray
+        where the moving tangent plane crosses it (the default); the shading normal
+        is the gradient of the interpolant at the moving point. Primal values are
+        unchanged (``replace_grad``).
+        """
+        to_world = self._kernel_to_world()
+        f, g = self._field(hit, q0, valid)
+        g0 = dr.detach(g)
+        g2 = dr.squared_norm(g0)
+        usable = valid & (g2 > 0) & dr.isfinite(g2)
+        motion = dr.select(usable, -f * g0 / dr.select(usable, g2, 1.0), 0.0)
+        p_att = to_world @ mi.Point3f(dr.replace_grad(q0, q0 + motion))
+        if mi.has_flag(ray_flags, mi.RayFlags.FollowShape):
+            t_att = dr.norm(p_att - ray.o) / dr.norm(ray.d)
+            p = p_att
+        else:
+            nd = dr.detach(si.n)
+            cosine = dr.dot(nd, ray.d)
+            t_att = dr.dot(p_att - ray.o, nd) / dr.select(usable & (cosine != 0), cosine, 1.0)
+            p = dr.fma(ray.d, t_att, ray.o)
+        _, g_p = self._field(hit, to_world.inverse() @ dr.replace_grad(si.p, p), valid)
+        # (si.t and si.p are made last so that they stay leaves of the AD graph: gradients
+        # of interior nodes are cleared by a default dr.forward.)
+        si.t = dr.select(usable, dr.replace_grad(si.t, t_att), si.t)
+        si.p = dr.select(usable, dr.replace_grad(si.p, p), si.p)
+        n = dr.normalize(to_world @ mi.Normal3f(dr.select(usable, g_p, mi.Vector3f(0, 0, 1)))) * self._orientation
+        si.n = dr.select(usable, dr.replace_grad(si.n, n), si.n)
+        si.sh_frame = mi.Frame3f(si.n)
+        si.dp_du, si.dp_dv = si.sh_frame.s, si.sh_frame.t
+        si.wi = dr.select(valid, si.to_local(-dr.normalize(ray.d)), 0.0)
+        return si
+
+    def _interaction(self, ray: mi.Ray3f, hit, q0: mi.Point3f, p, n, prim_index, valid: mi.Bool,
+                     ray_flags) -> mi.SurfaceInteraction3f:
+        """The interaction of a hit (see :func:`surface_interaction`), attached to the
+        derivatives of the parameters unless ``ray_flags`` has ``DetachShape``."""
+        si = surface_interaction(self, ray, hit.t, p, n, prim_index, valid)
+        if not mi.has_flag(ray_flags, mi.RayFlags.DetachShape) and self._moving_params():
+            si = self._attach(si, ray, hit, q0, valid, ray_flags)
+        return si
 
 
 def surface_interaction(shape: mi.Shape, ray: mi.Ray3f, t, p, n, prim_index, valid) -> mi.SurfaceInteraction3f:

@@ -12,9 +12,10 @@ import mitsuba as mi
 import numpy as np
 
 from ..io.meshes import load_tet_mesh
+from ..tet import kernel as tet_kernel
 from ..tet.isosurface import TetIsosurface
 from ..tet.mesh import TetMesh
-from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_interaction, surface_props, transform_matrix
+from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_props, transform_matrix
 from .refs import resolve_reference
 
 
@@ -171,12 +172,23 @@ class TetrahedralShape(IsosurfaceShape):
         """Does the ray cross the surface with ``0 <= t <= ray.maxt``?"""
         return self.isosurface.intersect_kernel(*self._local_ray(ray), 0.0, ray.maxt, active, any_hit=True).is_valid()
 
-    def compute_interaction(self, ray: mi.Ray3f, hit, active: mi.Bool = True) -> mi.SurfaceInteraction3f:
-        """Surface interaction at ``hit``: position, oriented normal, frames, this shape."""
+    def compute_interaction(self, ray: mi.Ray3f, hit, active: mi.Bool = True,
+                            ray_flags=mi.RayFlags.All) -> mi.SurfaceInteraction3f:
+        """Surface interaction at ``hit``: position, oriented normal, frames, this shape;
+        attached to the derivatives of ``iso``, ``values`` and ``to_world`` (see
+        :meth:`IsosurfaceShape._attach`) unless ``ray_flags`` has ``DetachShape``."""
         valid = mi.Bool(active) & hit.is_valid()
         o, d = self._local_ray(ray)
         grad = self.isosurface.gradient_kernel(o, d, hit, valid)
         # gradients transform with the inverse transpose of object -> world
         n = dr.normalize(self._to_world @ mi.Normal3f(grad)) * self._orientation
-        p = ray.o + dr.select(valid, hit.t, 0.0) * ray.d
-        return surface_interaction(self, ray, hit.t, p, n, hit.tet, valid)
+        t = dr.select(valid, hit.t, 0.0)
+        p = ray.o + t * ray.d
+        return self._interaction(ray, hit, dr.fma(d, t, o), p, n, hit.tet, valid, ray_flags)
+
+    def _field(self, hit, q: mi.Point3f, active) -> tuple[mi.Float, mi.Vector3f]:
+        values = self._params.get("values")
+        if values is None:
+            values = mi.Float(self.isosurface.mesh.values.astype(np.float32))
+        value, gradient = tet_kernel.interpolant(self.isosurface.data, values, hit.tet, q, active)
+        return value - self._params.get("iso", self.iso), gradient

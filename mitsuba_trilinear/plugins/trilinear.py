@@ -16,7 +16,7 @@ from ..grid import kernel
 from ..grid.isosurface import METHODS, Isosurface
 from ..io.formats import parse_dims
 from ..volume import Volume
-from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_interaction, surface_props, transform_matrix
+from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_props, transform_matrix
 from .refs import resolve_reference
 
 #: What :meth:`TrilinearShape.intersect_preliminary` returns.
@@ -277,10 +277,11 @@ class TrilinearShape(IsosurfaceShape):
         o = mi.Point3f(self._world_to_grid @ mi.Vector3f(ray.o - self._grid_corner))
         return o, self._world_to_grid @ ray.d
 
-    def compute_interaction(
-        self, ray: mi.Ray3f, hit: PreliminaryHit, active: mi.Bool = True
-    ) -> mi.SurfaceInteraction3f:
-        """Surface interaction at ``hit``: position, oriented normal, frames, this shape."""
+    def compute_interaction(self, ray: mi.Ray3f, hit: PreliminaryHit, active: mi.Bool = True,
+                            ray_flags=mi.RayFlags.All) -> mi.SurfaceInteraction3f:
+        """Surface interaction at ``hit``: position, oriented normal, frames, this shape;
+        attached to the derivatives of ``iso``, ``data`` and ``to_world`` (see
+        :meth:`IsosurfaceShape._attach`) unless ``ray_flags`` has ``DetachShape``."""
         valid = mi.Bool(active) & hit.is_valid()
         cell = kernel.cell_coordinates(self.isosurface.grid.res, hit.cell)
         p_grid = mi.Point3f(mi.Vector3f(cell) + hit.local)
@@ -290,4 +291,12 @@ class TrilinearShape(IsosurfaceShape):
         n = dr.normalize(self._grid_to_world @ mi.Normal3f(grad)) * self._orientation
 
         p = self._grid_to_world @ mi.Vector3f(p_grid) + self._grid_corner
-        return surface_interaction(self, ray, hit.t, p, n, hit.cell, valid)
+        return self._interaction(ray, hit, p_grid, p, n, hit.cell, valid, ray_flags)
+
+    def _field(self, hit: PreliminaryHit, q: mi.Point3f, active) -> tuple[mi.Float, mi.Vector3f]:
+        res = self.isosurface.grid.res
+        cell = kernel.cell_coordinates(res, hit.cell)
+        samples = self._params.get("data")
+        values = samples.array if samples is not None else mi.Float(self.isosurface.volume.values.ravel())
+        value, gradient = kernel.interpolant(values, res, cell, mi.Vector3f(q) - mi.Vector3f(cell), active)
+        return value - self._params.get("iso", self.iso), gradient

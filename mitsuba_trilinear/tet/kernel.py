@@ -116,6 +116,24 @@ def barycentric(data: TetData, p: mi.Point3f, tet, active) -> list:
     return [1.0 - lam.x - lam.y - lam.z, lam.x, lam.y, lam.z]
 
 
+def interpolant(data: TetData, values: mi.Float, tet, p: mi.Point3f, active) -> tuple[mi.Float, mi.Vector3f]:
+    """Value and gradient of the linear interpolant of per-vertex ``values`` (raw, not the
+    kernel's centred copy) in tetrahedron ``tet`` at ``p`` (kernel coordinates).
+
+    The gradient of a barycentric weight is a row of the inverse edge matrix;
+    plain gathers and arithmetic, so that drjit's AD differentiates the result
+    in ``values`` and ``p`` (how hits are attached to scene parameters).
+    """
+    ids = [dr.gather(mi.UInt32, data.tets, 4 * tet + k, active) for k in range(4)]
+    q = [vertex_position(data, ids[k], active) for k in range(4)]
+    e1, e2, e3 = q[1] - q[0], q[2] - q[0], q[3] - q[0]
+    inverse = dr.rcp(mi.Matrix3f(e1.x, e2.x, e3.x, e1.y, e2.y, e3.y, e1.z, e2.z, e3.z))
+    v = [dr.gather(mi.Float, values, ids[k], active) for k in range(4)]
+    rise = mi.Vector3f(v[1] - v[0], v[2] - v[0], v[3] - v[0])
+    gradient = mi.Vector3f(inverse[0] * rise.x + inverse[1] * rise.y + inverse[2] * rise.z)  # inverse^T rise
+    return v[0] + dr.dot(gradient, p - q[0]), gradient
+
+
 @dataclass
 class _Step:
     """What :func:`_tet_step` finds in one tetrahedron of the walk."""

@@ -1,4 +1,5 @@
-"""Isosurface-aware Python integrators (``iso_path``, ``iso_direct``, ``iso_aov``).
+"""Isosurface-aware Python integrators (``iso_path``, ``iso_direct``, ``iso_aov``; differentiable:
+``iso_prb``).
 
 Mitsuba's C++ integrators cannot see the ``trilinear`` shape (its ray tracer
 never calls Python intersection code), so these integrators trace every ray
@@ -12,6 +13,7 @@ PLUGINS = {
     "iso_path": (".integrators.iso_path", "IsoPathIntegrator"),
     "iso_direct": (".integrators.iso_direct", "IsoDirectIntegrator"),
     "iso_aov": (".integrators.iso_aov", "IsoAOVIntegrator"),
+    "iso_prb": (".integrators.iso_prb", "IsoPRBIntegrator"),
 }
 
 

@@ -18,6 +18,8 @@ with clear errors and the power-heuristic MIS weight.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import drjit as dr
 import mitsuba as mi
 
@@ -29,38 +31,40 @@ from ...checks import as_int
 # --------------------------------------------------------------------------
 
 
-def intersect(
-    scene: mi.Scene,
-    shapes: list,
-    ray: mi.Ray3f,
-    active: mi.Bool = True,
-    coherent: bool = False,
-) -> tuple[mi.SurfaceInteraction3f, mi.Bool]:
-    """Nearest surface interaction along ``ray`` over the scene and ``shapes``.
+@dataclass
+class SceneHit:
+    """Where a ray first meets the scene or one of its isosurfaces, before the
+    interaction is built (pbrt's split: finding the hit, then the interaction).
+
+    ``scene``: Mitsuba's preliminary intersection; ``shapes``: each isosurface
+    shape's kernel hit; ``winner``: 0 for the scene (or a miss), ``k + 1`` for
+    ``shapes[k]``. A PyTree, so that loops can carry it.
+    """
+
+    scene: mi.PreliminaryIntersection3f
+    shapes: tuple
+    winner: mi.UInt32
+
+    def on_iso(self) -> mi.Bool:
+        return self.winner != 0
+
+
+def intersect_preliminary(
+    scene: mi.Scene, shapes: list, ray: mi.Ray3f, active: mi.Bool = True, coherent: bool = False
+) -> SceneHit:
+    """Nearest hit along ``ray`` over the scene and ``shapes`` (no interaction yet).
 
     The scene's own geometry is intersected first; its hit distance becomes
-    ``maxt`` for the first trilinear shape, whose hit (if nearer) shortens it
-    for the next one, and so on, so every shape stops marching at the
-    nearest surface found so far. Ties go to the earlier candidate (scene,
-    then shapes in list order). Only the winner of each lane builds its full
-    interaction: the scene for lanes it wins or where nothing is hit (so that
-    misses carry the usual ``wi``/``t = inf`` that environment emitters
-    expect), the winning trilinear shape elsewhere.
-
-    Returns ``(si, on_iso)``: ``on_iso`` marks lanes whose hit lies on an
-    isosurface; there ``si.prim_index`` is the hit cell's flat index and
-    ``si.shape`` the trilinear shape.
+    ``maxt`` for the first isosurface shape, whose hit (if nearer) shortens it
+    for the next one, and so on, so every shape stops marching at the nearest
+    surface found so far. Ties go to the earlier candidate (scene, then shapes
+    in list order).
     """
     active = mi.Bool(active)
     pi = scene.ray_intersect_preliminary(ray, coherent=coherent, active=active)
-    if not shapes:
-        si = pi.compute_surface_interaction(ray, mi.RayFlags.All, active)
-        return si, mi.Bool(False)
-
-    # Nearest-so-far distance, used as maxt of the following queries.
-    ray_near = mi.Ray3f(ray)
+    ray_near = mi.Ray3f(ray)  # nearest-so-far distance, the maxt of the following queries
     ray_near.maxt = dr.select(active & pi.is_valid(), pi.t, ray.maxt)
-    winner = mi.UInt32(0)  # 0: scene (or miss), k + 1: shapes[k]
+    winner = mi.UInt32(0)
     hits = []
     for k, shape in enumerate(shapes):
         hit = shape.intersect_preliminary(ray_near, active)
@@ -68,14 +72,42 @@ def intersect(
         ray_near.maxt = dr.select(nearer, hit.t, ray_near.maxt)
         winner = dr.select(nearer, k + 1, winner)
         hits.append(hit)
+    return SceneHit(pi, tuple(hits), winner)
 
-    scene_wins = active & (winner == 0)
-    si = pi.compute_surface_interaction(ray, mi.RayFlags.All, scene_wins)
-    for k, (shape, hit) in enumerate(zip(shapes, hits)):
-        won = active & (winner == k + 1)
-        si_iso = shape.compute_interaction(ray, hit, won)
-        si = dr.select(won, si_iso, si)
-    return si, active & (winner != 0)
+
+def interaction(
+    scene: mi.Scene, shapes: list, ray: mi.Ray3f, hit: SceneHit, active: mi.Bool = True,
+    ray_flags=mi.RayFlags.All,
+) -> mi.SurfaceInteraction3f:
+    """The surface interaction of ``hit`` (of :func:`intersect_preliminary` with the same
+    ``shapes`` and ``ray``). Only the winner of each lane builds it: the scene where it
+    wins or nothing is hit (so that misses carry the usual ``wi``/``t = inf`` that
+    environment emitters expect), the winning isosurface shape elsewhere; there
+    ``si.prim_index`` is the hit cell and ``si.shape`` the isosurface shape.
+    ``ray_flags`` as Mitsuba's (``DetachShape``, ``FollowShape`` for derivatives)."""
+    active = mi.Bool(active)
+    si = hit.scene.compute_surface_interaction(ray, ray_flags, active & (hit.winner == 0))
+    for k, (shape, shape_hit) in enumerate(zip(shapes, hit.shapes)):
+        won = active & (hit.winner == k + 1)
+        si = dr.select(won, shape.compute_interaction(ray, shape_hit, won, ray_flags), si)
+    return si
+
+
+def intersect(
+    scene: mi.Scene,
+    shapes: list,
+    ray: mi.Ray3f,
+    active: mi.Bool = True,
+    coherent: bool = False,
+) -> tuple[mi.SurfaceInteraction3f, mi.Bool]:
+    """Nearest surface interaction along ``ray`` over the scene and ``shapes``
+    (:func:`intersect_preliminary`, then :func:`interaction`).
+
+    Returns ``(si, on_iso)``: ``on_iso`` marks lanes whose hit lies on an isosurface.
+    """
+    active = mi.Bool(active)
+    hit = intersect_preliminary(scene, shapes, ray, active, coherent)
+    return interaction(scene, shapes, ray, hit, active), active & hit.on_iso()
 
 
 def ray_test(scene: mi.Scene, shapes: list, ray: mi.Ray3f, active: mi.Bool = True) -> mi.Bool:
@@ -91,30 +123,29 @@ def ray_test(scene: mi.Scene, shapes: list, ray: mi.Ray3f, active: mi.Bool = Tru
 
 
 def skip_area_emitters(
-    scene: mi.Scene,
-    shapes: list,
-    ray: mi.Ray3f,
-    si: mi.SurfaceInteraction3f,
-    on_iso: mi.Bool,
-    active: mi.Bool,
-) -> tuple[mi.SurfaceInteraction3f, mi.Bool]:
+    scene: mi.Scene, shapes: list, ray: mi.Ray3f, hit: SceneHit, active: mi.Bool = True
+) -> tuple[mi.Ray3f, SceneHit]:
     """Continue ``ray`` through every area emitter it hits (for ``hide_emitters``).
 
-    ``si``/``on_iso`` are the ray's first interaction; returns the first
-    interaction that is not on an area emitter (or a miss).
+    ``hit`` is the ray's first hit; returns the ray that leaves the last emitter
+    passed and its first hit that is not on an area emitter (or a miss).
     """
-    return _skip_area_emitters(scene, shapes, ray, si, on_iso, mi.Bool(active))
+    return _skip_area_emitters(scene, shapes, mi.Ray3f(ray), hit, mi.Bool(active))
+
+
+def _on_emitter(scene, shapes, ray, hit, active):
+    si = interaction(scene, shapes, ray, hit, active, mi.RayFlags.Minimal)
+    return si, active & si.is_valid() & (si.shape.emitter() != None)  # noqa: E711
 
 
 @dr.syntax
-def _skip_area_emitters(scene, shapes, ray, si, on_iso, active):
-    ray = mi.Ray3f(ray)
-    skipping = active & si.is_valid() & (si.shape.emitter() != None)  # noqa: E711
+def _skip_area_emitters(scene, shapes, ray, hit, active):
+    si, skipping = _on_emitter(scene, shapes, ray, hit, active)
     while skipping:
         ray = si.spawn_ray(ray.d)
-        si, on_iso = intersect(scene, shapes, ray, skipping)
-        skipping &= si.is_valid() & (si.shape.emitter() != None)  # noqa: E711
-    return si, on_iso
+        hit = intersect_preliminary(scene, shapes, ray, skipping)
+        si, skipping = _on_emitter(scene, shapes, ray, hit, skipping)
+    return ray, hit
 
 
 def spawn_shadow_ray(si: mi.SurfaceInteraction3f, ds: mi.DirectionSample3f) -> mi.Ray3f:

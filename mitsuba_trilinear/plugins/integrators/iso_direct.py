@@ -103,10 +103,11 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
         result = mi.Spectrum(0.0)
 
         # ------------------- Camera ray and visible emitters -------------------
-        si, on_iso = common.intersect(scene, shapes, ray, active, coherent=True)
+        hit = common.intersect_preliminary(scene, shapes, ray, active, coherent=True)
         if dr.hint(self.hide_emitters, mode="scalar"):
-            si, on_iso = common.skip_area_emitters(scene, shapes, ray, si, on_iso, active)
-        else:
+            ray, hit = common.skip_area_emitters(scene, shapes, ray, hit, active)
+        si = common.interaction(scene, shapes, ray, hit, active)
+        if dr.hint(not self.hide_emitters, mode="scalar"):
             result += si.emitter(scene, active).eval(si, active)
 
         valid_ray = active & si.is_valid()

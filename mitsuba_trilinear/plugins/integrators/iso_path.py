@@ -105,9 +105,10 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
         prev_bsdf_delta = mi.Bool(True)  # was that sample a delta lobe?
 
         # Current vertex: the camera ray's first hit (through hidden emitters).
-        si, on_iso = common.intersect(scene, shapes, ray, active, coherent=True)
+        hit = common.intersect_preliminary(scene, shapes, ray, active, coherent=True)
         if dr.hint(self.hide_emitters, mode="scalar"):
-            si, on_iso = common.skip_area_emitters(scene, shapes, ray, si, on_iso, active)
+            ray, hit = common.skip_area_emitters(scene, shapes, ray, hit, active)
+        si = common.interaction(scene, shapes, ray, hit, active)
 
         while dr.hint(active, label="iso_path"):
             # Emission seen by the previous BSDF sample (or the camera):
