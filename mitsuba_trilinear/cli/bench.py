@@ -1,11 +1,12 @@
-"""``mitsuba-trilinear bench``: speed against accuracy (default), ``--perf`` (speed only), ``--tet``."""
+"""``mitsuba-trilinear bench``: speed against accuracy (default), ``--perf`` (speed only), ``--tet``,
+``--gradient`` (cost of a gradient step)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from ..bench import perf, tet
+from ..bench import gradient, perf, tet
 from ..bench import run as bench_run
 from ..bench.common import BenchError
 from ..plugins import register
@@ -46,7 +47,12 @@ def add_parser(sub) -> None:
                        help="speed only: ours vs sdfgrid vs a marching-cubes mesh, iso changes, a render (perf.json, perf.md)")
     bench.add_argument("--tet", action="store_true",
                        help="tetrahedral meshes: our walk vs a marching-tetrahedra mesh through Embree (tet.json, tet.md)")
-    bench.add_argument("--sizes", type=_sizes, metavar="N,M", help="--perf: blob grid sizes (default 64,128,256,512)")
+    bench.add_argument("--gradient", action="store_true",
+                       help="a gradient step (render + backward) vs a primal render: time and memory (gradient.json, gradient.md)")
+    bench.add_argument("--integrator", metavar="NAME",
+                       help=f"--gradient: differentiable integrator ({', '.join(gradient.INTEGRATORS)}; default iso_prb)")
+    bench.add_argument("--sizes", type=_sizes, metavar="N,M",
+                       help="--perf, --gradient: blob grid sizes (default 64,128,256,512; --gradient 64,256)")
     bench.add_argument("--no-render", action="store_true", help="--perf: leave out the render comparison")
     bench.add_argument("--no-ct", action="store_true", help="--perf: leave out the CT volume")
     bench.add_argument("--volumes", type=_names, metavar="A,B", help="volumes to run (default: the suite)")
@@ -73,13 +79,16 @@ def run(args: argparse.Namespace) -> int:
     check_counts(args, "rays", "camera_rays", "rounds")
     out = output_folder(args.out)
     register(args.variant)
-    if args.perf and args.tet:
-        raise CliError("--perf and --tet: choose one")
+    if sum(bool(flag) for flag in (args.perf, args.tet, args.gradient)) > 1:
+        raise CliError("--perf, --tet and --gradient: choose one")
+    if args.gradient:
+        return _gradient(args, out)
+    _refuse(args, ("integrator",), "only with --gradient")
     if args.perf:
         return _perf(args, out)
     if args.tet:
         return _tet(args, out)
-    _refuse(args, ("sizes", "no_render", "no_ct"), "only with --perf")
+    _refuse(args, ("sizes", "no_render", "no_ct"), "only with --perf (--sizes also with --gradient)")
     baselines = args.baselines
     if baselines is not None and [b.lower() for b in baselines] == ["none"]:
         baselines = []
@@ -118,4 +127,17 @@ def _tet(args: argparse.Namespace, out: Path) -> int:
     results = tet.run_tet(out, quick=args.quick, rounds=args.rounds, seed=args.seed)
     print(tet.tet_markdown(results))
     print(f"wrote tet.json and tet.md into {out} ({results['settings']['elapsed_s']:.0f} s)")
+    return 0
+
+
+def _gradient(args: argparse.Namespace, out: Path) -> int:
+    _refuse(args, ("volumes", "methods", "baselines", "families", "rays", "camera_rays", "no_render", "no_ct"),
+            "not used with --gradient")
+    try:
+        results = gradient.run_gradient(out, quick=args.quick, sizes=args.sizes, rounds=args.rounds,
+                                        integrator=args.integrator or "iso_prb")
+    except BenchError as exc:
+        raise CliError(str(exc)) from None
+    print(gradient.gradient_markdown(results))
+    print(f"wrote gradient.json and gradient.md into {out} ({results['settings']['elapsed_s']:.0f} s)")
     return 0

@@ -1,7 +1,7 @@
 """The ``mitsuba-trilinear`` command: the parser, :func:`main`, and how failures become one line.
 
 Each command lives in its own module (:mod:`.render`, :mod:`.demo`, :mod:`.bench`,
-:mod:`.info`), which adds its options and runs it.
+:mod:`.info`, :mod:`.inverse`), which adds its options and runs it.
 
 ``mitsuba-trilinear render SCENE.xml -o OUT.exr [--spp N] [-D name=value ...] [--iso [NAME=]VALUE ...] [--res W[xH]] [--aovs depth,position,normal,cell] [--allow-empty] [--keep-partial] [--quiet] [--seed S] [--exposure EV] [--variant V]``
     Render a Mitsuba XML scene (with ``trilinear`` / ``tetrahedral`` shapes) to OUT.exr (float32
@@ -37,6 +37,11 @@ Each command lives in its own module (:mod:`.render`, :mod:`.demo`, :mod:`.bench
 ``mitsuba-trilinear info FILE [--json]``
     Size, placement, value statistics and suggested iso values of a volume file.
 
+``mitsuba-trilinear inverse --out DIR [--quick] [--problems iso,data] [--integrator NAME]``
+    The inverse-rendering example (:mod:`mitsuba_trilinear.examples.inverse`): recover the
+    iso value, then the samples, of the blobs from a ring of views; writes loss.png,
+    iso_views.png / data_views.png (target, start, result) and inverse.json into DIR.
+
 Every failure prints one line ``mitsuba-trilinear: error: ...`` to stderr and
 exits with status 1 (130 when interrupted), leaving no output file;
 ``--debug`` shows the traceback. Notices (e.g. an integrator replaced by its
@@ -53,7 +58,7 @@ import traceback
 import warnings
 from typing import Iterator, Sequence
 
-from . import bench, demo, info, render
+from . import bench, demo, info, inverse, render
 from .common import INTERRUPTED, PROG, CliError, say
 
 _SOURCE_TAG = re.compile(r"\[[A-Za-z0-9_]+\.(?:cpp|h|py):\d+\] ")
@@ -72,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for command in (render, demo, info, bench):
+    for command in (render, demo, info, bench, inverse):
         command.add_parser(sub)
     for subparser in sub.choices.values():  # --debug also after the command
         subparser.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
