@@ -13,6 +13,7 @@ from mitsuba_trilinear import data
 from mitsuba_trilinear.plugins.base import iso_shapes
 from mitsuba_trilinear.tet.build import cube_grid_tets
 from mitsuba_trilinear.tet.mesh import TetMesh
+from tests.helpers.kernels import kernel_hashes
 
 STAND_IN = ("faces", "vertex_positions", "vertex_normals", "vertex_texcoords")
 VALUES = data.blobs("cube", 16).values.astype(np.float32)
@@ -41,25 +42,11 @@ def _render(scene: mi.Scene) -> np.ndarray:
     return np.array(mt.render(scene, spp=4, seed=3))
 
 
-def _kernel_hashes(fn) -> set[str]:
-    """Hashes of the JIT kernels that ``fn()`` launches."""
-    dr.eval()
-    dr.kernel_history()  # clears it
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        fn()
-        dr.sync_thread()
-        history = dr.kernel_history()
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
-    return {k["hash"] for k in history if k["type"] == dr.KernelType.JIT}
-
-
 def _renders_without_recompiling(scene: mi.Scene, update) -> None:
     """``update()`` changes ``scene``; the render after it runs the kernels of the render before."""
-    before = _kernel_hashes(lambda: _render(scene))
+    before = kernel_hashes(lambda: _render(scene))
     update()
-    assert _kernel_hashes(lambda: _render(scene)) <= before
+    assert kernel_hashes(lambda: _render(scene)) <= before
 
 
 def test_trilinear_parameters_are_listed():

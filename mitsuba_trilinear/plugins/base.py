@@ -332,5 +332,15 @@ def surface_interaction(shape: mi.Shape, ray: mi.Ray3f, t, p, n, prim_index, val
 
 
 def iso_shapes(scene: mi.Scene) -> list:
-    """The isosurface shapes of ``scene`` (``trilinear`` and ``tetrahedral``), as Python objects."""
-    return [s for s in scene.shapes() if getattr(s, "IS_ISOSURFACE", False)]
+    """The isosurface shapes of ``scene`` (``trilinear`` and ``tetrahedral``), as Python objects:
+    the scene's own, then one :class:`~mitsuba_trilinear.plugins.instances.InstancedShape` per
+    (``instance``, isosurface shape of its ``shapegroup``) pair. ``ValueError`` for what cannot
+    be traced (see :func:`~mitsuba_trilinear.plugins.instances.scene_placements`)."""
+    from .instances import InstancedShape, scene_placements  # instances.py imports nothing from here: no cycle
+
+    direct, placed = scene_placements(scene)
+    return direct + [
+        InstancedShape(shape, instance, transform_matrix(to_world, f"instance {instance.id()!r} parameter 'to_world'"),
+                       surface_interaction)
+        for shape, instance, to_world in placed
+    ]
