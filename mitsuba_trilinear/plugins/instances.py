@@ -126,7 +126,8 @@ class InstancedShape:
     rebuilt from the normal, ``si.shape`` the isosurface shape (its BSDF scatters) and
     ``si.instance`` the instance, as Mitsuba's instances set them. Other attributes
     (``iso``, ``set_iso``, ``shape_id``, ``isosurface``, ``inside``, ...) are the
-    shape's: changing them changes every placement of the shape.
+    shape's: changing them changes every placement of the shape. The instance's
+    ``to_world`` is read as a value: gradients with respect to it are not tracked.
     """
 
     def __init__(self, shape, instance: mi.Shape, to_world: np.ndarray,
