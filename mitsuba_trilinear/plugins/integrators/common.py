@@ -89,7 +89,7 @@ def interaction(
     si = hit.scene.compute_surface_interaction(ray, ray_flags, active & (hit.winner == 0))
     for k, (shape, shape_hit) in enumerate(zip(shapes, hit.shapes)):
         won = active & (hit.winner == k + 1)
-        si = dr.select(won, shape.compute_interaction(ray, shape_hit, won, ray_flags), si)
+        si = dr.select(won, shape.compute_interaction(ray, shape_hit, won, ray_flags=ray_flags), si)
     return si
 
 
