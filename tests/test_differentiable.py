@@ -146,3 +146,26 @@ def test_tetrahedral_values_have_derivatives():
     r = dv.directional_derivatives(load, move, 2e-2, spp=16, modes=("forward",))
     assert abs(r["fd"]) > 10.0
     assert abs(r["forward"] - r["fd"]) <= 0.05 * abs(r["fd"]), r
+
+
+def test_derivatives_flow_through_instances():
+    # The plane in a shapegroup, placed by an instance 2 up in y: its iso value moves the
+    # hit as for the plane placed directly (the ray comes down at y = 2.5).
+    scene = mt.load_dict({
+        "type": "scene",
+        "group": {"type": "shapegroup", "s": {"type": "trilinear", "data": PLANE, "iso": 0.0, "inside": "below"}},
+        "placed": {"type": "instance", "shape": {"type": "ref", "id": "group"},
+                   "to_world": mi.ScalarTransform4f().translate([0, 2, 0])},
+    })
+    params = mi.traverse(scene)
+    (shape,) = mt.iso_shapes(scene)
+    theta = mi.Float(0.0)
+    dr.enable_grad(theta)
+    params["group.s.iso"] = mi.Float(0.0) + H * theta
+    params.update()
+    ray = mi.Ray3f(mi.Point3f(0.5, 2.5, 2.0), mi.Vector3f(0, 0, -1))
+    si = shape.compute_interaction(ray, shape.intersect_preliminary(ray), True, ray_flags=mi.RayFlags.All)
+    dr.forward(theta, dr.ADFlag.ClearNone)
+    assert np.allclose(np.array(si.p).ravel(), [0.5, 2.5, 0.5], atol=1e-5)
+    assert np.allclose(dr.grad(si.t), -1.0, atol=1e-5)
+    assert np.allclose(np.array(dr.grad(si.p)).ravel(), [0, 0, 1], atol=1e-5)
