@@ -45,18 +45,23 @@ def smooth_direction(shape: tuple, seed: int = 3) -> np.ndarray:
     return (field / np.abs(field).max()).astype(np.float32)
 
 
+def _camera(height: float, fov: float, res: int, spp: int) -> dict:
+    """A camera at ``z = height`` above the unit box's centre, looking down at it (box filter)."""
+    return {
+        "type": "perspective", "fov": fov,
+        "to_world": mi.ScalarTransform4f().look_at(origin=[0.5, 0.5, height], target=[0.5, 0.5, 0.5], up=[0, 1, 0]),
+        "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
+        "sampler": {"type": "independent", "sample_count": spp},
+    }
+
+
 def interior_scene(integrator: dict, res: int = 16, spp: int = 16) -> dict:
     """A camera above the waving sheet, lit by a point light: every pixel sees the sheet's
     interior, and (with ``max_depth`` 2) no visibility changes as the sheet moves."""
     return {
         "type": "scene",
         "integrator": integrator,
-        "sensor": {
-            "type": "perspective", "fov": 30,
-            "to_world": mi.ScalarTransform4f().look_at(origin=[0.5, 0.5, 2.0], target=[0.5, 0.5, 0.5], up=[0, 1, 0]),
-            "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
-            "sampler": {"type": "independent", "sample_count": spp},
-        },
+        "sensor": _camera(2.0, 30, res, spp),
         "sheet": {"type": "trilinear", "data": height_field(), "iso": 0.0, "inside": "below",
                   "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.7, 0.5, 0.3]}}},
         # High enough that the waves cast no shadows. No sky: its occlusion by the waves,
@@ -70,12 +75,7 @@ def silhouette_scene(integrator: dict, res: int = 16, spp: int = 16) -> dict:
     return {
         "type": "scene",
         "integrator": integrator,
-        "sensor": {
-            "type": "perspective", "fov": 40,
-            "to_world": mi.ScalarTransform4f().look_at(origin=[0.5, 0.5, 2.2], target=[0.5, 0.5, 0.5], up=[0, 1, 0]),
-            "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
-            "sampler": {"type": "independent", "sample_count": spp},
-        },
+        "sensor": _camera(2.2, 40, res, spp),
         "ball": {"type": "trilinear", "data": ball(), "iso": 0.3, "inside": "below",
                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.1, 0.1, 0.1]}}},
         "env": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
