@@ -17,6 +17,8 @@ This module is re-imported for every newly selected variant (see
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -107,6 +109,34 @@ def _same_cuts(a: dict, b: dict) -> bool:
 def _vector3(value) -> np.ndarray:
     arr = np.array(value, dtype=np.float64)
     return arr.reshape(3) if arr.size == 3 else arr
+
+
+@dataclass
+class SilhouettePoint:
+    """Where a ray just inside an isosurface silhouette (it hits the surface at ``t_hit``)
+    is closest to missing it: the point ``x*`` of ``G = max sign * (f - iso)`` over the
+    ray near the hit, ``G > 0`` on hitting rays, 0 on the silhouette (see
+    :mod:`mitsuba_trilinear.plugins.integrators.silhouettes`). Kernel coordinates."""
+
+    t: mi.Float  # ray parameter of x*
+    sign: mi.Float  # +-1
+    q: mi.Point3f  # x*
+    normal: mi.Vector3f  # unit normal of the plane x* is held on (cell face, cut, mesh face); zero if none
+    gradient: mi.Vector3f  # field gradient at x* (one-sided on a plane: its in-plane part is what counts)
+    value: mi.Float  # G
+    valid: mi.Bool
+    hit: object  # the cell or tetrahedron of x*, for ``_field``
+
+
+def held_plane(candidates: list, tol: float) -> mi.Vector3f:
+    """Of ``(unit normal, signed distance)`` pairs, the normal of the plane nearest to the point
+    if within ``tol``, else zero (the point is free)."""
+    best, normal = mi.Float(tol), mi.Vector3f(0.0)
+    for n, distance in candidates:
+        nearer = dr.abs(distance) < best
+        best = dr.select(nearer, dr.abs(distance), best)
+        normal = dr.select(nearer, n, normal)
+    return normal
 
 
 class IsosurfaceShape(mi.Mesh):
@@ -378,6 +408,41 @@ class IsosurfaceShape(mi.Mesh):
         if not mi.has_flag(ray_flags, mi.RayFlags.DetachShape) and self._moving_params():
             si = self._attach(si, ray, hit, q0, valid, ray_flags)
         return si
+
+
+    # -- silhouettes (iso_prb_projective) -----------------------------------------
+    def silhouette_point(self, ray: mi.Ray3f, hit, active: mi.Bool) -> SilhouettePoint:
+        """The :class:`SilhouettePoint` of ``ray``, which hits this surface at ``hit`` (an
+        ``intersect_preliminary`` result) just inside a silhouette. Detached."""
+        raise NotImplementedError
+
+    def _kernel_ray(self, ray: mi.Ray3f) -> tuple[mi.Point3f, mi.Vector3f]:
+        """``ray`` in kernel coordinates (the parameter t is unchanged: an affine map)."""
+        raise NotImplementedError
+
+    def kernel_vector(self, v: mi.Vector3f) -> mi.Vector3f:
+        """A world vector (a displacement) in kernel coordinates."""
+        return self._kernel_ray(mi.Ray3f(mi.Point3f(0.0), v))[1]
+
+    def _kept_interval(self, o: mi.Point3f, d: mi.Vector3f, t: mi.Float) -> tuple[mi.Float, mi.Float]:
+        """The part of the kernel ray ``o + t d`` outside the cut regions that holds ``t``."""
+        a0, b0, a1, b1 = clipping.kept_intervals(self.isosurface.clip, o, d, mi.Float(-dr.inf), mi.Float(dr.inf))
+        second = (a1 <= b1) & (t > b0)
+        return dr.select(second, a1, a0), dr.select(second, b1, b0)
+
+    def _cut_planes(self, q: mi.Point3f) -> list:
+        """``(unit normal, signed distance of q)`` of the cut regions' planes (kernel coordinates)."""
+        clip = self.isosurface.clip
+        planes = []
+        if clip.has_plane:
+            length = dr.norm(clip.plane_n)
+            planes.append((clip.plane_n / length, (dr.dot(clip.plane_n, q) - clip.plane_c) / length))
+        if clip.has_box:
+            for n, lo, hi in ((clip.box_n0, clip.box_lo.x, clip.box_hi.x), (clip.box_n1, clip.box_lo.y, clip.box_hi.y),
+                              (clip.box_n2, clip.box_lo.z, clip.box_hi.z)):
+                length = dr.norm(n)
+                planes += [(n / length, (dr.dot(n, q) - lo) / length), (n / length, (dr.dot(n, q) - hi) / length)]
+        return planes
 
 
 def surface_interaction(shape: mi.Shape, ray: mi.Ray3f, t, p, n, prim_index, valid) -> mi.SurfaceInteraction3f:

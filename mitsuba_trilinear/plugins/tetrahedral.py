@@ -15,7 +15,7 @@ from ..io.meshes import load_tet_mesh
 from ..tet import kernel as tet_kernel
 from ..tet.isosurface import TetIsosurface
 from ..tet.mesh import TetMesh
-from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_props, transform_matrix
+from .base import IsosurfaceShape, SilhouettePoint, clip_props, held_plane, refuse_emitter, surface_props, transform_matrix
 from .refs import resolve_reference
 
 
@@ -185,6 +185,40 @@ class TetrahedralShape(IsosurfaceShape):
         t = dr.select(valid, hit.t, 0.0)
         p = ray.o + t * ray.d
         return self._interaction(ray, hit, dr.fma(d, t, o), p, n, hit.tet, valid, ray_flags)
+
+    _kernel_ray = _local_ray
+
+    def silhouette_point(self, ray: mi.Ray3f, hit, active: mi.Bool) -> SilhouettePoint:
+        """See :meth:`IsosurfaceShape.silhouette_point`. The field is linear in each
+        tetrahedron, so ``sign * (f - iso)``, rising past the hit, peaks on the face
+        where it starts to fall, on the mesh boundary or at a cut: found by walking the
+        mesh along the ray. Walking back, the cut or mesh boundary the ray enters
+        through gives the other candidate, ``-sign * (f - iso)`` there; the smaller wins."""
+        o, d = self._local_ray(ray)
+        data = self.isosurface.data
+        _, grad_hit = self._field(hit, dr.fma(d, hit.t, o), active)
+        sign = dr.sign(dr.dot(grad_hit, d))
+        ta, tb = self._kept_interval(o, d, hit.t)
+        t_after, tet_after, n_after, ok_after = tet_kernel.walk(data, o, d, hit.tet, hit.t, tb, sign, active)
+        back, tet_before, n_before, ok_before = tet_kernel.walk(data, o, -d, hit.tet, -hit.t, -ta, None, active)
+
+        def field(t, tet):
+            q = dr.fma(d, t, o)
+            return self._field(tet_kernel.TetHit(t, tet), q, active)
+
+        after = sign * field(t_after, tet_after)[0]
+        before = dr.select(ok_before, -sign * field(-back, tet_before)[0], dr.inf)
+        use_before = before < after
+        sign = dr.select(use_before, -sign, sign)
+        t = dr.select(use_before, -back, t_after)
+        tet = dr.select(use_before, tet_before, tet_after)
+        walked = dr.select(use_before, n_before, n_after)
+        value, gradient = field(t, tet)
+        q = dr.fma(d, t, o)
+        on_face = dr.select(dr.squared_norm(walked) > 0, 0.0, dr.inf)
+        normal = held_plane(self._cut_planes(q) + [(walked, on_face)], 1e-5 * data.extent)
+        valid = active & dr.isfinite(t) & dr.select(use_before, ok_before, ok_after)
+        return SilhouettePoint(t, sign, q, normal, gradient, sign * value, valid, tet_kernel.TetHit(t, tet))
 
     def _field(self, hit, q: mi.Point3f, active) -> tuple[mi.Float, mi.Vector3f]:
         values = self._params.get("values")

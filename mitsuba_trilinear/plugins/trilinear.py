@@ -16,11 +16,16 @@ from ..grid import kernel
 from ..grid.isosurface import METHODS, Isosurface
 from ..io.formats import parse_dims
 from ..volume import Volume
-from .base import IsosurfaceShape, clip_props, refuse_emitter, surface_props, transform_matrix
+from .base import IsosurfaceShape, SilhouettePoint, clip_props, held_plane, refuse_emitter, surface_props, transform_matrix
 from .refs import resolve_reference
 
 #: What :meth:`TrilinearShape.intersect_preliminary` returns.
 PreliminaryHit = kernel.GridHit
+
+#: Golden-section steps of the search for a silhouette point (the bracket shrinks 0.618x a step).
+_GOLDEN_STEPS = 40
+#: How close (cells) to a plane a silhouette point is held on it.
+_PLANE_TOL = 1e-3
 
 _PLACEMENTS = ("unit", "volume")
 
@@ -293,6 +298,49 @@ class TrilinearShape(IsosurfaceShape):
         p = self._grid_to_world @ mi.Vector3f(p_grid) + self._grid_corner
         return self._interaction(ray, hit, p_grid, p, n, hit.cell, valid, ray_flags)
 
+    _kernel_ray = _grid_ray
+
+    def _cell_hit(self, q: mi.Point3f) -> PreliminaryHit:
+        """The cell holding grid point ``q`` (clamped to the grid), as a hit for ``_field``."""
+        nx, ny, nz = self.isosurface.grid.res
+        cell = dr.clip(mi.Vector3i(dr.floor(q)), 0, mi.Vector3i(nx - 2, ny - 2, nz - 2))
+        return PreliminaryHit(mi.Float(0.0), mi.UInt32((cell.z * (ny - 1) + cell.y) * (nx - 1) + cell.x),
+                              mi.Vector3f(q) - mi.Vector3f(cell))
+
+    def silhouette_point(self, ray: mi.Ray3f, hit: PreliminaryHit, active: mi.Bool) -> SilhouettePoint:
+        """See :meth:`IsosurfaceShape.silhouette_point`. Past the hit, ``sign * (f - iso)``
+        rises from 0 to its maximum where the ray is tangent to the surface or meets a
+        crease (a cell face, a cut, the grid box): found by golden-section search over
+        one cell. Before the hit, a cut (or the box) that the ray enters through just
+        before it gives the other candidate, ``-sign * (f - iso)`` there; the smaller wins."""
+        o, d = self._grid_ray(ray)
+        nx, ny, nz = self.isosurface.grid.res
+
+        def field(t):
+            q = dr.fma(d, t, o)
+            return self._field(self._cell_hit(q), q, active)[0]
+
+        _, grad_hit = self._field(hit, dr.fma(d, hit.t, o), active)
+        sign = dr.sign(dr.dot(grad_hit, d))
+        ta, tb = self._kept_interval(o, d, hit.t)
+        ta, tb = kernel.clip_to_box(mi.Vector3f(0.0), mi.Vector3f(nx - 1, ny - 1, nz - 1), o, d, ta, tb)
+        cell = dr.rcp(dr.norm(d))  # one cell along the ray
+        t_after = _golden_max(lambda t: sign * field(t), dr.maximum(hit.t - 0.25 * cell, ta),
+                              dr.minimum(hit.t + cell, tb), active)
+        after = sign * field(t_after)
+        before = dr.select(ta > hit.t - cell, -sign * field(ta), dr.inf)
+        use_before = before < after
+        sign = dr.select(use_before, -sign, sign)
+        t = dr.select(use_before, ta, t_after)
+        q = dr.fma(d, t, o)
+        cell_hit = self._cell_hit(q)
+        value, gradient = self._field(cell_hit, q, active)
+        faces = [(mi.Vector3f(*(1.0 if k == axis else 0.0 for k in range(3))), q[axis] - dr.round(q[axis]))
+                 for axis in range(3)]
+        normal = held_plane(self._cut_planes(q) + faces, _PLANE_TOL)
+        valid = active & dr.isfinite(t) & (ta <= tb)
+        return SilhouettePoint(t, sign, q, normal, gradient, sign * value, valid, cell_hit)
+
     def _field(self, hit: PreliminaryHit, q: mi.Point3f, active) -> tuple[mi.Float, mi.Vector3f]:
         res = self.isosurface.grid.res
         cell = kernel.cell_coordinates(res, hit.cell)
@@ -300,3 +348,18 @@ class TrilinearShape(IsosurfaceShape):
         values = samples.array if samples is not None else mi.Float(self.isosurface.volume.values.ravel())
         value, gradient = kernel.interpolant(values, res, cell, mi.Vector3f(q) - mi.Vector3f(cell), active)
         return value - self._params.get("iso", self.iso), gradient
+
+
+@dr.syntax
+def _golden_max(func, lo: mi.Float, hi: mi.Float, active: mi.Bool) -> mi.Float:
+    """Where ``func`` (of the ray parameter) is largest on ``[lo, hi]`` (unimodal there)."""
+    ratio = 0.6180339887
+    a, b = mi.Float(lo), mi.Float(hi)
+    step = mi.UInt32(0)
+    while active & (step < _GOLDEN_STEPS):
+        c1 = b - ratio * (b - a)
+        c2 = a + ratio * (b - a)
+        left = func(c1) > func(c2)
+        a, b = dr.select(left, a, c1), dr.select(left, c2, b)
+        step += 1
+    return 0.5 * (a + b)

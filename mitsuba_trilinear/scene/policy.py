@@ -24,7 +24,8 @@ from ..plugins import SHAPES
 from ..plugins.integrators import PLUGINS
 
 #: Built-in integrators and the isosurface-aware integrator that replaces each.
-ISO_REPLACEMENTS = {"path": "iso_path", "direct": "iso_direct", "aov": "iso_aov", "prb": "iso_prb"}
+ISO_REPLACEMENTS = {"path": "iso_path", "direct": "iso_direct", "aov": "iso_aov", "prb": "iso_prb",
+                    "prb_projective": "iso_prb_projective"}
 
 #: This package's integrators (they see isosurface shapes).
 ISO_INTEGRATORS = frozenset(PLUGINS)

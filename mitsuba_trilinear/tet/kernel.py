@@ -106,13 +106,19 @@ def vertex_position(data: TetData, index, active) -> mi.Point3f:
     return mi.Point3f(*(dr.gather(mi.Float, data.points, 3 * index + a, active) for a in range(3)))
 
 
-def barycentric(data: TetData, p: mi.Point3f, tet, active) -> list:
-    """Barycentric coordinates of the point ``p`` (kernel coordinates) in tetrahedron ``tet``: four weights."""
+def _frame(data: TetData, tet, active) -> tuple[list, mi.Point3f, mi.Matrix3f]:
+    """Vertex ids, first vertex and inverse edge matrix of tetrahedron ``tet``: barycentric
+    weights 1..3 of ``p`` are ``inverse @ (p - q0)`` (so the rows are their gradients)."""
     ids = [dr.gather(mi.UInt32, data.tets, 4 * tet + k, active) for k in range(4)]
     q = [vertex_position(data, ids[k], active) for k in range(4)]
     e1, e2, e3 = q[1] - q[0], q[2] - q[0], q[3] - q[0]
-    edges = mi.Matrix3f(e1.x, e2.x, e3.x, e1.y, e2.y, e3.y, e1.z, e2.z, e3.z)  # columns: the edges
-    lam = dr.rcp(edges) @ mi.Vector3f(p - q[0])  # the matrix inverse
+    return ids, q[0], dr.rcp(mi.Matrix3f(e1.x, e2.x, e3.x, e1.y, e2.y, e3.y, e1.z, e2.z, e3.z))
+
+
+def barycentric(data: TetData, p: mi.Point3f, tet, active) -> list:
+    """Barycentric coordinates of the point ``p`` (kernel coordinates) in tetrahedron ``tet``: four weights."""
+    _, q0, inverse = _frame(data, tet, active)
+    lam = inverse @ mi.Vector3f(p - q0)
     return [1.0 - lam.x - lam.y - lam.z, lam.x, lam.y, lam.z]
 
 
@@ -124,14 +130,58 @@ def interpolant(data: TetData, values: mi.Float, tet, p: mi.Point3f, active) -> 
     plain gathers and arithmetic, so that drjit's AD differentiates the result
     in ``values`` and ``p`` (how hits are attached to scene parameters).
     """
-    ids = [dr.gather(mi.UInt32, data.tets, 4 * tet + k, active) for k in range(4)]
-    q = [vertex_position(data, ids[k], active) for k in range(4)]
-    e1, e2, e3 = q[1] - q[0], q[2] - q[0], q[3] - q[0]
-    inverse = dr.rcp(mi.Matrix3f(e1.x, e2.x, e3.x, e1.y, e2.y, e3.y, e1.z, e2.z, e3.z))
+    ids, q0, inverse = _frame(data, tet, active)
     v = [dr.gather(mi.Float, values, ids[k], active) for k in range(4)]
     rise = mi.Vector3f(v[1] - v[0], v[2] - v[0], v[3] - v[0])
     gradient = mi.Vector3f(inverse[0] * rise.x + inverse[1] * rise.y + inverse[2] * rise.z)  # inverse^T rise
-    return v[0] + dr.dot(gradient, p - q[0]), gradient
+    return v[0] + dr.dot(gradient, p - q0), gradient
+
+
+#: Tetrahedra a silhouette walk (:func:`walk`) crosses at most.
+WALK_STEPS = 16
+
+
+@dr.syntax
+def walk(data: TetData, o: mi.Point3f, d: mi.Vector3f, tet, t: mi.Float, t_end: mi.Float,
+         rising: mi.Float | None, active: mi.Bool):
+    """Walk ``o + t d`` from ``t`` in tetrahedron ``tet`` on through the mesh until ``t_end``,
+    the mesh boundary, or (``rising`` given) a neighbour in which ``rising * field``
+    falls along the ray; ``(t, tet, normal, ok)``: where it stopped, the tetrahedron
+    before that, the unit normal of the face it stopped on (zero at ``t_end``), and
+    whether it stopped within :data:`WALK_STEPS`. For silhouettes, where the
+    piecewise-linear field along a ray peaks on a face; not watertight like
+    :func:`intersect_tets` (a ray through an edge may take either side)."""
+    t, tet = mi.Float(t), mi.UInt32(tet)
+    normal = mi.Vector3f(0.0)
+    going, ok = mi.Bool(active), mi.Bool(False)
+    step = mi.UInt32(0)
+    while going:
+        _, q0, inverse = _frame(data, tet, going)
+        start, rate = inverse @ mi.Vector3f(o - q0), inverse @ d
+        weights = [1.0 - start.x - start.y - start.z, start.x, start.y, start.z]
+        rates = [-rate.x - rate.y - rate.z, rate.x, rate.y, rate.z]
+        rows = [-(inverse[0] + inverse[1] + inverse[2]), inverse[0], inverse[1], inverse[2]]
+        t_exit, face, face_normal = mi.Float(dr.inf), mi.UInt32(0), mi.Vector3f(0.0)
+        for k in range(4):  # the ray leaves where a falling barycentric weight reaches 0
+            t_k = dr.select(rates[k] < 0, -weights[k] / rates[k], dr.inf)
+            first = t_k < t_exit
+            t_exit, face, face_normal = dr.select(first, t_k, t_exit), dr.select(first, k, face), \
+                dr.select(first, mi.Vector3f(rows[k]), face_normal)
+        at_end = going & (t_exit >= t_end)
+        link = dr.gather(mi.Int32, data.neighbors, 4 * tet + face, going & ~at_end)
+        next_tet = mi.UInt32(dr.maximum(link, 0)) >> 2
+        on_face = going & ~at_end & (link < 0)
+        if dr.hint(rising is not None, mode="scalar"):
+            grad = mi.Vector3f(*(dr.gather(mi.Float, data.grads, 3 * next_tet + a, going & ~on_face) for a in range(3)))
+            on_face |= going & ~at_end & (rising * dr.dot(grad, d) <= 0)
+        t = dr.select(at_end, t_end, dr.select(going, t_exit, t))
+        normal = dr.select(on_face, dr.normalize(face_normal), normal)
+        ok |= at_end | on_face
+        going &= ~(at_end | on_face)
+        tet = dr.select(going, next_tet, tet)
+        step += 1
+        going &= step < WALK_STEPS
+    return t, tet, normal, ok
 
 
 @dataclass

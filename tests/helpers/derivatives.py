@@ -65,8 +65,10 @@ def interior_scene(integrator: dict, res: int = 16, spp: int = 16) -> dict:
     }
 
 
-def silhouette_scene(integrator: dict, res: int = 16, spp: int = 16) -> dict:
-    """A dark ball against a bright background: derivatives are dominated by the silhouette."""
+def silhouette_scene(integrator: dict, res: int = 16, spp: int = 16, sampler: str = "independent") -> dict:
+    """A dark ball against a bright background: derivatives are dominated by the silhouette.
+    With a ``stratified`` sampler, finite differences of the image (how many samples a
+    moving silhouette passes over) are far less noisy than with ``independent`` ones."""
     return {
         "type": "scene",
         "integrator": integrator,
@@ -74,7 +76,7 @@ def silhouette_scene(integrator: dict, res: int = 16, spp: int = 16) -> dict:
             "type": "perspective", "fov": 40,
             "to_world": mi.ScalarTransform4f().look_at(origin=[0.5, 0.5, 2.2], target=[0.5, 0.5, 0.5], up=[0, 1, 0]),
             "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
-            "sampler": {"type": "independent", "sample_count": spp},
+            "sampler": {"type": sampler, "sample_count": spp},
         },
         "ball": {"type": "trilinear", "data": ball(), "iso": 0.3, "inside": "below",
                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.1, 0.1, 0.1]}}},

@@ -1,5 +1,5 @@
 """Isosurface-aware Python integrators (``iso_path``, ``iso_direct``, ``iso_aov``; differentiable:
-``iso_prb``).
+``iso_prb``, ``iso_prb_projective``).
 
 Mitsuba's C++ integrators cannot see the ``trilinear`` shape (its ray tracer
 never calls Python intersection code), so these integrators trace every ray
@@ -14,6 +14,7 @@ PLUGINS = {
     "iso_direct": (".integrators.iso_direct", "IsoDirectIntegrator"),
     "iso_aov": (".integrators.iso_aov", "IsoAOVIntegrator"),
     "iso_prb": (".integrators.iso_prb", "IsoPRBIntegrator"),
+    "iso_prb_projective": (".integrators.iso_prb_projective", "IsoPRBProjectiveIntegrator"),
 }
 
 
