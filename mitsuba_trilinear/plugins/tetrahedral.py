@@ -199,8 +199,9 @@ class TetrahedralShape(IsosurfaceShape):
         _, grad_hit = self._field(hit, dr.fma(d, hit.t, o), active)
         sign = dr.sign(dr.dot(grad_hit, d))
         ta, tb = self._kept_interval(o, d, hit.t)
-        t_after, tet_after, n_after, ok_after = tet_kernel.walk(data, o, d, hit.tet, hit.t, tb, sign, active)
-        back, tet_before, n_before, ok_before = tet_kernel.walk(data, o, -d, hit.tet, -hit.t, -ta, None, active)
+        # (the peak is next to the hit; the entry may be far, e.g. across a cut-open bowl)
+        t_after, tet_after, n_after, ok_after = tet_kernel.walk(data, o, d, hit.tet, hit.t, tb, sign, active, 16)
+        back, tet_before, n_before, ok_before = tet_kernel.walk(data, o, -d, hit.tet, -hit.t, -ta, None, active, 1024)
 
         def field(t, tet):
             q = dr.fma(d, t, o)

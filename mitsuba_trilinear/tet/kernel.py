@@ -137,18 +137,16 @@ def interpolant(data: TetData, values: mi.Float, tet, p: mi.Point3f, active) -> 
     return v[0] + dr.dot(gradient, p - q0), gradient
 
 
-#: Tetrahedra a silhouette walk (:func:`walk`) crosses at most.
-WALK_STEPS = 16
 
 
 @dr.syntax
 def walk(data: TetData, o: mi.Point3f, d: mi.Vector3f, tet, t: mi.Float, t_end: mi.Float,
-         rising: mi.Float | None, active: mi.Bool):
+         rising: mi.Float | None, active: mi.Bool, steps: int):
     """Walk ``o + t d`` from ``t`` in tetrahedron ``tet`` on through the mesh until ``t_end``,
     the mesh boundary, or (``rising`` given) a neighbour in which ``rising * field``
     falls along the ray; ``(t, tet, normal, ok)``: where it stopped, the tetrahedron
     before that, the unit normal of the face it stopped on (zero at ``t_end``), and
-    whether it stopped within :data:`WALK_STEPS`. For silhouettes, where the
+    whether it stopped within ``steps`` tetrahedra. For silhouettes, where the
     piecewise-linear field along a ray peaks on a face; not watertight like
     :func:`intersect_tets` (a ray through an edge may take either side)."""
     t, tet = mi.Float(t), mi.UInt32(tet)
@@ -180,7 +178,7 @@ def walk(data: TetData, o: mi.Point3f, d: mi.Vector3f, tet, t: mi.Float, t_end: 
         going &= ~(at_end | on_face)
         tet = dr.select(going, next_tet, tet)
         step += 1
-        going &= step < WALK_STEPS
+        going &= step < steps
     return t, tet, normal, ok
 
 

@@ -120,9 +120,10 @@ def loss_weights(res: int, seed: int = 7) -> mi.TensorXf:
 
 
 def directional_derivatives(load: Callable[[], mi.Scene], move: Move, eps: float, spp: int, seed: int = 1,
-                            modes=("forward", "backward")) -> dict:
+                            modes=("forward", "backward"), ad_spp: int | None = None) -> dict:
     """``{"fd": ..., "forward": ..., "backward": ...}``: d loss / d theta at 0 by a central
-    difference (primal renders of fresh scenes at +-eps, same seed) and by AD."""
+    difference (primal renders of fresh scenes at +-eps, same seed) and by AD (with
+    ``ad_spp`` samples per pixel, default ``spp``)."""
     out = {}
     scene = load()
     params = mi.traverse(scene)
@@ -130,17 +131,17 @@ def directional_derivatives(load: Callable[[], mi.Scene], move: Move, eps: float
     res = scene.sensors()[0].film().size()[0]
     weights = loss_weights(res)
 
-    def loss_at(theta) -> mi.Float:
+    def loss_at(theta, samples: int) -> mi.Float:
         params[move.key] = move.value(base, theta)
         params.update()
-        return dr.sum(weights * mi.render(scene, params, spp=spp, seed=seed), axis=None).array
+        return dr.sum(weights * mi.render(scene, params, spp=samples, seed=seed), axis=None).array
 
-    plus, minus = float(loss_at(mi.Float(eps))[0]), float(loss_at(mi.Float(-eps))[0])
+    plus, minus = float(loss_at(mi.Float(eps), spp)[0]), float(loss_at(mi.Float(-eps), spp)[0])
     out["fd"] = (plus - minus) / (2 * eps)
     for mode in modes:
         theta = mi.Float(0.0)
         dr.enable_grad(theta)
-        loss = loss_at(theta)
+        loss = loss_at(theta, ad_spp or spp)
         if mode == "forward":
             dr.forward(theta)
             out[mode] = float(dr.grad(loss)[0])

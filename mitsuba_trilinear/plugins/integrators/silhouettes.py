@@ -39,6 +39,8 @@ silhouettes) is not covered.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -46,8 +48,12 @@ import numpy as np
 from . import common
 from ..base import iso_shapes
 
+#: Lattice spacing in pixels.
+LATTICE_STEP = float(__import__("os").environ.get("LSTEP", "1.0"))
 #: Bisection steps per lattice edge (the crossing to 2**-12 pixel).
 BISECTIONS = 12
+#: Rounds of bisection: the first on lattice edges, the next on the parts of an edge beside its crossings.
+ROUNDS = 2
 #: Relative depth difference of two ends on one isosurface that counts as an occlusion edge.
 DEPTH_JUMP = 0.02
 #: A crossing counts if the ray on its near side is within this many pixels (by G) of the silhouette.
@@ -79,8 +85,8 @@ class ImageSpace:
         self.to_pixel = [[float(v) for v in row] for row in m]
         self.norm = self._normalisation()
 
-    def ray(self, u: mi.Point2f, active=True) -> tuple[mi.Ray3f, mi.Spectrum]:
-        ray, weight = self.sensor.sample_ray(self.sensor.shutter_open(), 0.0, mi.Point2f(u / self.size),
+    def ray(self, u: mi.Point2f, active=True, wavelength=0.0) -> tuple[mi.Ray3f, mi.Spectrum]:
+        ray, weight = self.sensor.sample_ray(self.sensor.shutter_open(), wavelength, mi.Point2f(u / self.size),
                                              mi.Point2f(0.5), active)
         return mi.Ray3f(ray), weight
 
@@ -114,25 +120,34 @@ class ImageSpace:
 
 
 def _first_hit(scene, shapes, ray, active=True) -> tuple[mi.UInt32, mi.Float]:
-    """What ``ray`` sees: 0 (scene geometry or nothing) or ``k + 1`` (isosurface ``k``), and its t."""
+    """What ``ray`` sees, and its t: 0 (scene geometry or nothing), or for isosurface ``k``
+    ``2 k + 2`` where the ray crosses it downwards (the field falls along the ray),
+    ``2 k + 3`` upwards. (The side tells an outer wall from an inner one seen through a
+    cut, which may come close in depth.)"""
     hit = common.intersect_preliminary(scene, shapes, ray, active)
     t = dr.select(hit.scene.is_valid(), hit.scene.t, dr.inf)
-    for k, shape_hit in enumerate(hit.shapes):
-        t = dr.select(hit.winner == k + 1, shape_hit.t, t)
-    return hit.winner, t
+    seen = mi.UInt32(0)
+    for k, (shape, shape_hit) in enumerate(zip(shapes, hit.shapes)):
+        mine = hit.winner == k + 1
+        o, d = shape._kernel_ray(ray)
+        _, gradient = shape._field(shape_hit, dr.fma(d, shape_hit.t, o), mine)
+        seen = dr.select(mine, 2 * k + dr.select(dr.dot(gradient, d) > 0, 3, 2), seen)
+        t = dr.select(mine, shape_hit.t, t)
+    return seen, t
 
 
 def _lattice(image: ImageSpace, sampler: mi.Sampler, passes: int) -> tuple[mi.Point2f, int, int]:
     """Lattice points of all passes, pass-major, and the lattice width and height. Each pass's
     lattice is shifted by its own uniform offset and reaches one step past the domain on
     the low side, so that its edges cover the domain."""
-    nx, ny = int(image.span.x) + 2, int(image.span.y) + 2
+    h = LATTICE_STEP
+    nx, ny = int(np.ceil(image.span.x / h)) + 2, int(np.ceil(image.span.y / h)) + 2
     shift = sampler.next_2d()  # one per pass
     index = dr.arange(mi.UInt32, passes * nx * ny)
     p = index // (nx * ny)
     r = index - p * (nx * ny)
     iy = r // nx
-    u = mi.Point2f(mi.Float(r - iy * nx), mi.Float(iy)) + dr.gather(mi.Point2f, shift, p) + (image.lo - 1.0)
+    u = (mi.Point2f(mi.Float(r - iy * nx), mi.Float(iy)) + dr.gather(mi.Point2f, shift, p) - 1.0) * h + image.lo
     return u, nx, ny
 
 
@@ -163,7 +178,49 @@ def _bisect(image, scene, shapes, u_near, u_far, w_near, t_near, w_far, t_far):
         u_near, t_near = dr.select(near, u_mid, u_near), dr.select(near, t_mid, t_near)
         u_far, t_far, w_far = dr.select(near, u_far, u_mid), dr.select(near, t_far, t_mid), dr.select(near, w_far, w_mid)
         step += 1
-    return u_near, u_far
+    return u_near, t_near, u_far, w_far, t_far
+
+
+@dataclass
+class _Pairs:
+    """Pairs of image points (``a``, ``b``: lattice edges, the two sides of crossings, ...) and
+    what each sees (:func:`_first_hit`)."""
+
+    u_a: mi.Point2f
+    w_a: mi.UInt32
+    t_a: mi.Float
+    u_b: mi.Point2f
+    w_b: mi.UInt32
+    t_b: mi.Float
+
+    def take(self, index: mi.UInt32) -> "_Pairs":
+        return _Pairs(*(dr.gather(type(v), v, index) for v in vars(self).values()))
+
+    def join(self, other: "_Pairs") -> "_Pairs":
+        """Both sets of pairs, this one's first."""
+        n = dr.width(self.u_a)
+        lane = dr.arange(mi.UInt32, n + dr.width(other.u_a))
+        first, split = lane < dr.opaque(mi.UInt32, n), lane - dr.opaque(mi.UInt32, n)
+        return _Pairs(*(dr.select(first, dr.gather(type(x), x, lane, first), dr.gather(type(y), y, split, ~first))
+                        for x, y in zip(vars(self).values(), vars(other).values())))
+
+
+def _crossings(image, scene, shapes, pairs: _Pairs) -> tuple[_Pairs | None, _Pairs | None]:
+    """Bisect the pairs whose ends see different things (another shape, or one isosurface at
+    clearly different depths) and whose nearer end sees an isosurface. Returns the
+    crossings (``a``: the near side) and the rest of those pairs on either side of
+    them, which may hold more crossings (two silhouettes within a pixel)."""
+    a_near = pairs.t_a <= pairs.t_b
+    jump = dr.abs(pairs.t_a - pairs.t_b) > DEPTH_JUMP * dr.minimum(pairs.t_a, pairs.t_b)
+    index = dr.compress((dr.select(a_near, pairs.w_a, pairs.w_b) != 0) & ((pairs.w_a != pairs.w_b) | jump))
+    if dr.width(index) == 0:
+        return None, None
+    p, a_near = pairs.take(index), dr.gather(mi.Bool, a_near, index)
+    near = (dr.select(a_near, p.u_a, p.u_b), dr.select(a_near, p.w_a, p.w_b), dr.select(a_near, p.t_a, p.t_b))
+    far = (dr.select(a_near, p.u_b, p.u_a), dr.select(a_near, p.w_b, p.w_a), dr.select(a_near, p.t_b, p.t_a))
+    u_n, t_n, u_f, w_f, t_f = _bisect(image, scene, shapes, near[0], far[0], near[1], near[2], far[1], far[2])
+    rest = _Pairs(*near, u_n, near[1], t_n).join(_Pairs(u_f, w_f, t_f, *far))
+    return _Pairs(u_n, near[1], t_n, u_f, w_f, t_f), rest
 
 
 def _perpendicular_inverse(d: mi.Vector3f, px: mi.Vector3f, py: mi.Vector3f) -> tuple[mi.Vector3f, mi.Vector3f]:
@@ -191,7 +248,7 @@ def _speed(shape, ray: mi.Ray3f, hit, image: ImageSpace, active: mi.Bool) -> tup
     gy = sp.sign * dr.dot(sp.gradient, my - slide * dr.dot(sp.normal, my))
     g_norm = dr.sqrt(gx * gx + gy * gy)
     counts = sp.valid & (g_norm > 0) & dr.isfinite(g_norm) & (dr.abs(sp.value) <= CROSSING_TOLERANCE * g_norm)
-    scale = dr.select(counts, dr.rcp(dr.abs(gx) + dr.abs(gy)), 0.0)
+    scale = dr.select(counts, LATTICE_STEP * dr.rcp(dr.abs(gx) + dr.abs(gy)), 0.0)
     with dr.resume_grad():
         q = shape._kernel_to_world().inverse() @ x  # x* carried by the placement
         q = q - slide * dr.dot(sp.normal, q - dr.detach(q))
@@ -210,54 +267,64 @@ def silhouette_image(integrator, scene: mi.Scene, sensor: mi.Sensor, seed, passe
     with dr.suspend_grad():
         image = ImageSpace(sensor, integrator.PLUGIN)
         sampler = mi.load_dict({"type": "independent"})
-        sampler.seed(mi.UInt32(seed) ^ 0x5EED1A77, passes)
+        # (Opaque numbers, so that new seeds and crossing counts reuse the compiled kernels.)
+        seed = int(dr.slice(mi.UInt32(seed))) if not isinstance(seed, int) else seed
+        sampler.seed(dr.opaque(mi.UInt32, (seed ^ 0x5EED1A77) & 0xFFFFFFFF), passes)
         u, nx, ny = _lattice(image, sampler, passes)
         winner, t = _first_hit(scene, shapes, image.ray(u)[0])
         a, b = _edges(passes, nx, ny)
-        w_a, w_b = dr.gather(mi.UInt32, winner, a), dr.gather(mi.UInt32, winner, b)
-        t_a, t_b = dr.gather(mi.Float, t, a), dr.gather(mi.Float, t, b)
-        a_near = t_a <= t_b
-        w_near = dr.select(a_near, w_a, w_b)
-        jump = dr.abs(t_a - t_b) > DEPTH_JUMP * dr.minimum(t_a, t_b)
-        chosen = dr.compress((w_near != 0) & ((w_a != w_b) | jump))
-        n = dr.width(chosen)
-        if n == 0:
+        pairs = _Pairs(dr.gather(mi.Point2f, u, a), dr.gather(mi.UInt32, winner, a), dr.gather(mi.Float, t, a),
+                       dr.gather(mi.Point2f, u, b), dr.gather(mi.UInt32, winner, b), dr.gather(mi.Float, t, b))
+        found = None
+        for _ in range(ROUNDS):
+            crossings, pairs = _crossings(image, scene, shapes, pairs)
+            if crossings is None:
+                break
+            found = crossings if found is None else found.join(crossings)
+        if found is None:
             return None
-        a, b, a_near = (dr.gather(type(v), v, chosen) for v in (a, b, a_near))
-        near, far = dr.select(a_near, a, b), dr.select(a_near, b, a)
-        u_near, u_far = _bisect(image, scene, shapes, dr.gather(mi.Point2f, u, near), dr.gather(mi.Point2f, u, far),
-                                dr.gather(mi.UInt32, winner, near), dr.gather(mi.Float, t, near),
-                                dr.gather(mi.UInt32, winner, far), dr.gather(mi.Float, t, far))
-        u_cross = 0.5 * (u_near + u_far)
 
-        # Radiance on both sides: one path each (near ends in lanes [0, n), far ends after).
-        lane = dr.arange(mi.UInt32, 2 * n)
-        first = lane < n
-        ends = dr.select(first, dr.gather(mi.Point2f, u_near, lane, first), dr.gather(mi.Point2f, u_far, lane - n, ~first))
-        rays, ray_weight = image.ray(ends)
-        sampler.seed(mi.UInt32(seed) ^ 0x0DD5EED5, 2 * n)
-        radiance, _, _, _ = integrator.sample(dr.ADMode.Primal, scene, sampler, rays, depth=0, active=mi.Bool(True))
-        radiance = ray_weight * radiance
-        index = dr.arange(mi.UInt32, n)
-        delta = dr.gather(mi.Spectrum, radiance, index) - dr.gather(mi.Spectrum, radiance, index + n)
-
-        ray = image.ray(u_near)[0]
+        # Each crossing's speed, from the silhouette next to its near side.
+        ray = image.ray(found.u_a)[0]
         hit = common.intersect_preliminary(scene, shapes, ray)
-        speed, counts = mi.Float(0.0), image.inside(u_cross)
-        inside = mi.Bool(counts)
-        counted = mi.Bool(False)
+        inside = image.inside(0.5 * (found.u_a + found.u_b))
+        speed, counted = mi.Float(0.0), mi.Bool(False)
         for k, shape in enumerate(shapes):
-            mine = inside & (hit.winner == k + 1)
+            mine = inside & (hit.winner == k + 1) & (found.w_a >> 1 == k + 1)
             speed_k, counts_k = _speed(shape, ray, hit.shapes[k], image, mine)
             with dr.resume_grad():
                 speed = dr.select(counts_k, speed_k, speed)
             counted |= counts_k
+        index = dr.compress(counted)
+        n = dr.width(index)
+        if n == 0:
+            return None
+        with dr.resume_grad():
+            speed = dr.gather(mi.Float, speed, index)
+        u_near, u_far = dr.gather(mi.Point2f, found.u_a, index), dr.gather(mi.Point2f, found.u_b, index)
+
+        # Radiance on both sides: one path each (near sides in lanes [0, n), far sides after),
+        # at the same wavelengths.
+        sampler.seed(dr.opaque(mi.UInt32, (seed ^ 0x0DD5EED5) & 0xFFFFFFFF), n)
+        wavelength = sampler.next_1d() if mi.is_spectral else mi.Float(0.0)
+        count = dr.opaque(mi.UInt32, n)
+        lane = dr.arange(mi.UInt32, 2 * n)
+        first = lane < count
+        pair = dr.select(first, lane, lane - count)
+        rays, ray_weight = image.ray(dr.select(first, dr.gather(mi.Point2f, u_near, pair), dr.gather(mi.Point2f, u_far, pair)),
+                                     wavelength=dr.gather(mi.Float, wavelength, pair))
+        sampler.seed(dr.opaque(mi.UInt32, (seed ^ 0x0DD5EED6) & 0xFFFFFFFF), 2 * n)
+        radiance, _, _, _ = integrator.sample(dr.ADMode.Primal, scene, sampler, rays, depth=0, active=mi.Bool(True))
+        radiance = ray_weight * radiance
+        index = dr.arange(mi.UInt32, n)
+        delta = dr.gather(mi.Spectrum, radiance, index) - dr.gather(mi.Spectrum, radiance, index + count)
 
         film = sensor.film()
         film.prepare(integrator.aov_names())
         block = film.create_block(normalize=False)  # the filter's own values: divided by its integral below
         with dr.resume_grad():
-            block.put(pos=u_cross + mi.ScalarVector2f(film.crop_offset()), wavelengths=ray.wavelengths,
-                      value=delta * speed * (1.0 / passes), weight=0.0, alpha=1.0, active=counted)
+            block.put(pos=0.5 * (u_near + u_far) + mi.ScalarVector2f(film.crop_offset()),
+                      wavelengths=dr.gather(type(rays.wavelengths), rays.wavelengths, index),
+                      value=delta * speed * (1.0 / passes), weight=0.0, alpha=1.0)
             film.put_block(block)
             return film.develop() * image.norm
