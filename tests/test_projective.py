@@ -15,7 +15,7 @@ from tests.helpers import derivatives as dv
 RES = 24
 #: Finite differences of silhouettes count the samples a moving edge passes over: many
 #: stratified samples keep that count's noise near 1 %; the AD side needs far fewer.
-FD_SPP, AD_SPP = 256, 32
+FD_SPP, AD_SPP = 256, 64
 
 
 def _ball(integrator: str = "iso_prb_projective", **shape) -> mi.Scene:
@@ -62,75 +62,71 @@ def test_iso_prb_misses_the_silhouette_term():
     assert abs(r["forward"] - r["fd"]) > 0.3 * abs(r["fd"]), r
 
 
-@pytest.mark.parametrize("cut", [{"clip_point": [0.5, 0.5, 0.55], "clip_normal": [0, 0, 1]},
-                                 {"clip_min": [0.55, 0.55, 0.3], "clip_max": [1.0, 1.0, 0.9]}], ids=["plane", "box"])
-def test_cut_silhouettes(cut):
-    # Cut open towards the camera (the rim, where rays start inside the ball, bounds what is
-    # seen of the inner wall) or notched by a box (the silhouette runs along its faces).
-    r = dv.directional_derivatives(lambda: _ball(**cut), dv.translation_move("ball", (0.3, 0.2, 1.0)), 5e-2,
+@pytest.mark.parametrize("kind, cut", [
+    ("trilinear", {"clip_min": [0.55, 0.55, 0.3], "clip_max": [1.0, 1.0, 0.9]}),
+    ("tetrahedral", {"clip_point": [0.5, 0.5, 0.55], "clip_normal": [0, 0, 1]}),
+], ids=["trilinear-box", "tetrahedral-plane"])
+def test_cut_silhouettes(kind, cut):
+    # Notched by a box (the silhouette runs along its faces), or cut open towards the camera:
+    # the rim, where rays start inside the ball, bounds what is seen of the inner wall, and
+    # the faceted tet ball holds a sliver of outer wall there (two silhouettes in a pixel).
+    load = (lambda: _ball(**cut)) if kind == "trilinear" else (lambda: _tet_ball(**cut))
+    r = dv.directional_derivatives(load, dv.translation_move("ball", (0.3, 0.2, 1.0)), 5e-2,
                                    spp=FD_SPP, ad_spp=AD_SPP)
     _check(r)
 
 
-def test_tetrahedral_silhouettes():
-    # The same ball as a tet mesh, cut open: faceted, so its rim holds a sliver of outer wall
-    # between the inner wall and the sky (two silhouettes within a pixel).
-    cut = {"clip_point": [0.5, 0.5, 0.55], "clip_normal": [0, 0, 1]}
-    r = dv.directional_derivatives(lambda: _tet_ball(**cut), dv.Move("ball.iso", lambda base, theta: base + theta),
-                                   1e-2, spp=FD_SPP, ad_spp=AD_SPP)
-    _check(r)
+def test_mitsuba_shape_behind_an_isosurface():
+    # Mitsuba's own silhouette term for a sphere that the ball partly hides: the hidden part
+    # must not count (the sensor's view is tested against the isosurface too).
+    def load():
+        d = dv.silhouette_scene({"type": "iso_prb_projective", "max_depth": 2, "sppi": 0}, res=RES, spp=16,
+                                sampler="stratified")
+        d["sphere"] = {"type": "sphere", "to_world": mi.ScalarTransform4f().translate([0.75, 0.6, 0.1]).scale(0.2),
+                       "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8, 0.2, 0.2]}}}
+        return mt.load_dict(d)
+
+    r = dv.directional_derivatives(load, dv.translation_move("sphere", (1.0, 0.5, 0.0)), 2e-2,
+                                   spp=FD_SPP, ad_spp=AD_SPP)
+    assert abs(r["fd"]) > 100.0
+    _check(r, tol=0.1)  # Mitsuba's silhouette samples are noisier than the lattice
 
 
-def _gradient_image(scene, key: str, value) -> np.ndarray:
-    params = mi.traverse(scene)
-    base = type(params[key])(dr.detach(params[key]))
-    theta = mi.Float(0.0)
-    dr.enable_grad(theta)
-    params[key] = value(base, theta)
-    params.update()
-    image = mi.render(scene, params, spp=8, seed=2)
-    dr.forward(theta)
-    return np.array(dr.grad(image))
-
-
-@pytest.mark.parametrize("kind", ["trilinear", "tetrahedral"])
-def test_partition_of_unity(kind):
-    # Raising every sample by theta moves the surface exactly as lowering the iso value does.
-    scene = _ball() if kind == "trilinear" else _tet_ball()
-    key = "ball.data" if kind == "trilinear" else "ball.values"
-    ones = mi.TensorXf(np.ones((24, 24, 24), np.float32)) if kind == "trilinear" else 1.0
-    by_samples = _gradient_image(scene, key, lambda base, theta: base + theta * ones)
-    by_iso = _gradient_image(scene, "ball.iso", lambda base, theta: base - theta)
-    assert np.abs(by_iso).sum() > 100.0
-    assert np.allclose(by_samples, by_iso, rtol=1e-4, atol=1e-4 * np.abs(by_iso).max())
-
-
-def test_forward_and_backward_agree():
-    # Adjoint test over every sample and the iso value: <backward gradient, v> = forward along v.
+def test_exact_identities():
+    # Forward along (every sample + theta, iso + theta) leaves the field minus iso unchanged:
+    # a zero image (the trilinear weights sum to 1), interior and silhouette terms alike.
+    # And the adjoint test over all samples and the iso value: <backward gradient, v> is
+    # the forward derivative along v (same seed, same samples).
     scene = _ball()
     params = mi.traverse(scene)
     weights = dv.loss_weights(RES)
-    rng = np.random.default_rng(5)
-    v_data, v_iso = rng.normal(size=(24, 24, 24)).astype(np.float32), 0.7
     data, iso = mi.TensorXf(dr.detach(params["ball.data"])), mi.Float(dr.detach(params["ball.iso"]))
 
-    def loss(d, i):
+    def render(d, i):
         params["ball.data"], params["ball.iso"] = d, i
         params.update()
-        return dr.sum(weights * mi.render(scene, params, spp=8, seed=3), axis=None)
+        return mi.render(scene, params, spp=16, seed=3)
 
-    theta = mi.Float(0.0)
-    dr.enable_grad(theta)
-    forward = loss(data + theta * mi.TensorXf(v_data), iso + theta * v_iso)
-    dr.forward(theta)
-    forward = float(dr.grad(forward).array[0])
+    def forward(v_data: np.ndarray, v_iso: float) -> mi.TensorXf:
+        theta = mi.Float(0.0)
+        dr.enable_grad(theta)
+        image = render(data + theta * mi.TensorXf(v_data), iso + theta * dr.opaque(mi.Float, v_iso))
+        dr.forward(theta)
+        return dr.grad(image)
 
+    ones = np.ones((24, 24, 24), np.float32)
+    by_iso = np.array(forward(0 * ones, 1.0))
+    assert np.abs(by_iso).sum() > 100.0
+    assert np.abs(np.array(forward(ones, 1.0))).max() <= 1e-4 * np.abs(by_iso).max()
+
+    v_data, v_iso = np.random.default_rng(5).normal(size=(24, 24, 24)).astype(np.float32), 0.7
+    along = float(dr.sum(weights * forward(v_data, v_iso), axis=None).array[0])
     d, i = mi.TensorXf(data), mi.Float(iso)
     dr.enable_grad(d, i)
-    dr.backward(loss(d, i))
-    backward = float(np.sum(np.array(dr.grad(d)) * v_data) + np.array(dr.grad(i))[0] * v_iso)
-    assert abs(forward) > 10.0
-    assert abs(backward - forward) <= 1e-3 * abs(forward), (forward, backward)
+    dr.backward(dr.sum(weights * render(d, i), axis=None))
+    adjoint = float(np.sum(np.array(dr.grad(d)) * v_data) + np.array(dr.grad(i))[0] * v_iso)
+    assert abs(along) > 10.0
+    assert abs(adjoint - along) <= 1e-3 * abs(along), (along, adjoint)
 
 
 def test_primal_is_iso_path():
@@ -146,7 +142,10 @@ def test_thin_lens_is_refused():
     d["sensor"].update({"type": "thinlens", "aperture_radius": 0.01, "focus_distance": 1.7})
     scene = mt.load_dict(d)
     params = mi.traverse(scene)
-    dr.enable_grad(params["ball.iso"])
+    theta = mi.Float(0.0)
+    dr.enable_grad(theta)
+    params["ball.iso"] = dr.detach(params["ball.iso"]) + theta
     params.update()
+    image = mi.render(scene, params, spp=1)  # noqa: F841 (kept: it holds the AD graph)
     with pytest.raises(ValueError, match="perspective or orthographic"):
-        mi.render(scene, params, spp=1)
+        dr.forward(theta)

@@ -74,7 +74,8 @@ def test_load_dict_without_integrator_gets_iso_path():
     assert not _substitutions(record)  # nothing was replaced, so no notice
 
 
-@pytest.mark.parametrize("builtin, ours", [("path", "iso_path"), ("direct", "iso_direct"), ("prb", "iso_prb")])
+@pytest.mark.parametrize("builtin, ours", [("path", "iso_path"), ("direct", "iso_direct"), ("prb", "iso_prb"),
+                                           ("prb_projective", "iso_prb_projective")])
 def test_load_dict_replaces_builtin_integrator_with_notice(builtin, ours):
     with pytest.warns(msc.IntegratorSubstitution, match=rf"'{builtin}' replaced by '{ours}'"):
         scene = mt.load_dict(_tiny_dict({"type": builtin}))

@@ -49,7 +49,7 @@ from . import common
 from ..base import iso_shapes
 
 #: Lattice spacing in pixels.
-LATTICE_STEP = float(__import__("os").environ.get("LSTEP", "1.0"))
+LATTICE_STEP = 1.0
 #: Bisection steps per lattice edge (the crossing to 2**-12 pixel).
 BISECTIONS = 12
 #: Rounds of bisection: the first on lattice edges, the next on the parts of an edge beside its crossings.
