@@ -45,13 +45,13 @@ def smooth_direction(shape: tuple, seed: int = 3) -> np.ndarray:
     return (field / np.abs(field).max()).astype(np.float32)
 
 
-def _camera(height: float, fov: float, res: int, spp: int) -> dict:
+def _camera(height: float, fov: float, res: int, spp: int, sampler: str = "independent") -> dict:
     """A camera at ``z = height`` above the unit box's centre, looking down at it (box filter)."""
     return {
         "type": "perspective", "fov": fov,
         "to_world": mi.ScalarTransform4f().look_at(origin=[0.5, 0.5, height], target=[0.5, 0.5, 0.5], up=[0, 1, 0]),
         "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
-        "sampler": {"type": "independent", "sample_count": spp},
+        "sampler": {"type": sampler, "sample_count": spp},
     }
 
 
@@ -70,12 +70,14 @@ def interior_scene(integrator: dict, res: int = 16, spp: int = 16) -> dict:
     }
 
 
-def silhouette_scene(integrator: dict, res: int = 16, spp: int = 16) -> dict:
-    """A dark ball against a bright background: derivatives are dominated by the silhouette."""
+def silhouette_scene(integrator: dict, res: int = 16, spp: int = 16, sampler: str = "independent") -> dict:
+    """A dark ball against a bright background: derivatives are dominated by the silhouette.
+    With a ``stratified`` sampler, finite differences of the image (how many samples a
+    moving silhouette passes over) are far less noisy than with ``independent`` ones."""
     return {
         "type": "scene",
         "integrator": integrator,
-        "sensor": _camera(2.2, 40, res, spp),
+        "sensor": _camera(2.2, 40, res, spp, sampler),
         "ball": {"type": "trilinear", "data": ball(), "iso": 0.3, "inside": "below",
                  "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.1, 0.1, 0.1]}}},
         "env": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
@@ -118,9 +120,10 @@ def loss_weights(res: int, seed: int = 7) -> mi.TensorXf:
 
 
 def directional_derivatives(load: Callable[[], mi.Scene], move: Move, eps: float, spp: int, seed: int = 1,
-                            modes=("forward", "backward")) -> dict:
+                            modes=("forward", "backward"), ad_spp: int | None = None) -> dict:
     """``{"fd": ..., "forward": ..., "backward": ...}``: d loss / d theta at 0 by a central
-    difference (primal renders of fresh scenes at +-eps, same seed) and by AD."""
+    difference (primal renders of fresh scenes at +-eps, same seed) and by AD (with
+    ``ad_spp`` samples per pixel, default ``spp``)."""
     out = {}
     scene = load()
     params = mi.traverse(scene)
@@ -128,17 +131,17 @@ def directional_derivatives(load: Callable[[], mi.Scene], move: Move, eps: float
     res = scene.sensors()[0].film().size()[0]
     weights = loss_weights(res)
 
-    def loss_at(theta) -> mi.Float:
+    def loss_at(theta, samples: int) -> mi.Float:
         params[move.key] = move.value(base, theta)
         params.update()
-        return dr.sum(weights * mi.render(scene, params, spp=spp, seed=seed), axis=None).array
+        return dr.sum(weights * mi.render(scene, params, spp=samples, seed=seed), axis=None).array
 
-    plus, minus = float(loss_at(mi.Float(eps))[0]), float(loss_at(mi.Float(-eps))[0])
+    plus, minus = float(loss_at(mi.Float(eps), spp)[0]), float(loss_at(mi.Float(-eps), spp)[0])
     out["fd"] = (plus - minus) / (2 * eps)
     for mode in modes:
         theta = mi.Float(0.0)
         dr.enable_grad(theta)
-        loss = loss_at(theta)
+        loss = loss_at(theta, ad_spp or spp)
         if mode == "forward":
             dr.forward(theta)
             out[mode] = float(dr.grad(loss)[0])
