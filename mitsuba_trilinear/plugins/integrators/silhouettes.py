@@ -166,19 +166,22 @@ def _edges(passes: int, nx: int, ny: int) -> tuple[mi.UInt32, mi.UInt32]:
     return a, a + dr.select(horizontal, 1, nx)
 
 
-@dr.syntax
 def _bisect(image, scene, shapes, u_near, u_far, w_near, t_near, w_far, t_far):
     """Shrink each edge ``[u_near, u_far]`` to its crossing; the near end keeps seeing what it saw
     (the same shape, on the near side of the depth jump when both ends see one shape)."""
-    step = mi.UInt32(0)
-    while step < BISECTIONS:
+
+    def step(i, u_near, t_near, u_far, w_far, t_far):
         u_mid = 0.5 * (u_near + u_far)
         w_mid, t_mid = _first_hit(scene, shapes, image.ray(u_mid)[0])
         near = (w_mid == w_near) & ((w_near != w_far) | (t_mid < 0.5 * (t_near + t_far)))
-        u_near, t_near = dr.select(near, u_mid, u_near), dr.select(near, t_mid, t_near)
-        u_far, t_far, w_far = dr.select(near, u_far, u_mid), dr.select(near, t_far, t_mid), dr.select(near, w_far, w_mid)
-        step += 1
-    return u_near, t_near, u_far, w_far, t_far
+        return (i + 1, dr.select(near, u_mid, u_near), dr.select(near, t_mid, t_near), dr.select(near, u_far, u_mid),
+                dr.select(near, w_far, w_mid), dr.select(near, t_far, t_mid))
+
+    # (an explicit loop state: its order fixes the kernel, which is then compiled once)
+    state = (mi.UInt32(0), mi.Point2f(u_near), mi.Float(t_near), mi.Point2f(u_far), mi.UInt32(w_far), mi.Float(t_far))
+    out = dr.while_loop(state, lambda i, *_: i < BISECTIONS, step)[1:]
+    dr.eval(out)  # all in one kernel (gathering from each alone would trace the loop anew)
+    return out
 
 
 @dataclass
@@ -192,6 +195,9 @@ class _Pairs:
     u_b: mi.Point2f
     w_b: mi.UInt32
     t_b: mi.Float
+
+    def __post_init__(self):
+        dr.eval(*vars(self).values())  # together: the fields are gathered from one by one
 
     def take(self, index: mi.UInt32) -> "_Pairs":
         return _Pairs(*(dr.gather(type(v), v, index) for v in vars(self).values()))
@@ -272,6 +278,7 @@ def silhouette_image(integrator, scene: mi.Scene, sensor: mi.Sensor, seed, passe
         sampler.seed(dr.opaque(mi.UInt32, (seed ^ 0x5EED1A77) & 0xFFFFFFFF), passes)
         u, nx, ny = _lattice(image, sampler, passes)
         winner, t = _first_hit(scene, shapes, image.ray(u)[0])
+        dr.eval(winner, t)
         a, b = _edges(passes, nx, ny)
         pairs = _Pairs(dr.gather(mi.Point2f, u, a), dr.gather(mi.UInt32, winner, a), dr.gather(mi.Float, t, a),
                        dr.gather(mi.Point2f, u, b), dr.gather(mi.UInt32, winner, b), dr.gather(mi.Float, t, b))
@@ -295,6 +302,7 @@ def silhouette_image(integrator, scene: mi.Scene, sensor: mi.Sensor, seed, passe
             with dr.resume_grad():
                 speed = dr.select(counts_k, speed_k, speed)
             counted |= counts_k
+        dr.eval(speed, counted)
         index = dr.compress(counted)
         n = dr.width(index)
         if n == 0:
