@@ -27,11 +27,13 @@ def path_replay(cls):
     return cls
 
 
-def init_path_replay(integrator, props: mi.Properties, base_init) -> None:
+def init_path_replay(integrator, props: mi.Properties, base_init, base_options: tuple = ()) -> None:
     """Read the path options (``max_depth``, ``rr_depth``, ``hide_emitters``), run the Mitsuba
-    base's ``__init__`` (``base_init``), then refuse unknown properties."""
+    base's ``__init__`` (``base_init``, which reads ``base_options``), then refuse unknown
+    properties."""
     common.check_variant(integrator.PLUGIN)
     read = common.PropertyReader(integrator.PLUGIN, props)
+    read.known.update(base_options)
     max_depth = read.int("max_depth", 6, minimum=-1)
     rr_depth = read.int("rr_depth", 5, minimum=1)
     hide = read.bool("hide_emitters", False)

@@ -68,9 +68,12 @@ class IsoPRBProjectiveIntegrator(PathProjectiveIntegrator):
          shapes only). (Default: as ``sppc``)
 
      * - guiding, guiding_proj, guiding_rounds, project_seed
-       - 
+       - |string|, |bool|, |int|, |string|
        - Mitsuba's guiding of the indirect silhouette samples of its own shapes
-         (see ``prb_projective``).
+         and the seed rays it projects (see ``prb_projective``; defaults
+         ``octree``, |true|, 1, ``both``). Seed rays come from this
+         integrator's paths; their projection onto Mitsuba's shapes does not
+         see isosurfaces (it shapes the guiding only, not the estimate).
 
     ``iso_prb`` (its primal image is ``iso_path``'s) plus the derivatives that
     moving silhouettes cause, for ``mi.render(scene, params, ...)`` in forward
@@ -106,7 +109,8 @@ class IsoPRBProjectiveIntegrator(PathProjectiveIntegrator):
     PLUGIN = "iso_prb_projective"
 
     def __init__(self, props: mi.Properties):
-        init_path_replay(self, props, super().__init__)
+        init_path_replay(self, props, super().__init__, ("sppc", "sppp", "sppi", "guiding", "guiding_proj",
+                                                          "guiding_rounds", "project_seed"))
         self.proj_detail = _Detail(self)
 
     def render_ad(self, scene: mi.Scene, sensor, seed, spp: int, mode: dr.ADMode) -> mi.TensorXf:

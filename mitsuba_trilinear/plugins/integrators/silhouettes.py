@@ -78,8 +78,7 @@ class ImageSpace:
         self.lo = mi.ScalarVector2f(-border)  # the sampled domain: the crop window and its border
         self.span = mi.ScalarVector2i(film.crop_size()) + 2 * border
         # world -> crop pixels (homogeneous): the sensor's projection to [0, 1]^2, scaled
-        m = np.array((sensor.projection_transform().matrix @ sensor.world_transform().inverse().matrix))
-        m = m.reshape(4, 4) if m.size == 16 else m[..., 0]
+        m = np.array(sensor.projection_transform().matrix @ sensor.world_transform().inverse().matrix).reshape(4, 4)
         m[0] *= self.size.x
         m[1] *= self.size.y
         self.to_pixel = [[float(v) for v in row] for row in m]
