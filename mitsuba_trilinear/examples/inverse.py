@@ -39,7 +39,7 @@ TARGET_ISO = 0.25
 #: Where the ``iso`` problem starts (the blobs are separate there: the optimiser must grow necks).
 START_ISO = 0.4
 GRID = 24
-INTEGRATOR = "iso_prb"
+INTEGRATOR = "iso_prb_projective"
 
 
 @dataclass

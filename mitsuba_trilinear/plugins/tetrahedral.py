@@ -88,7 +88,8 @@ class TetrahedralShape(IsosurfaceShape):
          - The nested BSDF's own parameters.
 
     A bad value raises a one-line ``ValueError`` naming the parameter; the
-    shape keeps its previous state.
+    shape keeps its previous state. ``iso``, ``values`` and ``to_world`` are
+    differentiable (as for ``trilinear``); the cuts are not.
     """
 
     KIND = "tetrahedral"

@@ -187,8 +187,10 @@ class TrilinearShape(IsosurfaceShape):
     The stand-in mesh's buffers are not offered. A bad value (another shape
     of ``data``, a non-finite ``iso``, a non-invertible ``to_world``, a zero
     clip normal ...) raises a one-line ``ValueError`` naming the parameter,
-    and the shape keeps its previous state. They are not differentiable yet
-    (``NonDifferentiable``).
+    and the shape keeps its previous state. ``iso``, ``data`` and
+    ``to_world`` are differentiable (with ``iso_prb`` / ``iso_prb_projective``;
+    hits are attached by implicit differentiation, see
+    :meth:`IsosurfaceShape._attach`); the cuts are not.
     """
 
     KIND = "trilinear"
