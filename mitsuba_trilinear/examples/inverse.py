@@ -148,7 +148,10 @@ def optimise(problem: str, s: Settings, report: Callable[[str], None] = print) -
     scene = load_dict(scene_dict(start, iso, s))
     params = mi.traverse(scene)
     key = "blobs.iso" if problem == "iso" else "blobs.data"
-    opt = mi.ad.Adam(lr=0.01 if problem == "iso" else 0.02)
+    # Adam's steps, halved every ``half_life`` iterations: fast at first, then settling
+    # (a constant step keeps circling the optimum by about one step).
+    lr, half_life = (0.01, 12) if problem == "iso" else (0.02, 40)
+    opt = mi.ad.Adam(lr=lr)
     opt[key] = params[key]
     params.update(opt)
     run = Run(problem, images={"target": references, "start": [np.array(i) for i in render_views(scene, 4 * s.spp, 10_000)]})
@@ -160,6 +163,7 @@ def optimise(problem: str, s: Settings, report: Callable[[str], None] = print) -
             loss += dr.mean(dr.square(img - refs[k]), axis=None).array / len(refs)
         objective = loss + (2.0 * smoothness(params[key]) if problem == "data" else 0.0)
         dr.backward(objective)
+        opt.set_learning_rate(lr * 0.5 ** (it / half_life))
         opt.step()
         if problem == "iso":
             opt[key] = dr.clip(opt[key], 0.05, 0.95)
