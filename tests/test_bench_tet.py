@@ -30,4 +30,4 @@ def test_bench_tet_quick_writes_tables_and_both_methods_agree_with_the_reference
 
 def test_bench_tet_refuses_perf_options(tmp_path, capsys):
     assert cli.main(["bench", "--tet", "--perf", "--out", str(tmp_path)]) == 1
-    assert "--perf and --tet: choose one" in capsys.readouterr().err
+    assert "--perf, --tet and --gradient: choose one" in capsys.readouterr().err

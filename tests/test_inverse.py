@@ -24,9 +24,10 @@ def test_quick_run_recovers_and_writes_its_outputs(tmp_path, capsys):
     for name in ("loss.png", "iso_views.png", "data_views.png"):
         assert read_png(tmp_path / name).ndim == 3
     sheet = read_png(tmp_path / "iso_views.png")
-    assert sheet.shape[1] == 4 * 24  # a column per view of the quick run
+    quick = inverse.Settings.quick()
+    assert sheet.shape[1] == quick.views * quick.res  # a column per view
     out = capsys.readouterr().out
-    assert "iso  12:" in out and "wrote" in out
+    assert f"iso  {quick.iterations['iso']}:" in out and "wrote" in out
 
 
 def test_bad_options_are_one_line_errors(tmp_path, capsys):

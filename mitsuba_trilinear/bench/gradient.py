@@ -40,7 +40,10 @@ _SCRIPT = textwrap.dedent("""
     if mode == "gradient":
         dr.enable_grad(params["blobs.data"])
         params.update()
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    def rss():  # resident now (drjit keeps freed JIT memory for reuse, so this holds the step's high-water mark)
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize()
+    base = rss()
     times = []
     for k in range(rounds + 1):  # the first call traces and compiles
         start = time.perf_counter()
@@ -55,9 +58,10 @@ _SCRIPT = textwrap.dedent("""
             dr.eval(image)
         dr.sync_thread()
         times.append(time.perf_counter() - start)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(json.dumps({"first_s": times[0], "median_s": statistics.median(times[1:]),
-                      "peak_rss": peak, "rss_after_load": base}))
+    after = rss()
+    print(json.dumps({"first_s": times[0], "median_s": statistics.median(times[1:]), "rss_after_load": base,
+                      "rss_after": after, "step_memory": after - base,
+                      "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
 """)
 
 
@@ -87,9 +91,10 @@ def run_gradient(out=None, quick: bool = False, sizes=None, rounds: int | None =
         record = {"n": n, "res": res, "spp": spp, "integrator": integrator}
         for mode in ("primal", "gradient"):
             record[mode] = _measure(n, res, spp, rounds, integrator, mode)
-            report(f"{n}^3 {mode}: {record[mode]['median_s']:.3f} s, peak {record[mode]['peak_rss'] / 2**20:.0f} MiB")
+            report(f"{n}^3 {mode}: {record[mode]['median_s']:.3f} s, {record[mode]['step_memory'] / 2**20:.0f} MiB "
+                   f"over the loaded scene")
         record["time_ratio"] = record["gradient"]["median_s"] / record["primal"]["median_s"]
-        record["extra_memory"] = record["gradient"]["peak_rss"] - record["primal"]["peak_rss"]
+        record["memory_ratio"] = record["gradient"]["step_memory"] / max(record["primal"]["step_memory"], 1)
         records.append(record)
     results = {"machine": machine_info(), "records": records,
                "settings": {"quick": quick, "rounds": rounds, "elapsed_s": time.perf_counter() - started,
@@ -102,14 +107,15 @@ def run_gradient(out=None, quick: bool = False, sizes=None, rounds: int | None =
 def gradient_markdown(results: dict) -> str:
     m = results["machine"]
     lines = [f"# Gradient step vs primal render ({m['cpu']}, {m['usable_cores']} cores, {m['variant']})", "",
-             "| grid | image | spp | integrator | primal s | gradient s | ratio | primal peak MiB | gradient peak MiB |",
+             "| grid | image | spp | integrator | primal s | gradient s | time ratio | primal MiB | gradient MiB |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in results["records"]:
         lines.append(f"| {r['n']}^3 | {r['res']}^2 | {r['spp']} | {r['integrator']} | {r['primal']['median_s']:.3f} | "
-                     f"{r['gradient']['median_s']:.3f} | {r['time_ratio']:.2f} | {r['primal']['peak_rss'] / 2**20:.0f} | "
-                     f"{r['gradient']['peak_rss'] / 2**20:.0f} |")
+                     f"{r['gradient']['median_s']:.3f} | {r['time_ratio']:.2f} | {r['primal']['step_memory'] / 2**20:.0f} | "
+                     f"{r['gradient']['step_memory'] / 2**20:.0f} |")
     lines += ["", f"Median of {results['settings']['rounds']} rounds after a first (compiling) call; each "
-              "measurement in a fresh process (peak resident memory of that process)."]
+              "measurement in a fresh process. Memory: resident memory after the calls minus that of the loaded "
+              "scene (drjit keeps freed JIT memory for reuse, so this is the calls' high-water mark)."]
     return "\n".join(lines) + "\n"
 
 

@@ -54,7 +54,7 @@ class Settings:
 
     @staticmethod
     def quick(integrator: str = INTEGRATOR) -> "Settings":
-        return Settings(res=24, spp=4, views=4, iterations={"iso": 12, "data": 8}, integrator=integrator)
+        return Settings(res=24, spp=4, views=2, iterations={"iso": 10, "data": 5}, integrator=integrator)
 
 
 def target_volume(n: int = GRID) -> np.ndarray:
