@@ -63,3 +63,12 @@ def test_readme_tet_table_is_the_generated_one():
     """The README's tetrahedral table is copied from the committed ``bench --tet`` output."""
     table = (README.parent / "docs" / "tet" / "tet.md").read_text().split("\n\n")[0].strip()
     assert table.count("\n") >= 3 and table in README.read_text()
+
+
+def test_readme_gradient_tables_are_the_generated_ones():
+    """The README's gradient-cost tables are copied from the committed ``bench --gradient`` outputs."""
+    text = README.read_text()
+    for name in ("iso_prb", "iso_prb_projective"):
+        md = (README.parent / "docs" / "gradient" / name / "gradient.md").read_text()
+        (table,) = [block for block in md.split("\n\n") if block.startswith("| ")]
+        assert f"| {name} |" in table and table in text
