@@ -32,7 +32,8 @@ Each command lives in its own module (:mod:`.render`, :mod:`.demo`, :mod:`.bench
     accuracy_vs_speed.png and failures.png in DIR (needs the ``bench``
     extra). ``--perf``: speed only, ours vs sdfgrid vs a marching-cubes mesh
     (perf.json, perf.md). ``--tet``: tetrahedral meshes, our walk vs a
-    marching-tetrahedra mesh (tet.json, tet.md).
+    marching-tetrahedra mesh (tet.json, tet.md). ``--gradient [--integrator NAME]``:
+    a gradient step vs a primal render, time and memory (gradient.json, gradient.md).
 
 ``mitsuba-trilinear info FILE [--json]``
     Size, placement, value statistics and suggested iso values of a volume file.

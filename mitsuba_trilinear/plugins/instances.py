@@ -42,6 +42,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .placement import opaque_affine
+
 #: The shapegroup's id in an instance's description, ``str(instance)`` (Mitsuba 3.9).
 _GROUP_ID = re.compile(r'shapegroup = ShapeGroup\[\s*name = "([^"]*)"')
 
@@ -139,15 +141,8 @@ class InstancedShape:
         self.instance = instance
         self.instance_to_world = to_world
         self._interaction = interaction
-        linear = np.eye(4)
-        linear[:3, :3] = to_world[:3, :3]
-        # As the trilinear shape does: rays are moved by the translation before the linear
-        # inverse, which is exact for points near a far-away instance.
-        self._linear = mi.Transform4f(linear.astype(np.float32))
-        self._inverse = mi.Transform4f(np.linalg.inv(linear).astype(np.float32))
-        self._offset = mi.Point3f(*(float(v) for v in to_world[:3, 3]))
-        # Opaque, so that moving an instance (params.update) does not recompile the kernels.
-        dr.make_opaque(self._linear, self._inverse, self._offset)
+        # As the trilinear shape does (see .placement): translation first, then the linear map.
+        self._linear, self._inverse, self._offset = opaque_affine(to_world)
 
     def __getattr__(self, name: str):
         # Only called for names not found on the placement: the shape's own attributes.

@@ -17,6 +17,7 @@ from ..grid.isosurface import METHODS, Isosurface
 from ..io.formats import parse_dims
 from ..volume import Volume
 from .base import IsosurfaceShape, SilhouettePoint, clip_props, held_plane, refuse_emitter, surface_props, transform_matrix
+from .placement import opaque_affine
 from .refs import resolve_reference
 
 #: What :meth:`TrilinearShape.intersect_preliminary` returns.
@@ -233,16 +234,7 @@ class TrilinearShape(IsosurfaceShape):
         corners = [(grid_to_world @ np.array([x * (nx - 1), y * (ny - 1), z * (nz - 1), 1.0]))[:3]
                    for z in (0, 1) for y in (0, 1) for x in (0, 1)]
         self._write_corners(np.array(corners))
-        linear = np.eye(4)
-        linear[:3, :3] = grid_to_world[:3, :3]
-        # Opaque, so that moving the shape (params.update) does not recompile the kernels.
-        self._grid_to_world = mi.Transform4f(linear.astype(np.float32))
-        self._world_to_grid = mi.Transform4f(np.linalg.inv(linear).astype(np.float32))
-        # Rays are moved to the grid's corner before the linear map: for a volume
-        # far from the world origin, subtracting nearby points is exact, whereas
-        # the full matrix product would round the large translation (~ulp(1e5)).
-        self._grid_corner = mi.Point3f(*(float(v) for v in grid_to_world[:3, 3]))
-        dr.make_opaque(self._grid_to_world, self._world_to_grid, self._grid_corner)
+        self._grid_to_world, self._world_to_grid, self._grid_corner = opaque_affine(grid_to_world)
 
     # -- scene parameter ``data`` (see IsosurfaceShape.traverse) -------------
     def _own_value(self, name: str):
