@@ -105,7 +105,8 @@ def test_iso_prb_primal_is_iso_path():
     (dv.data_move("sheet", 0.5 + 0.5 * dv.smooth_direction((24, 24, 24), seed=4)), 2e-2),
     (dv.translation_move("sheet", (0.3, 0.2, 1.0)), 1e-2),
     (dv.albedo_move("sheet"), 1e-2),
-], ids=["iso", "data", "to_world", "albedo"])
+    (dv.Move("light.intensity.value", lambda base, theta: base + theta), 1e-2),
+], ids=["iso", "data", "to_world", "albedo", "light"])
 def test_iso_prb_matches_finite_differences_inside_the_surface(move, eps):
     # Every pixel sees the sheet, lit by a point light; no visibility changes.
     load = lambda: mt.load_dict(dv.interior_scene({"type": "iso_prb", "max_depth": 2}))  # noqa: E731
