@@ -265,14 +265,19 @@ class IsosurfaceShape(mi.Mesh):
             if name in self._params:
                 mi.set_property(self._params[name], self._value(name))
 
+    def _param(self, name: str):
+        """The object offered as parameter ``name`` (made on first use: ``data`` is a copy of
+        the samples); it holds the state in effect, and its derivatives once enabled."""
+        if name not in self._params:
+            self._params[name] = self._value(name)
+        return self._params[name]
+
     def traverse(self, cb) -> None:
         if self._mesh_buffers:
             super().traverse(cb)
             return
         for name in self._param_names():
-            if name not in self._params:  # made on first use (``data`` is a copy of the samples)
-                self._params[name] = self._value(name)
-            cb.put(name, self._params[name], mi.ParamFlags.NonDifferentiable if name in CLIP_PARAMS else _MOVING)
+            cb.put(name, self._param(name), mi.ParamFlags.NonDifferentiable if name in CLIP_PARAMS else _MOVING)
         if self.bsdf() is not None:
             cb.put("bsdf", self.bsdf(), mi.ParamFlags.Differentiable)
 
@@ -350,11 +355,8 @@ class IsosurfaceShape(mi.Mesh):
         return any(name not in CLIP_PARAMS and dr.grad_enabled(value) for name, value in self._params.items())
 
     def _kernel_to_world(self) -> mi.Transform4f:
-        """Kernel -> world with the derivatives of the ``to_world`` parameter (if offered)."""
-        to_world = self._params.get("to_world")
-        if to_world is None:
-            to_world = mi.Transform4f(self._to_world_matrix.astype(np.float32))
-        return mi.Transform4f(to_world) @ mi.Transform4f(self._kernel_to_object.astype(np.float32))
+        """Kernel -> world with the derivatives of the ``to_world`` parameter."""
+        return mi.Transform4f(self._param("to_world")) @ mi.Transform4f(self._kernel_to_object.astype(np.float32))
 
     def _field(self, hit, q: mi.Point3f, active) -> tuple[mi.Float, mi.Vector3f]:
         """Field minus iso value, and its gradient, at kernel point ``q`` in the hit's cell,

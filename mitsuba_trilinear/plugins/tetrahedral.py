@@ -223,8 +223,5 @@ class TetrahedralShape(IsosurfaceShape):
         return SilhouettePoint(t, sign, q, normal, gradient, sign * value, valid, tet_kernel.TetHit(t, tet))
 
     def _field(self, hit, q: mi.Point3f, active) -> tuple[mi.Float, mi.Vector3f]:
-        values = self._params.get("values")
-        if values is None:
-            values = mi.Float(self.isosurface.mesh.values.astype(np.float32))
-        value, gradient = tet_kernel.interpolant(self.isosurface.data, values, hit.tet, q, active)
-        return value - self._params.get("iso", self.iso), gradient
+        value, gradient = tet_kernel.interpolant(self.isosurface.data, self._param("values"), hit.tet, q, active)
+        return value - self._param("iso"), gradient

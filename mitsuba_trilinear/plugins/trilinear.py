@@ -338,10 +338,9 @@ class TrilinearShape(IsosurfaceShape):
     def _field(self, hit: PreliminaryHit, q: mi.Point3f, active) -> tuple[mi.Float, mi.Vector3f]:
         res = self.isosurface.grid.res
         cell = kernel.cell_coordinates(res, hit.cell)
-        samples = self._params.get("data")
-        values = samples.array if samples is not None else mi.Float(self.isosurface.volume.values.ravel())
+        values = self._param("data").array
         value, gradient = kernel.interpolant(values, res, cell, mi.Vector3f(q) - mi.Vector3f(cell), active)
-        return value - self._params.get("iso", self.iso), gradient
+        return value - self._param("iso"), gradient
 
 
 @dr.syntax
