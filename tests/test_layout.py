@@ -97,8 +97,8 @@ def test_cycle_finder_finds_a_lazy_cycle():
 
 def test_import_resolution_sees_imports_inside_functions():
     modules = _modules()
-    # the trilinear shape reads named data sets through an import inside a function
-    assert f"{ROOT}.data.scans" in _imports(f"{ROOT}.plugins.trilinear", modules)
+    # plugins read named data sets through an import inside a function
+    assert f"{ROOT}.data.scans" in _imports(f"{ROOT}.plugins.sources", modules)
     assert f"{ROOT}.grid.kernel" in _imports(f"{ROOT}.grid.isosurface", modules)
 
 

@@ -14,11 +14,10 @@ import numpy as np
 
 from ..grid import kernel
 from ..grid.isosurface import METHODS, Isosurface
-from ..io.formats import parse_dims
 from ..volume import Volume
 from .base import IsosurfaceShape, SilhouettePoint, clip_props, held_plane, refuse_emitter, surface_props, transform_matrix
 from .placement import opaque_affine
-from .refs import resolve_reference
+from .sources import grid_to_object_matrix, placement_from_props, volume_from_props
 
 #: What :meth:`TrilinearShape.intersect_preliminary` returns.
 PreliminaryHit = kernel.GridHit
@@ -28,57 +27,8 @@ _GOLDEN_STEPS = 40
 #: How close (cells) to a plane a silhouette point is held on it.
 _PLANE_TOL = 1e-3
 
-_PLACEMENTS = ("unit", "volume")
-
-
 def _param_error(shape_id: str, message: str) -> ValueError:
     return ValueError(f"trilinear shape {shape_id!r}: {message}")
-
-
-#: Loader options a scene may give with ``filename`` (see :mod:`mitsuba_trilinear.io.volumes`).
-_LOADER_OPTIONS = {"key": str, "volume": int, "dims": str, "dtype": str, "byte_order": str, "header_bytes": int,
-                   "spacing": lambda v: tuple(float(x) for x in v) if hasattr(v, "__len__") else float(v),
-                   "offset": lambda v: tuple(float(x) for x in v)}
-
-
-def _volume_from_props(props: mi.Properties, shape_id: str) -> tuple[Volume, bool]:
-    """The shape's volume, and whether its placement is known (a file that records one,
-    a named data set that has one, or a Volume object given as ``data``)."""
-    if "volume_ref" in props:
-        volume = resolve_reference(props, "volume_ref", Volume, f"trilinear shape {shape_id!r}")
-        if any(name in props for name in ("data", "filename", "dataset")):
-            raise _param_error(shape_id, "give exactly one of 'filename', 'data' or 'dataset' (got several)")
-        return volume, True
-    sources = [name for name in ("filename", "data", "dataset") if name in props]
-    if len(sources) != 1:
-        raise _param_error(shape_id, "give exactly one of 'filename', 'data' or 'dataset'"
-                           + (f" (got {', '.join(sources)})" if sources else ""))
-    options = {name: kind(props[name]) for name, kind in _LOADER_OPTIONS.items() if name in props}
-    if options and sources != ["filename"]:
-        raise _param_error(shape_id, f"{', '.join(sorted(options))}: loader options need 'filename'")
-    if "dataset" in props:
-        from ..data import scans
-
-        volume = scans.load(str(props["dataset"]))
-        return volume, volume.placed
-    if "filename" in props:
-        from ..io.volumes import load
-
-        if "dims" in options:
-            try:
-                options["dims"] = parse_dims(options["dims"])
-            except ValueError as exc:
-                raise _param_error(shape_id, str(exc)) from None
-        name = str(props["filename"])
-        volume = load(str(mi.file_resolver().resolve(name)), **options)
-        return volume, volume.placed
-    data = props["data"]
-    array = np.array(data)
-    if array.ndim == 4:  # Mitsuba grid convention [z, y, x, channels]
-        if array.shape[3] != 1:
-            raise _param_error(shape_id, f"'data' has {array.shape[3]} channels, expected 1 (a scalar volume)")
-        array = array[..., 0]
-    return Volume(array, source=f"trilinear shape {shape_id!r} parameter 'data'"), False
 
 
 class TrilinearShape(IsosurfaceShape):
@@ -200,10 +150,8 @@ class TrilinearShape(IsosurfaceShape):
     def __init__(self, props: mi.Properties) -> None:
         shape_id = props.id() or "<unnamed>"
         refuse_emitter(props, f"trilinear shape {shape_id!r}")
-        volume, placed = _volume_from_props(props, shape_id)
-        placement = str(props.get("placement", "volume" if placed else "unit"))
-        if placement not in _PLACEMENTS:
-            raise _param_error(shape_id, f"'placement' must be one of {', '.join(_PLACEMENTS)}, got {placement!r}")
+        volume, placed = volume_from_props(props, f"trilinear shape {shape_id!r}")
+        placement = placement_from_props(props, placed, f"trilinear shape {shape_id!r}")
         clip = clip_props(props, f"trilinear shape {shape_id!r}")
         iso, inside, normals = surface_props(props, f"trilinear shape {shape_id!r}")
         options = {"normals": normals}
@@ -218,11 +166,7 @@ class TrilinearShape(IsosurfaceShape):
         except (TypeError, ValueError) as exc:
             raise _param_error(shape_id, str(exc)) from None
 
-        nx, ny, nz = isosurface.grid.res
-        if placement == "unit":
-            grid_to_object = np.diag([1.0 / (nx - 1), 1.0 / (ny - 1), 1.0 / (nz - 1), 1.0])
-        else:
-            grid_to_object = volume.grid_to_world
+        grid_to_object = grid_to_object_matrix(volume, placement)
         to_world = transform_matrix(to_world, f"trilinear shape {shape_id!r} parameter 'to_world'")
         super().__init__(props, isosurface, shape_id, inside, grid_to_object, to_world, clip)
         self.placement = placement
