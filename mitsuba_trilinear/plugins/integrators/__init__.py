@@ -24,6 +24,7 @@ def register_all(fresh) -> None:
 
     # The shared module first, so the plugin modules bind to its fresh copy.
     fresh(".integrators.common")
+    fresh(".integrators.wavefront")
     for plugin, (module_name, class_name) in PLUGINS.items():
         cls = getattr(fresh(module_name), class_name)
         mi.register_integrator(plugin, lambda props, cls=cls: cls(props))

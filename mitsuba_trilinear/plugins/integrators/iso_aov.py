@@ -5,7 +5,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from . import common
+from . import common, wavefront
 from ..base import iso_shapes
 from .aovs import AOV_TYPES, parse_aovs
 
@@ -124,7 +124,7 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
         return f"IsoAOVIntegrator[aovs={self._names}, integrators=[{nested}]]"
 
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
-        image = super().render(scene, sensor, seed, spp, develop, evaluate)
+        image = wavefront.render(self, scene, sensor, seed, spp, develop, evaluate)
         if self.integrators or not develop:
             return image
         # Without nested integrators the color channels carry nothing: like

@@ -5,7 +5,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from . import common
+from . import common, wavefront
 from ..base import iso_shapes
 
 
@@ -82,6 +82,8 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
         self.frac_bsdf = self.bsdf_samples / total
         self.weight_em = 1.0 / max(self.emitter_samples, 1)
         self.weight_bsdf = 1.0 / max(self.bsdf_samples, 1)
+
+    render = wavefront.render  # the same bytes run after run (see wavefront)
 
     def aov_names(self) -> list[str]:
         return []

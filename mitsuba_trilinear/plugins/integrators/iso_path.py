@@ -5,7 +5,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from . import common
+from . import common, wavefront
 from ..base import iso_shapes
 
 #: ``max_depth = -1`` (unbounded) as the unsigned depth limit used in the loop.
@@ -70,6 +70,8 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
         self.rr_depth = read.int("rr_depth", 5, minimum=1)
         self.hide_emitters = read.bool("hide_emitters", False)
         read.finish()
+
+    render = wavefront.render  # the same bytes run after run (see wavefront)
 
     def aov_names(self) -> list[str]:
         return []
