@@ -20,6 +20,7 @@ from .volume import EmptySurfaceWarning, Volume  # noqa: E402
 from .hits import Hits  # noqa: E402
 from .grid.isosurface import Isosurface, intersect_rays  # noqa: E402
 from .io.volumes import VolumeFileError, load as load_volume  # noqa: E402
+from .io.series import VolumeSeries, load_series  # noqa: E402
 from .tet.mesh import TetMesh, TetMeshError, tet_mesh  # noqa: E402
 from .tet.build import cube_grid_tets, from_scattered  # noqa: E402
 from .tet.marching import marching_tetrahedra  # noqa: E402
@@ -38,6 +39,7 @@ __all__ = [
     "TetMeshFileError",
     "Volume",
     "VolumeFileError",
+    "VolumeSeries",
     "VariantError",
     "cube_grid_tets",
     "data",
@@ -47,6 +49,7 @@ __all__ = [
     "load_dict",
     "load_file",
     "load_string",
+    "load_series",
     "load_tet_mesh",
     "load_volume",
     "marching_tetrahedra",

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import struct
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -110,8 +111,29 @@ def load_raw(path: Path, dims=None, dtype=None, byte_order: str = "little", head
     return Volume(values.astype(kind.newbyteorder("="), copy=False), source=str(path), **_given(spacing, offset))
 
 
-def from_affine(path: Path, data: np.ndarray, affine: np.ndarray) -> Volume:
-    """A Volume from voxels ``data[i, j, k]`` placed at world ``affine @ (i, j, k, 1)``.
+@dataclass(frozen=True)
+class AffineLayout:
+    """How voxels ``data[i, j, k]`` placed by an affine become a Volume's ``values[z, y, x]``
+    and its placement; known from the data's shape alone (a series checks its frames with it
+    before reading any samples)."""
+
+    flips: tuple[int, ...]  # voxel axes to flip first
+    order: tuple[int, int, int]  # then the transpose of the voxel axes to [z, y, x]
+    shape: tuple[int, int, int]  # the Volume's (nz, ny, nx)
+    spacing: tuple[float, float, float]
+    offset: tuple[float, float, float]
+    orientation: np.ndarray | None  # oblique voxel axes, else None
+
+    def volume(self, data: np.ndarray, source: str) -> Volume:
+        """The placed Volume of ``data`` (voxel order ``[i, j, k]``, of the shape this layout is for)."""
+        for axis in self.flips:
+            data = np.flip(data, axis=axis)
+        return Volume(np.ascontiguousarray(np.transpose(data, self.order)), spacing=self.spacing,
+                      offset=self.offset, orientation=self.orientation, source=source, placed=True)
+
+
+def affine_layout(path: Path, shape: tuple[int, int, int], affine: np.ndarray) -> AffineLayout:
+    """The :class:`AffineLayout` of voxels of ``shape`` ``(ni, nj, nk)`` at world ``affine @ (i, j, k, 1)``.
 
     Axis-aligned affines (a scale per axis, with flips and axis swaps) become
     spacing and offset: axes are permuted and flipped so that spacing is
@@ -129,16 +151,24 @@ def from_affine(path: Path, data: np.ndarray, affine: np.ndarray) -> Volume:
     origin = affine[:3, 3].astype(np.float64).copy()
     if sorted(world_axis) != [0, 1, 2] or np.any(np.abs(off_axis) > 1e-6 * np.abs(scale).max()):
         spacing = np.linalg.norm(linear, axis=0)
-        return Volume(np.ascontiguousarray(np.transpose(data, (2, 1, 0))), spacing=tuple(spacing), offset=tuple(origin),
-                      orientation=linear / spacing, source=str(path), placed=True)
-    for axis in range(3):  # flip axes with negative steps
-        if scale[axis] < 0:
-            data = np.flip(data, axis=axis)
-            origin[world_axis[axis]] += (data.shape[axis] - 1) * scale[axis]
+        return AffineLayout((), (2, 1, 0), tuple(int(n) for n in shape[::-1]), _floats(spacing), _floats(origin),
+                            linear / spacing)
+    flips = tuple(axis for axis in range(3) if scale[axis] < 0)  # axes with negative steps
+    for axis in flips:
+        origin[world_axis[axis]] += (shape[axis] - 1) * scale[axis]
     spacing = np.abs(scale)
     order = np.argsort(world_axis)  # the voxel axis along world x, y, z
-    values = np.ascontiguousarray(np.transpose(data, tuple(order[::-1])))  # [z, y, x]
-    return Volume(values, spacing=tuple(spacing[order]), offset=tuple(origin), source=str(path), placed=True)
+    zyx = tuple(int(a) for a in order[::-1])
+    return AffineLayout(flips, zyx, tuple(int(shape[a]) for a in zyx), _floats(spacing[order]), _floats(origin), None)
+
+
+def _floats(values) -> tuple[float, float, float]:
+    return tuple(float(v) for v in values)  # type: ignore[return-value]
+
+
+def from_affine(path: Path, data: np.ndarray, affine: np.ndarray) -> Volume:
+    """A Volume from voxels ``data[i, j, k]`` placed at world ``affine @ (i, j, k, 1)`` (see :func:`affine_layout`)."""
+    return affine_layout(path, data.shape, affine).volume(data, str(path))
 
 
 def load_nifti(path: Path, volume: int | None = None) -> Volume:
@@ -156,7 +186,8 @@ def load_nifti(path: Path, volume: int | None = None) -> Volume:
         shape = shape[:-1]
     if len(shape) == 4:
         if volume is None:
-            raise VolumeFileError(f"{path}: 4-D file with {shape[3]} volumes; choose one with volume= (0..{shape[3] - 1})")
+            raise VolumeFileError(f"{path}: 4-D file with {shape[3]} volumes; choose one with volume= (0..{shape[3] - 1}), "
+                                  "or load it as a series (mitsuba_trilinear.load_series)")
         volume = as_int(volume, "volume", minimum=0, maximum=shape[3] - 1)
     elif len(shape) != 3:
         raise VolumeFileError(f"{path}: {len(shape)}-D data of shape {shape}, expected 3-D (or 4-D with volume=)")

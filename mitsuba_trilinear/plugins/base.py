@@ -25,6 +25,7 @@ import numpy as np
 
 from .. import clipping
 from ..hits import NORMALS
+from ..io.series import frame_index
 from ..volume import validate_iso
 
 _INSIDE = ("above", "below")
@@ -70,6 +71,9 @@ _MOVING = mi.ParamFlags.Differentiable | mi.ParamFlags.Discontinuous
 
 #: Cut-region parameters, in object space; NaN in all three components means "no cut".
 CLIP_PARAMS = ("clip_point", "clip_normal", "clip_min", "clip_max")
+
+#: Parameters without derivatives: the cuts, and the frame index of a series.
+NON_DIFFERENTIABLE = CLIP_PARAMS + ("frame",)
 
 
 def transform_matrix(value, describe: str) -> np.ndarray:
@@ -208,6 +212,39 @@ class IsosurfaceShape(mi.Mesh):
         """4x4 object -> world matrix in effect (float64, a copy)."""
         return self._to_world_matrix.copy()
 
+    # -- frames of a time series (one frame unless a subclass shows a series) ----
+    @property
+    def frame_count(self) -> int:
+        """Frames this shape can show: the length of its volume series, 1 for one volume."""
+        return 1
+
+    @property
+    def frame(self) -> int:
+        """The frame shown (0 for one volume)."""
+        return 0
+
+    def set_frame(self, k: int) -> None:
+        """Show frame ``k`` (``0 <= k < frame_count``); the next render uses it, with no scene
+        reload and no kernel compiled anew. ``ValueError`` naming the shape, ``frame`` and the
+        valid range otherwise (the shape is left as it was)."""
+        k = self._frame_index(k)
+        if k != self.frame:
+            self._show_frame(k)
+        self._publish(("frame",) + self._frame_params())
+
+    def _frame_index(self, k) -> int:
+        try:
+            return frame_index(k, self.frame_count, "'frame'")
+        except ValueError as exc:
+            raise ValueError(f"{self.describe()} parameter {exc}") from None
+
+    def _frame_params(self) -> tuple[str, ...]:
+        """The parameters besides ``frame`` whose values a new frame changes."""
+        return ()
+
+    def _show_frame(self, k: int) -> None:
+        raise NotImplementedError  # only shapes with more than one frame get here
+
     # -- stand-in mesh -----------------------------------------------------
     def _mesh_params(self) -> mi.SceneParameters:
         self._mesh_buffers = True
@@ -248,6 +285,8 @@ class IsosurfaceShape(mi.Mesh):
             return mi.Float(self.iso)
         if name == "to_world":
             return mi.Transform4f(self._to_world_matrix.astype(np.float32))
+        if name == "frame":
+            return mi.Int32(self.frame)
         if name in CLIP_PARAMS:
             pair = self._clip["plane" if name in ("clip_point", "clip_normal") else "box"]
             if pair is None:
@@ -277,7 +316,7 @@ class IsosurfaceShape(mi.Mesh):
             super().traverse(cb)
             return
         for name in self._param_names():
-            cb.put(name, self._param(name), mi.ParamFlags.NonDifferentiable if name in CLIP_PARAMS else _MOVING)
+            cb.put(name, self._param(name), mi.ParamFlags.NonDifferentiable if name in NON_DIFFERENTIABLE else _MOVING)
         if self.bsdf() is not None:
             cb.put("bsdf", self.bsdf(), mi.ParamFlags.Differentiable)
 
@@ -352,7 +391,7 @@ class IsosurfaceShape(mi.Mesh):
     def _moving_params(self) -> bool:
         """Does any parameter that moves the surface track derivatives now? (Checked when a
         kernel is traced: inside ``dr.suspend_grad`` -- primal passes -- it is ``False``.)"""
-        return any(name not in CLIP_PARAMS and dr.grad_enabled(value) for name, value in self._params.items())
+        return any(name not in NON_DIFFERENTIABLE and dr.grad_enabled(value) for name, value in self._params.items())
 
     def _kernel_to_world(self) -> mi.Transform4f:
         """Kernel -> world with the derivatives of the ``to_world`` parameter."""

@@ -1,5 +1,6 @@
 """Where a plugin's volume comes from: ``filename`` (with loader options), ``data``,
-``dataset`` or a Volume object handed over by :func:`mitsuba_trilinear.load_dict`, and
+``dataset`` or a Volume object handed over by :func:`mitsuba_trilinear.load_dict` (or a
+series of volumes, for the plugins that take one: :func:`source_from_props`), and
 how its grid sits in object space (``placement``).
 
 One place for both, so that every plugin that reads a volume (the ``trilinear``
@@ -12,6 +13,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..io.formats import parse_dims
+from ..io.series import VolumeSeries, is_pattern, is_series_file, load_series
 from ..volume import Volume
 from .refs import resolve_reference
 
@@ -27,12 +29,28 @@ LOADER_OPTIONS = {"key": str, "volume": int, "dims": str, "dtype": str, "byte_or
 def volume_from_props(props: mi.Properties, owner: str) -> tuple[Volume, bool]:
     """The volume that ``props`` name, and whether its placement is known (a file that
     records one, a named data set that has one, or a Volume object given as ``data``).
-    ``owner`` (e.g. ``"trilinear shape 'x'"``) starts every error message."""
-    if "volume_ref" in props:
-        volume = resolve_reference(props, "volume_ref", Volume, owner)
-        if any(name in props for name in ("data", "filename", "dataset")):
+    ``owner`` (e.g. ``"trilinear shape 'x'"``) starts every error message. A series (a 4-D
+    NIfTI, a glob pattern, a VolumeSeries) is refused: see :func:`source_from_props`."""
+    source, placed = source_from_props(props, owner)
+    if isinstance(source, VolumeSeries):
+        raise ValueError(f"{owner}: {source.source} is a series of {len(source)} volumes; this plugin takes "
+                         "one 3-D volume ('volume' picks one of a 4-D NIfTI file)")
+    return source, placed
+
+
+def source_from_props(props: mi.Properties, owner: str) -> tuple[Volume | VolumeSeries, bool]:
+    """As :func:`volume_from_props`, but a series stays one: ``filename`` a 4-D NIfTI without
+    ``volume`` or a glob pattern (resolved like other scene files, see
+    :func:`~mitsuba_trilinear.io.series.load_series`), or a VolumeSeries handed over by
+    :func:`mitsuba_trilinear.load_dict`. Returns the Volume or VolumeSeries and whether its
+    placement is known."""
+    refs = [name for name in ("volume_ref", "series_ref") if name in props]
+    if refs:
+        kind = Volume if refs[0] == "volume_ref" else VolumeSeries
+        source = resolve_reference(props, refs[0], kind, owner)
+        if len(refs) > 1 or any(name in props for name in ("data", "filename", "dataset")):
             raise ValueError(f"{owner}: give exactly one of 'filename', 'data' or 'dataset' (got several)")
-        return volume, True
+        return source, True
     sources = [name for name in ("filename", "data", "dataset") if name in props]
     if len(sources) != 1:
         raise ValueError(f"{owner}: give exactly one of 'filename', 'data' or 'dataset'"
@@ -54,7 +72,14 @@ def volume_from_props(props: mi.Properties, owner: str) -> tuple[Volume, bool]:
             except ValueError as exc:
                 raise ValueError(f"{owner}: {exc}") from None
         name = str(props["filename"])
-        volume = load(str(mi.file_resolver().resolve(name)), **options)
+        if is_pattern(name):  # each folder of the file resolver in turn, as for a plain name
+            series = load_series(name, folders=[str(d) for d in mi.file_resolver()], **options)
+            return series, series.placed
+        path = str(mi.file_resolver().resolve(name))
+        if is_series_file(path, options):
+            series = load_series(path, **options)
+            return series, series.placed
+        volume = load(path, **options)
         return volume, volume.placed
     array = np.array(props["data"])
     if array.ndim == 4:  # Mitsuba grid convention [z, y, x, channels]

@@ -14,10 +14,11 @@ import numpy as np
 
 from ..grid import kernel
 from ..grid.isosurface import METHODS, Isosurface
+from ..io.series import VolumeSeries, frame_index
 from ..volume import Volume
 from .base import IsosurfaceShape, SilhouettePoint, clip_props, held_plane, refuse_emitter, surface_props, transform_matrix
 from .placement import opaque_affine
-from .sources import grid_to_object_matrix, placement_from_props, volume_from_props
+from .sources import grid_to_object_matrix, placement_from_props, source_from_props
 
 #: What :meth:`TrilinearShape.intersect_preliminary` returns.
 PreliminaryHit = kernel.GridHit
@@ -45,7 +46,10 @@ class TrilinearShape(IsosurfaceShape):
        * - filename
          - |string| Volume file (``.npy``, ``.npz``, ``.raw``, ``.vol``,
            ``.nii``, ``.nii.gz``, ``.dcm``) or DICOM series folder, resolved
-           like other scene files. Give this or ``data``.
+           like other scene files. Give this or ``data``. A time series: a
+           4-D NIfTI file (without ``volume``), or a glob pattern (``*``,
+           ``?``, ``[``) matching same-shaped files, in natural order
+           (``t_2`` before ``t_10``); see ``frame``.
        * - spacing, offset
          - |vector| or |float|, |point| With ``filename`` for files that
            record no placement (``.npy``, ``.npz``, raw): sample spacing and
@@ -53,11 +57,16 @@ class TrilinearShape(IsosurfaceShape):
            ``placement`` default to ``volume``.
        * - key, volume, dims, dtype, byte_order, header_bytes
          - |string|, |int| Loader options with ``filename``: the ``.npz``
-           array, the 4-D NIfTI volume, and for raw files ``dims`` ("nx, ny,
-           nz"), ``dtype``, ``byte_order``, ``header_bytes``.
+           array, one volume of a 4-D NIfTI file (no series then), and for
+           raw files ``dims`` ("nx, ny, nz"), ``dtype``, ``byte_order``,
+           ``header_bytes``.
        * - data
          - |tensor| Python only: array ``[z, y, x]`` (or ``[z, y, x, 1]``),
-           or a :class:`~mitsuba_trilinear.volume.Volume`.
+           a :class:`~mitsuba_trilinear.volume.Volume`, or a
+           :class:`~mitsuba_trilinear.io.series.VolumeSeries`.
+       * - frame
+         - |int| With a series: the frame shown (default 0; ``0 <= frame <
+           frames``). Frames are read when first shown.
        * - dataset
          - |string| A real scan that an installable package ships, by name
            (see :mod:`mitsuba_trilinear.data.scans`), instead of a file.
@@ -109,7 +118,9 @@ class TrilinearShape(IsosurfaceShape):
     cuts.
 
     Python: ``shape.iso``, ``shape.set_iso(value)`` (the next render uses
-    it; no scene reload), ``shape.set_clip(plane=(point, normal),
+    it; no scene reload), ``shape.frame_count``, ``shape.frame`` and
+    ``shape.set_frame(k)`` (a series' frame, shown by the next render with
+    the kernels compiled already), ``shape.set_clip(plane=(point, normal),
     box=(lo, hi))`` (object space; ``None`` removes), ``shape.to_world``
     (4x4), ``shape.isosurface`` (the :class:`Isosurface`).
 
@@ -124,8 +135,13 @@ class TrilinearShape(IsosurfaceShape):
          - ``mi.Float`` of one value; applied as ``set_iso``.
        * - data
          - ``mi.TensorXf`` ``[nz, ny, nx]``: the samples, float32 (a copy,
-           made on the first traversal). A tensor of the same shape replaces
-           them for this shape only and rebuilds its acceleration data.
+           made on the first traversal; those of the frame shown). A tensor
+           of the same shape replaces them for this shape only and rebuilds
+           its acceleration data (until another frame is shown).
+       * - frame
+         - ``mi.Int32`` of one value, not differentiable: the frame of a
+           series shown, applied as ``set_frame`` (0 for one volume). Given
+           with ``data`` in one update, ``data`` replaces that frame's samples.
        * - to_world
          - |transform| Moves the surface and its bounding box.
        * - clip_point, clip_normal, clip_min, clip_max
@@ -145,12 +161,18 @@ class TrilinearShape(IsosurfaceShape):
     """
 
     KIND = "trilinear"
-    OWN_PARAMS = ("data",)
+    OWN_PARAMS = ("data", "frame")
 
     def __init__(self, props: mi.Properties) -> None:
         shape_id = props.id() or "<unnamed>"
         refuse_emitter(props, f"trilinear shape {shape_id!r}")
-        volume, placed = volume_from_props(props, f"trilinear shape {shape_id!r}")
+        source, placed = source_from_props(props, f"trilinear shape {shape_id!r}")
+        series = source if isinstance(source, VolumeSeries) else None
+        try:
+            frame = frame_index(props.get("frame", 0), 1 if series is None else len(series), "'frame'")
+        except ValueError as exc:
+            raise ValueError(f"trilinear shape {shape_id!r} parameter {exc}") from None
+        volume = source if series is None else series.frame(frame)
         placement = placement_from_props(props, placed, f"trilinear shape {shape_id!r}")
         clip = clip_props(props, f"trilinear shape {shape_id!r}")
         iso, inside, normals = surface_props(props, f"trilinear shape {shape_id!r}")
@@ -170,6 +192,33 @@ class TrilinearShape(IsosurfaceShape):
         to_world = transform_matrix(to_world, f"trilinear shape {shape_id!r} parameter 'to_world'")
         super().__init__(props, isosurface, shape_id, inside, grid_to_object, to_world, clip)
         self.placement = placement
+        self.series = series  # the VolumeSeries shown, or None
+        self._frame = frame
+
+    # -- frames of a series (see IsosurfaceShape.set_frame) -------------------
+    @property
+    def frame_count(self) -> int:
+        return 1 if self.series is None else len(self.series)
+
+    @property
+    def frame(self) -> int:
+        return self._frame
+
+    def _frame_params(self) -> tuple[str, ...]:
+        return ("data",)
+
+    def _show_frame(self, k: int) -> None:
+        self.isosurface = self._rebuilt(self.series.frame(k), self.iso, self.isosurface.clip)
+        self._frame = k
+
+    def _rebuilt(self, volume: Volume, iso: float, clip) -> Isosurface:
+        """This shape's isosurface for new samples of the same shape: the acceleration data are
+        built anew on the device copy of ``volume`` (shared by its isosurfaces); the kernels
+        take the same arguments, so nothing is compiled anew."""
+        surface = self.isosurface
+        rebuilt = Isosurface(volume, iso, method=surface.method, **surface.options)
+        rebuilt.clip = clip
+        return rebuilt
 
     def _move(self, to_world: np.ndarray) -> None:
         # Composed in double precision, then handed to the float32 kernels.
@@ -182,9 +231,24 @@ class TrilinearShape(IsosurfaceShape):
 
     # -- scene parameter ``data`` (see IsosurfaceShape.traverse) -------------
     def _own_value(self, name: str):
+        if name == "frame":
+            return mi.Int32(self._frame)
         return mi.TensorXf(self.isosurface.volume.values.astype(np.float32))
 
     def _stage_own(self, new: dict, staged: dict) -> None:
+        iso = staged.get("iso", self.iso)
+        clip = staged["clip"]["data"] if "clip" in staged else self.isosurface.clip
+        if "frame" in new:
+            value = new["frame"]
+            if dr.width(value) != 1:
+                raise self._bad("'frame'", f"expected one value, got {dr.width(value)}")
+            k = self._frame_index(int(np.array(value).ravel()[0]))
+            staged["frame"] = k
+            if k != self._frame and "data" not in new:  # (given data replace the frame's samples)
+                try:
+                    staged["isosurface"] = self._rebuilt(self.series.frame(k), iso, clip)
+                except ValueError as exc:
+                    raise self._bad("'frame'", str(exc)) from None
         if "data" not in new:
             return
         value, old = new["data"], self.isosurface.volume
@@ -192,19 +256,23 @@ class TrilinearShape(IsosurfaceShape):
             raise self._bad("'data'", f"expected a mi.TensorXf, got {type(value).__name__}")
         if tuple(value.shape) != old.shape:
             raise self._bad("'data'", f"expected shape (nz, ny, nx) = {old.shape}, got {tuple(value.shape)}")
-        surface = self.isosurface
         try:  # a Volume of its own: shapes that shared the old samples keep them
             volume = Volume(np.array(value), spacing=old.spacing, offset=old.offset, orientation=old.orientation,
                             source=old.source, placed=old.placed)
-            rebuilt = Isosurface(volume, staged.get("iso", self.iso), method=surface.method, **surface.options)
+            staged["isosurface"] = self._rebuilt(volume, iso, clip)
         except ValueError as exc:
             raise self._bad("'data'", str(exc)) from None
-        rebuilt.clip = staged["clip"]["data"] if "clip" in staged else surface.clip
-        staged["isosurface"] = rebuilt
+
+    def _commit(self, staged: dict) -> None:
+        super()._commit(staged)
+        if staged.get("frame", self._frame) != self._frame:
+            self._frame = staged["frame"]
+            self._publish(("data",))  # the new frame's samples (unless data were given)
 
     def to_string(self) -> str:
         nx, ny, nz = self.isosurface.grid.res
-        return f"TrilinearShape[id={self.shape_id!r}, res={nx}x{ny}x{nz}, iso={self.iso}, inside={self.inside}]"
+        frames = "" if self.series is None else f", frame={self._frame} of {len(self.series)}"
+        return f"TrilinearShape[id={self.shape_id!r}, res={nx}x{ny}x{nz}, iso={self.iso}, inside={self.inside}{frames}]"
 
     # -- intersection (called by the package's integrators) ----------------
     def intersect_preliminary(self, ray: mi.Ray3f, active: mi.Bool = True) -> PreliminaryHit:

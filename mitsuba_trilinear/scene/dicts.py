@@ -3,7 +3,7 @@
 Besides the integrator policy, :func:`rewrite_dict` turns what
 ``mi.load_dict`` cannot take into what the shapes read: a ``trilinear``
 shape's numpy ``data`` becomes a ``mi.TensorXf``, and Python objects (a
-:class:`~mitsuba_trilinear.Volume` as ``data``, a
+:class:`~mitsuba_trilinear.Volume` or :class:`~mitsuba_trilinear.VolumeSeries` as ``data``, a
 :class:`~mitsuba_trilinear.TetMesh` as ``mesh``, or ``points`` / ``tets`` /
 ``values`` arrays) become reference tokens (:mod:`~mitsuba_trilinear.plugins.refs`).
 """
@@ -15,6 +15,7 @@ from typing import Callable, Mapping
 import mitsuba as mi
 import numpy as np
 
+from ..io.series import VolumeSeries
 from ..plugins import register
 from ..plugins.refs import object_reference
 from ..tet.mesh import TetMesh, tet_mesh
@@ -65,14 +66,15 @@ def _dict_has_iso(d: Mapping) -> bool:
 
 
 def _grid_data(value: Mapping) -> Mapping:
-    """A ``trilinear`` entry whose numpy ``data`` becomes a TensorXf, or whose Volume a reference."""
+    """A ``trilinear`` entry whose numpy ``data`` becomes a TensorXf, or whose Volume or
+    VolumeSeries a reference."""
     data = value.get("data")
     if isinstance(data, np.ndarray) and data.dtype.kind in "biuf":
         return {**value, "data": mi.TensorXf(np.ascontiguousarray(data, dtype=np.float32))}
-    if isinstance(data, Volume):
+    if isinstance(data, (Volume, VolumeSeries)):
         # Properties cannot hold Python objects: pass a reference the shape resolves
         out = {k: v for k, v in value.items() if k != "data"}
-        out["volume_ref"] = object_reference(data)
+        out["volume_ref" if isinstance(data, Volume) else "series_ref"] = object_reference(data)
         return out
     return value
 
