@@ -4,7 +4,7 @@
 classes by Otsu's criterion (the thresholds that maximise the variance
 between classes), the usual first guess for "air / soft tissue / bone" in CT
 or "background / object" in simulations. :func:`describe` collects what
-``mitsuba-trilinear info FILE`` prints.
+``mitsuba-trilinear info FILE`` prints (:func:`describe_series` for a time series).
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..checks import as_int
+from ..io.series import VolumeSeries
 from ..volume import Volume
 
 #: Histogram bins used for the iso suggestions.
@@ -94,10 +95,20 @@ def describe(volume: Volume) -> dict:
     return out
 
 
+def describe_series(series: VolumeSeries) -> dict:
+    """:func:`describe` of a series' first frame (the only one read), with ``frames``, the
+    number of frames, and the series' ``source``."""
+    return {**describe(series.frame(0)), "source": series.source, "frames": len(series)}
+
+
 def format_description(info: dict) -> str:
     """The text ``mitsuba-trilinear info`` prints."""
     lines = [
         f"file        {info['source']}",
+    ]
+    if "frames" in info:
+        lines.append(f"frames      {info['frames']} (a time series; the values below are those of frame 0)")
+    lines += [
         f"samples     {' x '.join(map(str, info['resolution_xyz']))} (x, y, z), {info['dtype']}",
         f"spacing     {', '.join(f'{s:g}' for s in info['spacing'])}",
         f"offset      {', '.join(f'{s:g}' for s in info['offset'])}",

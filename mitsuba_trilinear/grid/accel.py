@@ -179,6 +179,7 @@ def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
     bits = dr.zeros(mi.UInt32, max(n_occ * wpb, 1))
     if n_occ == 0:
         return bits
+    dr.make_opaque(bits)  # a buffer of its own first: a literal's size would end up in the kernel
     lane = dr.arange(mi.UInt32, n_occ * per)
     slot = lane // per
     local = lane - slot * per
@@ -198,13 +199,15 @@ def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
         above |= c >= iso
         finite &= dr.isfinite(c)
     on = valid & below & above & finite
-    dr.scatter_reduce(dr.ReduceOp.Or, bits, mi.UInt32(1) << (local & 31), slot * wpb + (local >> 5), on)
+    dr.scatter_reduce(dr.ReduceOp.Or, bits, mi.UInt32(1) << (local & 31), slot * wpb + (local >> 5), on,
+                      mode=dr.ReduceMode.Local)
     if size % 2 == 0:
         half = size // 2
         sub = (lx // half) | ((ly // half) << 1) | ((lz // half) << 2)
-        (z0, y0, x0), (_, cy, cx) = crop_lo, crop_shape
+        # opaque: the crop region changes with the iso value and the samples, the kernel does not
+        (z0, y0, x0), (_, cy, cx) = ((dr.opaque(mi.UInt32, v, 1) for v in t) for t in (crop_lo, crop_shape))
         in_crop = ((bz - z0) * cy + (by - y0)) * cx + (bx - x0)
-        dr.scatter_reduce(dr.ReduceOp.Or, bricks, mi.UInt32(1) << sub, in_crop, on)
+        dr.scatter_reduce(dr.ReduceOp.Or, bricks, mi.UInt32(1) << sub, in_crop, on, mode=dr.ReduceMode.Local)
     return bits
 
 

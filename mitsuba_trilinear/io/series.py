@@ -281,7 +281,7 @@ def _nifti_series(path: Path) -> VolumeSeries:
 def _frame_info(path: Path, options: dict) -> FrameInfo:
     """The :class:`FrameInfo` of one frame file, from its header where the format has one."""
     name = path.name.lower()
-    if _is_nifti(path):
+    if _is_nifti(path) and not options:
         from .formats import affine_layout
 
         image = _nifti_image(path)
