@@ -16,7 +16,8 @@ suffix     format
 ``.vol``   Mitsuba's binary grid volume (version 3, float32, 1 channel)
 ``.nii``,  NIfTI-1/2 through nibabel (extra ``nifti``): the affine gives
 ``.nii.gz`` spacing and placement, ``scl_slope``/``scl_inter`` are applied,
-           4-D files need ``volume=`` (an index)
+           4-D files need ``volume=`` (an index; :mod:`.series` reads
+           them as time series)
 folder,    DICOM through pydicom (extra ``dicom``): a folder holding one
 ``.dcm``   series of slices, or one multi-frame file; rescaled (Hounsfield
            units for CT), placed by position, orientation and spacing
