@@ -105,10 +105,9 @@ class VolumeSeries:
         self._lock = threading.Lock()
 
     @classmethod
-    def from_volumes(cls, volumes: Sequence[Volume], source: str = "volumes", cache_frames: int | None = None
-                     ) -> "VolumeSeries":
-        """A series of Volume objects already in memory (all kept); ``ValueError`` naming the
-        first that differs from the first in shape, spacing or placement."""
+    def from_volumes(cls, volumes: Sequence[Volume], source: str = "volumes") -> "VolumeSeries":
+        """A series of Volume objects already in memory (all kept, as they are); ``ValueError``
+        naming the first that differs from the first in shape, spacing or placement."""
         volumes = list(volumes)
         if not volumes or not all(isinstance(v, Volume) for v in volumes):
             raise ValueError(f"{source}: expected a non-empty list of Volume objects")
@@ -117,7 +116,7 @@ class VolumeSeries:
             _check_same(info, FrameInfo.of(volume), f"{source} frame {k} ({volume.source})",
                         f"frame 0 ({volumes[0].source})")
         return cls([lambda v=v: v for v in volumes], info, source, [v.source for v in volumes],
-                   cache_frames=cache_frames or len(volumes))
+                   cache_frames=len(volumes))
 
     # -- what every frame is ------------------------------------------------
     def __len__(self) -> int:
@@ -191,7 +190,6 @@ class VolumeSeries:
         difference = self._info.difference(FrameInfo.of(volume))
         if difference is not None:  # e.g. a file rewritten since the series was loaded
             raise VolumeFileError(f"{self.sources[k]}: frame {k} of {self.source} has {difference}")
-        volume.values.flags.writeable = False
         return volume
 
 
@@ -255,7 +253,9 @@ def _read_nifti_frame(image, layout, path: Path, k: int) -> Volume:
         raise VolumeFileError(f"{path}: cannot read volume {k} ({exc})") from None
     wide = np.dtype(image.get_data_dtype()).itemsize > 2
     data = data.astype(np.float64 if wide or data.dtype == np.float64 else np.float32, copy=False)
-    return layout.volume(data, f"{path} volume {k}")
+    volume = layout.volume(data, f"{path} volume {k}")
+    volume.values.flags.writeable = False  # shared by the shapes that show it, as loaded files are
+    return volume
 
 
 def _read_file(path: Path, options: dict) -> Volume:
