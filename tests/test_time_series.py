@@ -149,6 +149,17 @@ def test_series_of_nifti_files_checks_headers_only(tmp_path, monkeypatch):
     np.testing.assert_array_equal(series.frame(1).values, mt.load_volume(paths[1]).values)
 
 
+def test_a_frame_file_changed_since_loading_is_refused_when_read(tmp_path):
+    for k in range(2):
+        np.save(tmp_path / f"t{k}.npy", _frame_values(k))
+    series = mt.load_series(str(tmp_path / "t*.npy"))
+    np.save(tmp_path / "t1.npy", _frame_values(1)[:-1])
+    with pytest.raises(mt.VolumeFileError, match=r"t1\.npy: frame 1 of .*t\*\.npy has shape \(nz, ny, nx\) "
+                                                 r"\(11, 12, 12\), expected \(12, 12, 12\)$"):
+        series.frame(1)
+    np.testing.assert_array_equal(series.frame(0).values, _frame_values(0))
+
+
 def test_from_volumes():
     volumes = [mt.Volume(_frame_values(k), spacing=0.2) for k in range(3)]
     series = mt.VolumeSeries.from_volumes(volumes, source="simulation")

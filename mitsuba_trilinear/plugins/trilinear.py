@@ -229,10 +229,8 @@ class TrilinearShape(IsosurfaceShape):
         self._write_corners(np.array(corners))
         self._grid_to_world, self._world_to_grid, self._grid_corner = opaque_affine(grid_to_world)
 
-    # -- scene parameter ``data`` (see IsosurfaceShape.traverse) -------------
-    def _own_value(self, name: str):
-        if name == "frame":
-            return mi.Int32(self._frame)
+    # -- scene parameters ``data`` and ``frame`` (see IsosurfaceShape.traverse) --
+    def _own_value(self, name: str):  # "data" (the base class answers for "frame")
         return mi.TensorXf(self.isosurface.volume.values.astype(np.float32))
 
     def _stage_own(self, new: dict, staged: dict) -> None:
