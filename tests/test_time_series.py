@@ -290,6 +290,9 @@ def test_a_new_frame_recompiles_nothing(fmri):
     params["blob.frame"] = 3
     assert kernel_hashes(lambda: (params.update(), _render(scene))) <= first
     assert shape.frame == 3
+    # the occupied bricks differ from frame to frame and with the iso value: still the same kernels
+    assert shape.isosurface.occupied_bricks != mt.Isosurface(shape.series.frame(1), 0.4).occupied_bricks
+    assert kernel_hashes(lambda: (shape.set_iso(0.7), _render(scene))) <= first
 
 
 def test_frame_parameter(fmri):
