@@ -40,6 +40,8 @@ def register_all() -> None:
         mi.register_shape(plugin, lambda props, cls=cls: cls(props))
     integrators = _fresh(".integrators")
     integrators.register_all(_fresh)
+    textures = _fresh(".textures")
+    textures.register_all(_fresh)
     _seen_variant = mi.variant()
 
 

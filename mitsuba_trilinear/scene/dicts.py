@@ -17,6 +17,7 @@ import numpy as np
 
 from ..plugins import register
 from ..plugins.refs import object_reference
+from ..plugins.textures import check_overlap
 from ..tet.mesh import TetMesh, tet_mesh
 from ..volume import Volume
 from .policy import ISO_INTEGRATORS, ISO_REPLACEMENTS, ISO_SHAPE_TYPES, integrator_name, is_ours, notice, refusal
@@ -113,6 +114,25 @@ def _convert_shape_data(d: Mapping) -> dict:
     return out
 
 
+#: Texture plugins whose ``data`` may be a numpy array or a Volume, as a ``trilinear`` shape's.
+_FIELD_TEXTURES = frozenset({"colormap"})
+
+
+def _convert_textures(d: Mapping) -> Mapping:
+    """``d`` with the ``data`` of its field textures (at any depth: in BSDFs, shapes,
+    the scene) made loadable as :func:`_grid_data` does; ``d`` itself if none changed."""
+    changed = {}
+    for key, value in d.items():
+        if not isinstance(value, Mapping):
+            continue
+        new = _convert_textures(value)
+        if value.get("type") in _FIELD_TEXTURES:
+            new = _grid_data(new)
+        if new is not value:
+            changed[key] = new
+    return {**d, **changed} if changed else d
+
+
 def _rewrite_integrator_dict(value: Mapping, where: str) -> dict:
     kind = value["type"]
     out = dict(value)
@@ -138,6 +158,9 @@ def rewrite_dict(d: Mapping) -> tuple[dict, bool]:
     """
     if not isinstance(d, Mapping):
         raise TypeError(f"scene: expected a dict, got {type(d).__name__}")
+    d = _convert_textures(d)
+    if d.get("type") in _FIELD_TEXTURES:  # a lone texture
+        return dict(_grid_data(d)), False
     if d.get("type") in ISO_SHAPE_TYPES:  # a lone shape: no integrator to look at
         return _convert_shape_data({"shape": d})["shape"], False
     if d.get("type") != "scene" or not _dict_has_iso(d):
@@ -170,4 +193,7 @@ def load_dict(d: Mapping, **kwargs) -> mi.Scene:
     """
     register()
     scene_dict, _ = rewrite_dict(d)
-    return mi.load_dict(scene_dict, **kwargs)
+    scene = mi.load_dict(scene_dict, **kwargs)
+    if isinstance(scene, mi.Scene):
+        check_overlap(scene)
+    return scene

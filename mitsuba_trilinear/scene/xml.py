@@ -22,6 +22,7 @@ import mitsuba as mi
 from ..checks import as_int
 from ..plugins import register
 from ..plugins.integrators.aovs import format_aovs, parse_aovs
+from ..plugins.textures import check_overlap
 from .policy import (
     ISO_INTEGRATORS,
     ISO_REPLACEMENTS,
@@ -316,18 +317,30 @@ def load_file_with(
     params = param_strings(params)
     try:
         if not changed:
-            return mi.load_file(str(path), **params)
-        resolver = mi.file_resolver()
-        saved = list(resolver)
-        resolver.prepend(str(folder))
-        try:
-            return mi.load_string(_to_xml_text(root, root_line), **params)
-        finally:
-            resolver.clear()
-            for entry in saved:
-                resolver.append(str(entry))
+            scene = mi.load_file(str(path), **params)
+        else:
+            resolver = mi.file_resolver()
+            saved = list(resolver)
+            resolver.prepend(str(folder))
+            try:
+                scene = mi.load_string(_to_xml_text(root, root_line), **params)
+            finally:
+                resolver.clear()
+                for entry in saved:
+                    resolver.append(str(entry))
     except RuntimeError as exc:
         raise RuntimeError(_mitsuba_message(exc, path)) from exc
+    return _checked(scene, str(path))
+
+
+def _checked(scene, label: str):
+    """``scene`` after the checks that need it built (colormap fields overlap their shapes)."""
+    if isinstance(scene, mi.Scene):
+        try:
+            check_overlap(scene)
+        except ValueError as exc:
+            raise ValueError(f"{label}: {exc}") from None
+    return scene
 
 
 def load_string(text: str, **params) -> mi.Scene:
@@ -337,4 +350,4 @@ def load_string(text: str, **params) -> mi.Scene:
     has_iso, params = _prepare_xml(root, dict(params), Path.cwd())
     if has_iso:
         text = _to_xml_text(root, root_line)
-    return mi.load_string(text, **param_strings(params))
+    return _checked(mi.load_string(text, **param_strings(params)), "scene string")
