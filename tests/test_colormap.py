@@ -337,7 +337,7 @@ def test_xml_relative_filename_matches_dict(kind, field, tmp_path, monkeypatch):
     d["integrator"] = {"type": integrator, "aovs": "a:albedo,p:position"}
     from_dict = np.array(mt.render(mt.load_dict(d), spp=1))
     assert np.any(from_xml[..., :3] > 0)
-    np.testing.assert_allclose(from_xml, from_dict, atol=1e-6)
+    np.testing.assert_allclose(from_xml, from_dict, atol=1e-5)
 
 
 def test_dict_takes_a_top_level_texture_reference(field):

@@ -21,14 +21,14 @@ def _load_or_skip(name: str):
 
 
 def test_registry_names_and_entries():
-    assert datasets.NAMES == ("stent", "mni152", "ch2", "ch2bet")
+    assert datasets.NAMES == ("stent", "mni152", "mni152_gm", "mni152_wm", "ch2", "ch2bet")
     for name in datasets.NAMES:
         entry = datasets.get(name)
         assert entry.name == name and entry.iso and entry.licence
         assert entry.install.startswith(("pip install ", "apt-get install "))
     assert datasets.get("mni152").install == 'pip install "mitsuba-trilinear[data]"'
     assert datasets.get("ch2").install == "apt-get install mricron-data"
-    with pytest.raises(ValueError, match=r"unknown data set 'head'; known: stent, mni152, ch2, ch2bet"):
+    with pytest.raises(ValueError, match=r"unknown data set 'head'; known: stent, mni152, mni152_gm, mni152_wm, ch2, ch2bet"):
         datasets.load("head")
 
 
@@ -62,6 +62,8 @@ def test_stent_values():
 
 @pytest.mark.parametrize("name, offset, top", [
     ("mni152", (-98.0, -134.0, -72.0), 255.0),
+    ("mni152_gm", (-98.0, -134.0, -72.0), 255.0),
+    ("mni152_wm", (-98.0, -134.0, -72.0), 255.0),
     ("ch2", (-90.0, -125.0, -71.0), 254.0),
     ("ch2bet", (-90.0, -125.0, -71.0), 133.0),
 ])

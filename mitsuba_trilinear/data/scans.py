@@ -10,6 +10,8 @@ name        data (x, y, z samples)                     shipped by (install)
 ==========  =========================================  ========================================
 ``stent``   CT of a stent graft, 128 x 128 x 256       pip package ``visvis`` (extra ``data``)
 ``mni152``  MNI ICBM152 2009a T1, brain, 197x233x189   pip package ``nilearn`` (extra ``data``)
+``mni152_gm`` its grey-matter probability (0..255)     pip package ``nilearn`` (extra ``data``)
+``mni152_wm`` its white-matter probability (0..255)    pip package ``nilearn`` (extra ``data``)
 ``ch2``     Colin Holmes' T1 head, 181 x 217 x 181     apt package ``mricron-data``
 ``ch2bet``  the ch2 brain (skull and scalp zeroed)     apt package ``mricron-data``
 ==========  =========================================  ========================================
@@ -49,6 +51,9 @@ STENT_RESOURCE = ("visvisResources", "stent_vol.ssdf")
 STENT_ISO = 800.0
 #: Where nilearn keeps its copy of the MNI152 template.
 MNI152_RESOURCE = ("datasets", "data", "mni_icbm152_t1_tal_nlin_sym_09a_converted.nii.gz")
+#: The template's tissue probability maps (probability x 255, uint8, the T1's grid), by tissue.
+MNI152_TISSUE_RESOURCES = {tissue: ("datasets", "data", f"mni_icbm152_{tissue}_tal_nlin_sym_09a_converted.nii.gz")
+                           for tissue in ("gm", "wm")}
 #: Where Debian's mricron-data installs its templates.
 MRICRON_TEMPLATES = Path("/usr/share/mricron/templates")
 
@@ -208,6 +213,16 @@ DATASETS: dict[str, Dataset] = {
                     "McConnell Brain Imaging Centre (MNI), whose terms apply",
             locate=_in_package("nilearn", MNI152_RESOURCE, "mni152"), read=_read_nifti("mni152"),
         ),
+        *(Dataset(
+            f"mni152_{tissue}", f"MNI ICBM152 2009a {title} probability map (probability x 255)",
+            "the pip package nilearn", PIP_DATA,
+            iso={title.replace("-", "_").replace(" ", "_"): 128.0},
+            dims=(197, 233, 189), spacing=(1.0, 1.0, 1.0),
+            licence="as mni152: nilearn (BSD-3-Clause) gives the template's licence as unknown; it comes from the "
+                    "McConnell Brain Imaging Centre (MNI), whose terms apply",
+            locate=_in_package("nilearn", MNI152_TISSUE_RESOURCES[tissue], f"mni152_{tissue}"),
+            read=_read_nifti(f"mni152_{tissue}"),
+        ) for tissue, title in (("gm", "grey matter"), ("wm", "white matter"))),
         Dataset(
             "ch2", "Colin Holmes' T1-weighted head MRI (ch2)", "the Debian/Ubuntu package mricron-data",
             APT_MRICRON,
