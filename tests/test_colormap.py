@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
+from mitsuba_trilinear.plugins.base import iso_shapes
 
 T = mi.ScalarTransform4f
 ROOT = Path(__file__).resolve().parents[1]
@@ -486,6 +487,27 @@ def test_spectral_variant_upsamples_like_an_rgb_texture():
 
 
 def test_example_scene_renders():
-    scene = mt.load_file_with(ROOT / "scenes" / "mri_brain_colormap.xml", {"spp": 1}, film_size=(16, 16))
+    """scenes/mri_brain_colormap.xml at 16x16 renders; at hits of its brain surface (camera rays,
+    the shape's own intersection) the texture's colour is numpy's trilinear grey-matter map at
+    the hit (back in MNI millimetres) through viridis, 0..128."""
+    from mitsuba_trilinear.data import scans
+    from mitsuba_trilinear.plugins.textures import colormap_textures
+
+    scene = mt.load_file(ROOT / "scenes" / "mri_brain_colormap.xml", res=16, spp=1)
     image = np.array(mt.render(scene, spp=1))
     assert image.shape == (16, 16, 4) and np.isfinite(image).all() and image[..., :3].max() > 0.01
+    (cortex,) = iso_shapes(scene)
+    (texture,) = colormap_textures(cortex.bsdf())
+    u = np.linspace(0.3, 0.7, 12)
+    film = mi.Point2f(*(np.array(a, dtype=np.float32).ravel() for a in np.meshgrid(u, u)))
+    ray, _ = scene.sensors()[0].sample_ray(0.0, 0.5, film, mi.Point2f(0.5, 0.5))
+    si = cortex.compute_interaction(ray, cortex.intersect_preliminary(ray))
+    hit = np.isfinite(np.array(si.t))
+    assert hit.sum() > 60
+    position = np.array(si.p).T[hit].astype(np.float64)
+    to_world = T().translate([0, -0.1125, 0.2125]).rotate([0, 1, 0], 180).rotate([1, 0, 0], -90).scale(0.0125)
+    gm = scans.load("mni152_gm")
+    matrix = np.array(to_world.matrix, dtype=np.float64) @ gm.grid_to_world
+    v = trilinear_numpy(gm.values.astype(np.float64), world_to_grid(matrix, position))
+    assert np.ptp(v) > 50  # the map varies over the surface
+    np.testing.assert_allclose(np.array(texture.eval(si)).T[hit], cmap_numpy("viridis", v, 0.0, 128.0), atol=2e-3)
