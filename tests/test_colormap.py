@@ -461,9 +461,10 @@ def test_field_that_misses_the_shape(field, tmp_path):
 
 
 # -- other variants and the example ------------------------------------------------
-def test_spectral_variant_upsamples_like_an_rgb_texture():
-    """In llvm_ad_spectral, a constant field's colour equals Mitsuba's own rgb texture of that
-    colour (the sRGB spectral model) at the same wavelengths (a separate process: another variant)."""
+def test_spectral_and_mono_variants_match_mitsubas_rgb_texture():
+    """In llvm_ad_spectral, a constant field's colour equals Mitsuba's own srgb texture of that
+    colour (the sRGB spectral model) at the same wavelengths; in llvm_ad_mono, its luminance
+    (a separate process: other variants)."""
     code = textwrap.dedent("""
         import drjit as dr, mitsuba as mi, numpy as np, matplotlib
         import mitsuba_trilinear as mt
@@ -480,6 +481,14 @@ def test_spectral_variant_upsamples_like_an_rgb_texture():
         a, b = np.array(tex.eval(si)), np.array(ref.eval(si))
         assert np.abs(a - b).max() < 1e-4 * max(1, np.abs(b).max()), (a, b)
         assert np.allclose(np.array(tex.eval_3(si)), c[:, None], atol=1e-5)
+        mt.plugins.register("llvm_ad_mono")  # monochrome: the luminance, as Mitsuba's own srgb texture
+        tex = mt.load_dict({"type": "colormap", "data": np.full((3, 3, 3), 64 / 255, np.float32), "cmap": "magma",
+                            "vmin": 0, "vmax": 1})
+        ref = mi.load_dict({"type": "srgb", "color": c.tolist()})
+        si = dr.zeros(mi.SurfaceInteraction3f, 2)
+        si.p = mi.Point3f(0.5, 0.5, 0.5)
+        a, b = np.array(tex.eval(si)), np.array(ref.eval(si))
+        assert np.abs(a - b).max() < 1e-5, (a, b)
         print("ok")
     """)
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)

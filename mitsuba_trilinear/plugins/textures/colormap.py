@@ -93,8 +93,9 @@ class ColormapTexture(mi.Texture):
            samples of the cell holding the point is NaN (linear RGB,
            default ``0.5, 0.5, 0.5``).
        * - outside
-         - |string| Points outside the field's grid box: ``clamp`` (the
-           value at the nearest point of the box, default) or ``nan`` (they
+         - |string| Points outside the field's grid box: ``clamp`` (grid
+           coordinates clamped to the box: the value at the nearest point of
+           the box, for grids with orthogonal axes; default) or ``nan`` (they
            get ``nan_color``).
        * - raw
          - |bool| Use matplotlib's sRGB-encoded colours as linear values
