@@ -6,6 +6,8 @@ shape's numpy ``data`` becomes a ``mi.TensorXf``, and Python objects (a
 :class:`~mitsuba_trilinear.Volume` as ``data``, a
 :class:`~mitsuba_trilinear.TetMesh` as ``mesh``, or ``points`` / ``tets`` /
 ``values`` arrays) become reference tokens (:mod:`~mitsuba_trilinear.plugins.refs`).
+``gridvolume`` entries that read this package's volumes become data tensors
+(:mod:`.gridvolumes`), in every scene dict.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from ..plugins import register
 from ..plugins.refs import object_reference
 from ..tet.mesh import TetMesh, tet_mesh
 from ..volume import Volume
+from .gridvolumes import convert_gridvolumes
 from .policy import ISO_INTEGRATORS, ISO_REPLACEMENTS, ISO_SHAPE_TYPES, integrator_name, is_ours, notice, refusal
 
 #: Integrator plugins written in Python by Mitsuba itself; the plugin manager
@@ -138,6 +141,7 @@ def rewrite_dict(d: Mapping) -> tuple[dict, bool]:
     """
     if not isinstance(d, Mapping):
         raise TypeError(f"scene: expected a dict, got {type(d).__name__}")
+    d = convert_gridvolumes(d)
     if d.get("type") in ISO_SHAPE_TYPES:  # a lone shape: no integrator to look at
         return _convert_shape_data({"shape": d})["shape"], False
     if d.get("type") != "scene" or not _dict_has_iso(d):

@@ -2,9 +2,10 @@
 
 Mitsuba's C++ integrators never call Python intersection code, so a scene
 with a ``trilinear`` or ``tetrahedral`` shape rendered by the built-in
-``path``, ``direct`` or ``aov`` integrator would silently lack its
-isosurfaces. The loaders (:mod:`.xml`, :mod:`.dicts`) therefore replace
-those by ``iso_path`` / ``iso_direct`` / ``iso_aov`` with the same
+``path``, ``direct``, ``aov``, ``prb``, ``prb_projective`` or ``volpath``
+integrator would silently lack its isosurfaces. The loaders (:mod:`.xml`,
+:mod:`.dicts`) therefore replace those by ``iso_path`` / ``iso_direct`` /
+``iso_aov`` / ``iso_prb`` / ``iso_prb_projective`` / ``iso_volpath`` with the same
 parameters (with an :class:`IntegratorSubstitution` warning), give a scene
 without an integrator ``iso_path``, and refuse any other integrator with
 :class:`IsoIntegratorError`.
@@ -25,7 +26,7 @@ from ..plugins.integrators import PLUGINS
 
 #: Built-in integrators and the isosurface-aware integrator that replaces each.
 ISO_REPLACEMENTS = {"path": "iso_path", "direct": "iso_direct", "aov": "iso_aov", "prb": "iso_prb",
-                    "prb_projective": "iso_prb_projective"}
+                    "prb_projective": "iso_prb_projective", "volpath": "iso_volpath"}
 
 #: This package's integrators (they see isosurface shapes).
 ISO_INTEGRATORS = frozenset(PLUGINS)
@@ -50,7 +51,8 @@ def refusal(kind: str, where: str = "") -> IsoIntegratorError:
     place = f" ({where})" if where else ""
     return IsoIntegratorError(
         f"integrator {kind!r}{place} cannot see trilinear isosurfaces (only this package's "
-        "integrators can); use 'path', 'direct' or 'aov', which are replaced by "
+        "integrators can); use one of "
+        f"{', '.join(repr(k) for k in ISO_REPLACEMENTS)}, which are replaced by "
         f"{', '.join(ISO_REPLACEMENTS.values())}, or one of those directly"
     )
 

@@ -1,4 +1,5 @@
-"""Isosurface-aware Python integrators (``iso_path``, ``iso_direct``, ``iso_aov``; differentiable:
+"""Isosurface-aware Python integrators (``iso_path``, ``iso_direct``, ``iso_aov``; with media:
+``iso_volpath``; differentiable:
 ``iso_prb``, ``iso_prb_projective``).
 
 Mitsuba's C++ integrators cannot see the ``trilinear`` shape (its ray tracer
@@ -15,6 +16,7 @@ PLUGINS = {
     "iso_aov": (".integrators.iso_aov", "IsoAOVIntegrator"),
     "iso_prb": (".integrators.iso_prb", "IsoPRBIntegrator"),
     "iso_prb_projective": (".integrators.iso_prb_projective", "IsoPRBProjectiveIntegrator"),
+    "iso_volpath": (".integrators.iso_volpath", "IsoVolpathIntegrator"),
 }
 
 
