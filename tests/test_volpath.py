@@ -139,6 +139,7 @@ def test_null_boundary_with_chromatic_medium_matches_volpath():
     print(_compare(_boundary("trilinear", null, fog), _boundary("sphere", null, dict(fog)), {"max_depth": 64}, spp=64))
 
 
+@pytest.mark.slow  # ~10 s: kernels of its own
 def test_tetrahedral_boundary_matches_volpath():
     bsdf = {"type": "roughdielectric", "alpha": 0.2, "int_ior": 1.5}
     print(_compare(_boundary("tetrahedral", bsdf, _fog()), _boundary("sphere", bsdf, _fog()), {"max_depth": 64}, spp=64))
@@ -156,6 +157,7 @@ def test_depth_and_hidden_emitters_match_volpath(settings):
     print(_compare(_boundary("trilinear", null, fog), _boundary("sphere", null, dict(fog)), settings, spp=spp, extra=lamp))
 
 
+@pytest.mark.slow  # ~10 s: kernels of its own
 def test_camera_medium_matches_volpath():
     """The sensor's ``medium``: the camera sits inside a large null isosurface sphere filled with fog
     (world radius 3.2 around a small diffuse ball)."""
@@ -206,17 +208,44 @@ def test_gridvolume_of_the_scan_lines_up_with_its_isosurface():
         it.p = si.p
         on_surface = np.array(volume.eval_1(it))[np.array(on_iso)]
         assert np.abs(on_surface - 0.5).max() < 2e-4
-        # Random points, against numpy's trilinear interpolation in index space.
-        idx = rng.uniform(0, 23, size=(n, 3))
-        it.p = mi.Point3f(*(mi.Float(-1.0 + 2.0 * idx[:, k] / 23) for k in range(3)))
-        i0 = np.minimum(np.floor(idx).astype(int), 22)
-        f = idx - i0
-        ref = sum(np.where(dx, f[:, 0], 1 - f[:, 0]) * np.where(dy, f[:, 1], 1 - f[:, 1])
-                  * np.where(dz, f[:, 2], 1 - f[:, 2]) * scan[i0[:, 2] + dz, i0[:, 1] + dy, i0[:, 0] + dx]
-                  for dz in (0, 1) for dy in (0, 1) for dx in (0, 1))
-        assert np.abs(np.array(volume.eval_1(it)) - ref).max() < 1e-5
+        assert _off_interpolant(volume, scan, rng) < 1e-5
 
 
+def _off_interpolant(volume: mi.Volume, scan: np.ndarray, rng) -> float:
+    """Largest difference, at random points, between ``volume`` and numpy's trilinear
+    interpolation of ``scan`` placed over [-1, 1]^3 (sample [0, 0, 0] at (-1, -1, -1))."""
+    n, m = 4096, scan.shape[0] - 1
+    idx = rng.uniform(0, m, size=(n, 3))
+    it = dr.zeros(mi.Interaction3f, n)
+    it.p = mi.Point3f(*(mi.Float(-1.0 + 2.0 * idx[:, k] / m) for k in range(3)))
+    i0 = np.minimum(np.floor(idx).astype(int), m - 1)
+    f = idx - i0
+    ref = sum(np.where(dx, f[:, 0], 1 - f[:, 0]) * np.where(dy, f[:, 1], 1 - f[:, 1])
+              * np.where(dz, f[:, 2], 1 - f[:, 2]) * scan[i0[:, 2] + dz, i0[:, 1] + dy, i0[:, 0] + dx]
+              for dz in (0, 1) for dy in (0, 1) for dx in (0, 1))
+    return float(np.abs(np.array(volume.eval_1(it)) - ref).max())
+
+
+def test_xml_gridvolume_reads_the_scan_file(tmp_path):
+    """From XML, a gridvolume ``filename`` in one of our formats, placed as the shape places it:
+    ``placement`` unit with the shape's ``to_world``, or the file's own spacing and offset."""
+    scan = _distances(24, CENTRE)
+    np.save(tmp_path / "scan.npy", scan)
+    unit = """<volume version="3.0.0" type="gridvolume"><string name="filename" value="$f"/>
+        <transform name="to_world"><scale value="2"/><translate value="-1, -1, -1"/></transform></volume>"""
+    placed = """<volume version="3.0.0" type="gridvolume"><string name="filename" value="$f"/>
+        <float name="spacing" value="$s"/><point name="offset" value="-1, -1, -1"/></volume>"""
+    rng = np.random.default_rng(8)
+    for text, params in ((unit, {}), (placed, {"s": str(2.0 / 23)})):
+        volume = mt.load_string(text, f=str(tmp_path / "scan.npy"), **params)
+        assert _off_interpolant(volume, scan, rng) < 2e-5
+    assert not list(tmp_path.glob("*.vol"))
+    with pytest.raises(ValueError, match="gridvolume .*'placement' must be one of"):
+        mt.load_string(unit.replace("</volume>", '<string name="placement" value="world"/></volume>'),
+                       f=str(tmp_path / "scan.npy"))
+
+
+@pytest.mark.slow  # ~10 s: kernels of its own
 def test_heterogeneous_scan_density_matches_volpath():
     """The scan as the density of the medium its own isosurface bounds (dielectric boundary)."""
     scan = _distances(N, CENTRE)

@@ -15,11 +15,17 @@ gridvolume's own (``filter_type``, ``wrap_mode``, ``raw``, ...) pass through.
 
 Entries Mitsuba reads itself (a ``.vol`` ``filename``, a ``mi.TensorXf``
 ``data``) are left unchanged, with Mitsuba's placement.
+
+XML scenes cannot hold a tensor: :func:`rewrite_xml_gridvolumes` writes such a
+``filename``'s volume as a ``.vol`` file (for the time of the load) whose box
+places it likewise, through Mitsuba's ``use_grid_bbox``.
 """
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Any, Callable, Mapping
 
 import mitsuba as mi
 import numpy as np
@@ -87,3 +93,75 @@ def convert_gridvolumes(d: Mapping, where: str = "scene") -> dict:
         else:
             out[key] = convert_gridvolumes(value, f"{where}, entry '{key}'")
     return out
+
+
+# --------------------------------------------------------------------------
+# XML: a gridvolume ``filename`` in one of this package's formats
+# --------------------------------------------------------------------------
+
+#: XML tags of the properties a gridvolume rewrite reads.
+_XML_TAGS = ("string", "integer", "float", "vector", "point")
+
+
+def _xml_value(el: ET.Element, text: Callable[[str], str]):
+    """The Python value of an XML property element (``$name`` substituted by ``text``)."""
+    if el.tag in ("vector", "point"):
+        if el.get("value") is not None:
+            parts = text(el.get("value", "")).replace(",", " ").split()
+        else:
+            parts = [text(el.get(axis, "0")) for axis in "xyz"]
+        return [float(p) for p in parts] if len(parts) != 1 else float(parts[0])
+    value = text(el.get("value", ""))
+    return {"integer": int, "float": float}.get(el.tag, str)(value)
+
+
+def texel_box_volume(volume: Volume, placement: str, owner: str) -> Volume:
+    """``volume`` with the spacing and offset that make :func:`~mitsuba_trilinear.io.formats.write_vol`
+    store, as the ``.vol`` bounding box, the object-space box of Mitsuba's texels (half a voxel
+    beyond the samples), so that a ``use_grid_bbox`` gridvolume puts its samples where a
+    ``trilinear`` shape with this ``placement`` does. Axis-aligned placements only."""
+    g = grid_to_object_matrix(volume, placement)
+    linear = g[:3, :3]
+    if not np.array_equal(linear, np.diag(np.diag(linear))):
+        raise ValueError(f"{owner}: an oblique grid cannot be placed from XML (the .vol box is axis-aligned); "
+                         "use placement 'unit', or give the volume as 'data' from Python")
+    n = np.array(volume.resolution, dtype=np.float64)
+    step = np.diag(linear)
+    return Volume(volume.values, spacing=step * n / (n - 1), offset=g[:3, 3] - 0.5 * step, source=volume.source)
+
+
+def rewrite_xml_gridvolumes(root: ET.Element, text: Callable[[str], str], folder: Path, out_dir: Path) -> bool:
+    """Point every ``<volume type="gridvolume">`` of the tree whose ``filename`` is not a ``.vol``
+    file at a ``.vol`` copy written into ``out_dir`` (valid while the scene loads), with
+    ``use_grid_bbox`` placing it as the ``trilinear`` shape places the same file (its
+    ``placement``, loader options and ``to_world``); return whether any changed.
+    ``text`` substitutes ``$name`` parameters; relative names resolve against ``folder`` first."""
+    from ..io.formats import write_vol
+
+    changed = False
+    for number, el in enumerate(root.iter("volume")):
+        if text(el.get("type", "")) != "gridvolume":
+            continue
+        props = {child.get("name"): child for child in el if child.tag in _XML_TAGS}
+        name = text(props["filename"].get("value", "")) if "filename" in props else ""
+        if not name or name.lower().endswith(".vol"):
+            continue
+        label = text(el.get("name") or el.get("id") or "")
+        owner = f"gridvolume{' ' + repr(label) if label else ''} (filename {name!r})"
+        path = Path(name) if Path(name).is_absolute() else folder / name
+        if not path.exists():
+            path = Path(str(mi.file_resolver().resolve(name)))
+        entry = {key: _xml_value(child, text) for key, child in props.items() if key in _OWN_KEYS}
+        entry["filename"] = str(path)
+        volume, placed = volume_from_props(entry, owner)
+        placement = placement_from_props(entry, placed, owner)
+        target = out_dir / f"gridvolume_{number}.vol"
+        write_vol(target, texel_box_volume(volume, placement, owner))
+        for key, child in props.items():
+            if key in _OWN_KEYS:
+                el.remove(child)
+        # appended without whitespace, so that Mitsuba's line numbers stay right
+        ET.SubElement(el, "string", {"name": "filename", "value": str(target)})
+        ET.SubElement(el, "boolean", {"name": "use_grid_bbox", "value": "true"})
+        changed = True
+    return changed

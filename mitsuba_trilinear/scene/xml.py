@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import re
+import tempfile
 import xml.etree.ElementTree as ET
 import xml.parsers.expat
 from pathlib import Path
@@ -22,6 +23,7 @@ import mitsuba as mi
 from ..checks import as_int
 from ..plugins import register
 from ..plugins.integrators.aovs import format_aovs, parse_aovs
+from .gridvolumes import rewrite_xml_gridvolumes
 from .policy import (
     ISO_INTEGRATORS,
     ISO_REPLACEMENTS,
@@ -198,10 +200,16 @@ def _to_xml_text(root: ET.Element, root_line: int) -> str:
     return "\n" * (root_line - 1) + ET.tostring(root, encoding="unicode")
 
 
-def _prepare_xml(root: ET.Element, params: dict, folder: Path, edits: Sequence[_Edit] = ()) -> tuple[bool, dict]:
-    """Rewrite the integrators, then apply ``edits``; return whether the tree changed, and the parameters to pass."""
+def _prepare_xml(root: ET.Element, params: dict, folder: Path, edits: Sequence[_Edit] = (),
+                 out_dir: Path | None = None) -> tuple[bool, dict]:
+    """Rewrite the integrators, then apply ``edits``; return whether the tree changed, and the parameters to pass.
+    With ``out_dir`` (a folder that lasts while the scene loads), gridvolumes that read this
+    package's formats are rewritten too (:mod:`.gridvolumes`)."""
     before = _referenced(root)
     changed = rewrite_xml(root, params, folder)
+    if out_dir is not None:  # also a lone <volume> root
+        values = {**_defaults(root), **param_strings(params)}
+        changed |= rewrite_xml_gridvolumes(root, lambda text: _substitute(text, values), folder, out_dir)
     if edits:
         values = {**_defaults(root), **param_strings(params)}
         included = root.tag == "scene" and bool(_includes(root, values, folder, [str(d) for d in mi.file_resolver()]))
@@ -312,8 +320,13 @@ def load_file_with(
         edits.append(_aovs_edit(format_aovs(parse_aovs(text, "aovs", required=True)), str(path)))
     root, root_line = _parse_xml(_read_scene_file(path), str(path))
     folder = path.resolve().parent
-    changed, params = _prepare_xml(root, dict(params or {}), folder, edits)
-    params = param_strings(params)
+    with tempfile.TemporaryDirectory(prefix="mitsuba_trilinear_") as out_dir:
+        changed, params = _prepare_xml(root, dict(params or {}), folder, edits, Path(out_dir))
+        return _load_prepared(path, root, root_line, folder, changed, param_strings(params))
+
+
+def _load_prepared(path: Path, root: ET.Element, root_line: int, folder: Path, changed: bool,
+                   params: dict[str, str]) -> mi.Scene:
     try:
         if not changed:
             return mi.load_file(str(path), **params)
@@ -334,7 +347,8 @@ def load_string(text: str, **params) -> mi.Scene:
     """Like :func:`load_file` for an XML string (relative file names use Mitsuba's resolver)."""
     register()
     root, root_line = _parse_xml(text, "scene string")
-    has_iso, params = _prepare_xml(root, dict(params), Path.cwd())
-    if has_iso:
-        text = _to_xml_text(root, root_line)
-    return mi.load_string(text, **param_strings(params))
+    with tempfile.TemporaryDirectory(prefix="mitsuba_trilinear_") as out_dir:
+        changed, params = _prepare_xml(root, dict(params), Path.cwd(), out_dir=Path(out_dir))
+        if changed:
+            text = _to_xml_text(root, root_line)
+        return mi.load_string(text, **param_strings(params))
