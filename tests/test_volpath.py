@@ -12,6 +12,7 @@ mean must agree within a z-limit derived from the measured spread
 
 from __future__ import annotations
 
+from pathlib import Path
 from statistics import NormalDist
 
 import drjit as dr
@@ -171,6 +172,19 @@ def test_camera_medium_matches_volpath():
     print(assert_same_radiance(ours, ref))
 
 
+def test_isosurface_inside_a_mitsuba_medium_matches_volpath():
+    """A diffuse trilinear ball inside fog bounded by Mitsuba's null ``sphere``: shadow rays from
+    the isosurface cross Mitsuba's null boundary; the isosurface is no medium transition."""
+    fog = {"type": "homogeneous", "albedo": 0.9, "sigma_t": 0.6}
+    ball = {"small": {"type": "trilinear", "data": _distances(32), "iso": RADIUS, "inside": "below",
+                      "to_world": T().scale(0.5) @ GRID_TO_WORLD, "bsdf": {"type": "diffuse", "reflectance": 0.7}}}
+    ball_ref = {"small": {"type": "sphere", "radius": 0.5 * RADIUS, "bsdf": {"type": "diffuse", "reflectance": 0.7}}}
+    fogball = {"type": "sphere", "radius": 1.2, "bsdf": {"type": "null"}, "interior": fog}
+    ours = _renders(_scene(fogball, {"type": "iso_volpath"}, extra=ball), spp=32)
+    ref = _renders(_scene(dict(fogball, interior=dict(fog)), {"type": "volpath"}, extra=ball_ref), spp=32)
+    print(assert_same_radiance(ours, ref))
+
+
 # ---------------------------------------------------------------------------
 # Heterogeneous media: the scan itself as density
 # ---------------------------------------------------------------------------
@@ -258,6 +272,33 @@ def test_heterogeneous_scan_density_matches_volpath():
     # The reference's gridvolume goes through the same rewrite (checked above), loaded by Mitsuba.
     ref = _renders(mt.scene.dicts.rewrite_dict(_scene(ref, {"type": "volpath", "max_depth": 64}))[0], spp=48)
     print(assert_same_radiance(ours, ref))
+
+
+def test_media_scene_file_density_lines_up_with_its_isosurface():
+    """``scenes/blobs_media.xml``: the glass blobs' interior density is the shape's own file
+    (gridvolume ``filename`` rewritten by the XML loader); on the isosurface the medium's
+    extinction is ``scale * iso``."""
+    scene_file = Path(__file__).resolve().parent.parent / "scenes" / "blobs_media.xml"
+    with pytest.warns(IntegratorSubstitution):
+        scene = mt.load_file(scene_file, res=8)
+    assert type(scene.integrator()).PLUGIN == "iso_volpath"
+    shape = iso_shapes(scene)[0]
+    medium = shape.interior_medium()
+    data = np.array(mi.traverse(medium)["sigma_t.data"])[..., 0]
+    assert np.array_equal(data, np.load(scene_file.parent / "data" / "blobs_cube.npy"))
+    rng = np.random.default_rng(2)
+    n = 2048
+    o = rng.normal(size=(n, 3))
+    o = 3.0 * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = rng.uniform(-0.6, 0.6, size=(n, 3)) - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    ray = mi.Ray3f(mi.Point3f(*(mi.Float(o[:, k]) for k in range(3))), mi.Vector3f(*(mi.Float(d[:, k]) for k in range(3))))
+    si, on_iso = common.intersect(scene, [shape], ray)
+    mei = dr.zeros(mi.MediumInteraction3f, n)
+    mei.p = si.p
+    sigma_t = np.array(medium.get_scattering_coefficients(mei, on_iso)[2])[0][np.array(on_iso)]
+    assert np.array(on_iso).sum() > 200
+    assert np.abs(sigma_t / 12.0 - shape.iso).max() < 1e-3
 
 
 # ---------------------------------------------------------------------------
