@@ -73,10 +73,16 @@ class IsoVolpathIntegrator(mi.SamplingIntegrator):
     the squared relative index of refraction) beyond ``rr_depth``.
 
     Differs from ``volpath`` only in its ray queries (each goes to Mitsuba's
-    ray tracer and to every isosurface shape; the nearest hit wins), in
-    drawing one emitter sample per vertex for surface and medium vertices
-    alike, and in the order in which it draws random numbers (images are
-    equal in expectation, not per sample). Polarized variants are refused.
+    ray tracer and to every isosurface shape; the nearest hit wins; one
+    query per path step serves medium and surface vertices alike) and in
+    the order in which it draws random numbers (images are equal in
+    expectation, not sample by sample). Polarized variants are refused.
+
+    A ``gridvolume`` reads this package's volumes (``filename`` in one of its
+    formats, or ``data`` as a numpy array or ``Volume`` from Python), placed
+    as a ``trilinear`` shape with the same ``placement`` and ``to_world``
+    places them, so that a scan can be the density of the medium its own
+    isosurface bounds (see :mod:`mitsuba_trilinear.scene.gridvolumes`).
 
     .. tabs::
 
