@@ -6,7 +6,7 @@ where the isosurface of the same scan lies, :func:`convert_gridvolumes`
 rewrites every ``gridvolume`` entry of a scene dict whose ``data`` is a numpy
 array or a :class:`~mitsuba_trilinear.Volume`, or whose ``filename`` is one of
 this package's formats (anything but ``.vol``), or that names a ``dataset``,
-into a ``data`` tensor with a ``to_world`` that puts sample ``[k, j, i]``
+into a ``data`` tensor (one channel: a scalar volume) with a ``to_world`` that puts sample ``[k, j, i]``
 where a ``trilinear`` shape with the same source, ``placement`` and
 ``to_world`` puts it (the shape's sample box; Mitsuba's texel centres sit half
 a voxel inside the grid's box, which this accounts for). The properties are
@@ -83,7 +83,7 @@ def convert_gridvolumes(d: Mapping, where: str = "scene") -> dict:
     """A copy of dict ``d`` with every nested ``gridvolume`` that needs it rewritten
     (:func:`gridvolume_entry`); nested dicts are copied shallowly, other values shared."""
     if needs_conversion(d):  # a lone gridvolume
-        return gridvolume_entry(d, f"gridvolume ({where})")
+        return gridvolume_entry(d, "gridvolume")
     out = dict(d)
     for key, value in d.items():
         if not isinstance(value, Mapping):
