@@ -254,6 +254,8 @@ def test_xml_gridvolume_reads_the_scan_file(tmp_path):
         volume = mt.load_string(text, f=str(tmp_path / "scan.npy"), **params)
         assert _off_interpolant(volume, scan, rng) < 2e-5
     assert not list(tmp_path.glob("*.vol"))
+    stent = mt.load_string('<volume version="3.0.0" type="gridvolume"><string name="dataset" value="stent"/></volume>')
+    assert np.array_equal(np.array(mi.traverse(stent)["data"])[..., 0], mt.data.scans.load("stent").values)
     with pytest.raises(ValueError, match="gridvolume .*'placement' must be one of"):
         mt.load_string(unit.replace("</volume>", '<string name="placement" value="world"/></volume>'),
                        f=str(tmp_path / "scan.npy"))

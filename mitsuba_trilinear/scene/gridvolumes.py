@@ -6,8 +6,9 @@ where the isosurface of the same scan lies, :func:`convert_gridvolumes`
 rewrites every ``gridvolume`` entry of a scene dict whose ``data`` is a numpy
 array or a :class:`~mitsuba_trilinear.Volume`, or whose ``filename`` is one of
 this package's formats (anything but ``.vol``), or that names a ``dataset``,
-into a ``data`` tensor (one channel: a scalar volume) with a ``to_world`` that puts sample ``[k, j, i]``
-where a ``trilinear`` shape with the same source, ``placement`` and
+into a ``data`` tensor (one channel: a scalar volume) with a ``to_world``
+that puts sample ``[k, j, i]`` where a ``trilinear`` shape with the same
+source, ``placement`` and
 ``to_world`` puts it (the shape's sample box; Mitsuba's texel centres sit half
 a voxel inside the grid's box, which this accounts for). The properties are
 those of the shape (:mod:`mitsuba_trilinear.plugins.sources`); the
@@ -132,7 +133,7 @@ def texel_box_volume(volume: Volume, placement: str, owner: str) -> Volume:
 
 def rewrite_xml_gridvolumes(root: ET.Element, text: Callable[[str], str], folder: Path, out_dir: Path) -> bool:
     """Point every ``<volume type="gridvolume">`` of the tree whose ``filename`` is not a ``.vol``
-    file at a ``.vol`` copy written into ``out_dir`` (valid while the scene loads), with
+    file, or that names a ``dataset``, at a ``.vol`` copy written into ``out_dir`` (valid while the scene loads), with
     ``use_grid_bbox`` placing it as the ``trilinear`` shape places the same file (its
     ``placement``, loader options and ``to_world``); return whether any changed.
     ``text`` substitutes ``$name`` parameters; relative names resolve against ``folder`` first."""
@@ -143,16 +144,18 @@ def rewrite_xml_gridvolumes(root: ET.Element, text: Callable[[str], str], folder
         if text(el.get("type", "")) != "gridvolume":
             continue
         props = {child.get("name"): child for child in el if child.tag in _XML_TAGS}
-        name = text(props["filename"].get("value", "")) if "filename" in props else ""
-        if not name or name.lower().endswith(".vol"):
+        entry = {key: _xml_value(child, text) for key, child in props.items() if key in _OWN_KEYS}
+        name = str(entry.get("filename", ""))
+        if "dataset" not in entry and (not name or name.lower().endswith(".vol")):
             continue
         label = text(el.get("name") or el.get("id") or "")
-        owner = f"gridvolume{' ' + repr(label) if label else ''} (filename {name!r})"
-        path = Path(name) if Path(name).is_absolute() else folder / name
-        if not path.exists():
-            path = Path(str(mi.file_resolver().resolve(name)))
-        entry = {key: _xml_value(child, text) for key, child in props.items() if key in _OWN_KEYS}
-        entry["filename"] = str(path)
+        source = f"filename {name!r}" if name else f"dataset {entry['dataset']!r}"
+        owner = f"gridvolume{' ' + repr(label) if label else ''} ({source})"
+        if name:
+            path = Path(name) if Path(name).is_absolute() else folder / name
+            if not path.exists():
+                path = Path(str(mi.file_resolver().resolve(name)))
+            entry["filename"] = str(path)
         volume, placed = volume_from_props(entry, owner)
         placement = placement_from_props(entry, placed, owner)
         target = out_dir / f"gridvolume_{number}.vol"
