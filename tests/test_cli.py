@@ -34,7 +34,7 @@ def scene_dir(tmp_path):
     text = (target / "blobs_cube.xml").read_text()
     variants = {
         "path.xml": text.replace('<integrator type="iso_path">', '<integrator type="path">'),
-        "volpath.xml": text.replace('<integrator type="iso_path">', '<integrator type="volpath">'),
+        "ptracer.xml": text.replace('<integrator type="iso_path">', '<integrator type="ptracer">'),
         "missing_volume.xml": text.replace("data/blobs_cube.npy", "data/absent.npy"),
         "broken.xml": text.replace("</scene>", ""),
         "nofilm.xml": re.sub(r"<film .*?</film>", "", text, flags=re.S),
@@ -130,7 +130,7 @@ FAILURES = {
     "non-finite iso": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "-D", "iso=inf"], "'iso': expected a finite number"),
     "missing volume": (["render", "{dir}/missing_volume.xml", "-o", "{out}"], "absent.npy: no such file"),
     "broken xml": (["render", "{dir}/broken.xml", "-o", "{out}"], "not well-formed XML"),
-    "volpath": (["render", "{dir}/volpath.xml", "-o", "{out}"], "integrator 'volpath'"),
+    "ptracer": (["render", "{dir}/ptracer.xml", "-o", "{out}"], "integrator 'ptracer'"),
     "unknown variant": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--variant", "llvm_ad_nope"], "unknown Mitsuba variant 'llvm_ad_nope'"),
     "bad spp": (["render", "{dir}/blobs_cube.xml", "-o", "{out}", "--spp", "0"], "--spp: expected an integer >= 1, got 0"),
     "not exr": (["render", "{dir}/blobs_cube.xml", "-o", "{outdir}/x.png"], "must be an .exr file"),

@@ -112,23 +112,23 @@ def test_load_dict_replaces_aov_and_its_nested_integrator():
     assert d["integrator"]["type"] == "aov" and d["integrator"]["img"]["type"] == "path"
 
 
-@pytest.mark.parametrize("kind", ["volpath", "prb_basic", "depth", "moment"])
+@pytest.mark.parametrize("kind", ["ptracer", "prb_basic", "depth", "moment"])
 def test_load_dict_refuses_integrators_that_cannot_see_isosurfaces(kind):
     with pytest.raises(msc.IsoIntegratorError, match=rf"integrator '{kind}'.*cannot see trilinear"):
         mt.load_dict(_tiny_dict({"type": kind}))
 
 
 def test_load_dict_refuses_unsupported_integrator_nested_in_aov():
-    with pytest.raises(msc.IsoIntegratorError, match=r"'volpath'.*nested in 'aov'"):
+    with pytest.raises(msc.IsoIntegratorError, match=r"'ptracer'.*nested in 'aov'"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", msc.IntegratorSubstitution)
-            mt.load_dict(_tiny_dict({"type": "aov", "aovs": "dd:depth", "x": {"type": "volpath"}}))
+            mt.load_dict(_tiny_dict({"type": "aov", "aovs": "dd:depth", "x": {"type": "ptracer"}}))
 
 
 def test_load_dict_integrator_under_another_key_is_found():
     d = _tiny_dict()
-    d["my_integrator"] = {"type": "volpath"}
-    with pytest.raises(msc.IsoIntegratorError, match=r"'volpath' \(scene entry 'my_integrator'\)"):
+    d["my_integrator"] = {"type": "ptracer"}
+    with pytest.raises(msc.IsoIntegratorError, match=r"'ptracer' \(scene entry 'my_integrator'\)"):
         mt.load_dict(d)
 
 
@@ -149,8 +149,8 @@ def test_load_dict_sees_isosurface_shapes_loaded_beforehand(kind):
     assert _integrator_plugin(scene) == "iso_path" and mt.iso_shapes(scene) == [shape]
     del d["integrator"]
     assert _integrator_plugin(mt.load_dict(d)) == "iso_path"
-    d["integrator"] = {"type": "volpath"}
-    with pytest.raises(msc.IsoIntegratorError, match="'volpath'"):
+    d["integrator"] = {"type": "ptracer"}
+    with pytest.raises(msc.IsoIntegratorError, match="'ptracer'"):
         mt.load_dict(d)
 
 
@@ -267,8 +267,8 @@ def test_load_file_replaces_path_with_notice(xml_scene):
 
 
 def test_load_file_replaces_parametrised_integrator_type(xml_scene):
-    path = xml_scene('<default name="integ" value="volpath"/><integrator type="$integ"/>')
-    with pytest.raises(msc.IsoIntegratorError, match="'volpath'"):
+    path = xml_scene('<default name="integ" value="ptracer"/><integrator type="$integ"/>')
+    with pytest.raises(msc.IsoIntegratorError, match="'ptracer'"):
         mt.load_file(path)
     with pytest.warns(msc.IntegratorSubstitution, match="'direct' replaced by 'iso_direct'"):
         scene = mt.load_file(path, integ="direct")
@@ -288,7 +288,7 @@ def test_load_file_nested_aov(xml_scene):
     assert _integrator_plugin(scene) == "iso_aov"
 
 
-@pytest.mark.parametrize("kind", ["volpath", "prb_basic"])
+@pytest.mark.parametrize("kind", ["ptracer", "prb_basic"])
 def test_load_file_refuses_integrators_that_cannot_see_isosurfaces(xml_scene, kind):
     with pytest.raises(msc.IsoIntegratorError, match=rf"integrator '{kind}'"):
         mt.load_file(xml_scene(f'<integrator type="{kind}"/>'))
