@@ -189,11 +189,14 @@ def render_passes(
     sensor: int | mi.Sensor = 0,
     progress: Callable[[RenderProgress], None] | None = None,
     keep_partial: bool = False,
+    render_pass: Callable[[int, int, int], mi.TensorXf] | None = None,
 ) -> PassesResult:
     """Render ``spp`` samples per pixel as equal passes (see :func:`plan_passes`) and average them.
 
     Pass ``i`` uses its own seed, derived from ``seed`` (pass 0 uses ``seed``
-    itself). ``progress`` is called before the first pass and after each.
+    itself). ``render_pass(i, spp_per_pass, pass_seed)`` renders a pass (the
+    developed film), one ``mi.render`` call by default (:mod:`.tiles` renders it
+    in tiles). ``progress`` is called before the first pass and after each.
     A ``KeyboardInterrupt`` propagates, unless ``keep_partial`` is set and a
     pass is done: then the mean of the finished passes comes back with
     ``interrupted=True``. The sensor's sample count is restored afterwards.
@@ -231,7 +234,11 @@ def render_passes(
         report()
         for index in range(passes):
             pass_seed = (int(seed) + index * _SEED_STRIDE) % 2**32
-            image = _render_once(scene, per_pass, pass_seed, chosen)
+            if render_pass is None:
+                image = _render_once(scene, per_pass, pass_seed, chosen)
+            else:
+                image = render_pass(index, per_pass, pass_seed)
+                sampler.set_sample_count(per_pass)
             total_image = image if total_image is None else total_image + image
             dr.eval(total_image)
             if index == 0:
@@ -265,6 +272,7 @@ def render_image(
     sensor: int | mi.Sensor = 0,
     progress: bool | Callable[[RenderProgress], None] = False,
     keep_partial: bool = False,
+    render_pass: Callable[[int, int, int], mi.TensorXf] | None = None,
     **metadata,
 ) -> Image:
     """Render like :func:`render_passes` and return an :class:`~mitsuba_trilinear.io.images.Image`.
@@ -279,9 +287,9 @@ def render_image(
     """
     if progress is True:
         with RenderBar() as bar:
-            result = render_passes(scene, spp, seed, sensor, bar, keep_partial)
+            result = render_passes(scene, spp, seed, sensor, bar, keep_partial, render_pass)
     else:
-        result = render_passes(scene, spp, seed, sensor, progress or None, keep_partial)
+        result = render_passes(scene, spp, seed, sensor, progress or None, keep_partial, render_pass)
     extra = {**metadata, "seed": int(seed), "passes": result.passes}
     if result.interrupted:
         extra["interrupted"] = True

@@ -123,9 +123,11 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
         nested = ", ".join(f"{name}={integ}" for name, integ in self.integrators)
         return f"IsoAOVIntegrator[aovs={self._names}, integrators=[{nested}]]"
 
-    def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
-        image = wavefront.render(self, scene, sensor, seed, spp, develop, evaluate)
-        if self.integrators or not develop:
+    render = wavefront.render  # the same bytes run after run (see wavefront)
+
+    def developed(self, image: mi.TensorXf) -> mi.TensorXf:
+        """The developed film as :func:`wavefront.render` returns it."""
+        if self.integrators:
             return image
         # Without nested integrators the color channels carry nothing: like
         # Mitsuba's ``aov``, return only the AOV channels.

@@ -121,20 +121,24 @@ def render_block(integrator: mi.SamplingIntegrator, scene: mi.Scene, sensor: mi.
     count = lane_w * lane_h * spp
     if count >= 2**32:
         raise ValueError(f"{count} samples in one wavefront exceed 2^32: render fewer samples per pass")
+    # Sizes and offsets enter the kernels as opaque values, so that another window or
+    # sample count reuses the compiled kernels.
     lane = dr.arange(mi.UInt32, count)
-    pixel = lane // spp
-    gx, gy = pixel % lane_w + lo_x, pixel // lane_w + lo_y  # in the sampled grid
+    pixel = lane // dr.opaque(mi.UInt32, spp)
+    width = dr.opaque(mi.UInt32, lane_w)
+    gx, gy = pixel % width + dr.opaque(mi.UInt32, lo_x), pixel // width + dr.opaque(mi.UInt32, lo_y)
 
     sampler.set_samples_per_wavefront(spp)
     if window is None:
         sampler.seed(seed, count)
     else:  # the whole film's sample indices, so that the window draws the same numbers
-        sampler = KeyedSampler(base_seed(sampler), spp, (gy * grid_w + gx) * spp + lane % spp)
+        spp_o = dr.opaque(mi.UInt32, spp)
+        sampler = KeyedSampler(base_seed(sampler), spp, (gy * dr.opaque(mi.UInt32, grid_w) + gx) * spp_o + lane % spp_o)
         sampler.seed(seed, count)
 
     # -- Camera rays, as Mitsuba's SamplingIntegrator.render makes them --
     crop_offset = mi.ScalarPoint2f(film.crop_offset())
-    pos = mi.Point2f(mi.Float(gx), mi.Float(gy)) + mi.Vector2f(crop_offset) + float(grid_x0)
+    pos = mi.Point2f(mi.Float(gx), mi.Float(gy)) + _opaque_point(crop_offset + float(grid_x0))
     sample_pos = pos + sampler.next_2d()
     adjusted = dr.fma(sample_pos, 1.0 / mi.ScalarVector2f(film.crop_size()),
                       -crop_offset / mi.ScalarVector2f(film.crop_size()))
@@ -172,6 +176,10 @@ def render_block(integrator: mi.SamplingIntegrator, scene: mi.Scene, sensor: mi.
     return mi.TensorXf(values, shape=(out.height, out.width, channel_count))
 
 
+def _opaque_point(p) -> mi.Point2f:
+    return mi.Point2f(dr.opaque(mi.Float, float(p[0])), dr.opaque(mi.Float, float(p[1])))
+
+
 def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, r: int) -> mi.Float:
     """Channel-interleaved sums over the output pixels of filter weight x sample channels.
 
@@ -180,7 +188,9 @@ def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, 
     position), summed in a fixed order (below).
     """
     crop_offset = mi.ScalarPoint2f(film.crop_offset())
-    origin = crop_offset + mi.ScalarVector2f(out.x, out.y)  # film position of output pixel (0, 0)
+    # film position of output pixel (0, 0), and the output size: opaque, as in render_block
+    origin = _opaque_point(crop_offset + mi.ScalarVector2f(out.x, out.y))
+    out_w, out_h = dr.opaque(mi.Int32, out.width), dr.opaque(mi.Int32, out.height)
     n_channels = len(channels)
     if r == 0:  # box filter: the sample's own pixel, weight 1
         reach_x = reach_y = 1
@@ -195,14 +205,14 @@ def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, 
     for i in range(reach_x):
         qx = lo.x + i
         wx = 1.0 if r == 0 else rfilter.eval((mi.Float(qx) + origin.x + 0.5) - put_at.x)
-        weights_x.append((qx, wx, (qx >= 0) & (qx < out.width) & (True if r == 0 else qx <= hi.x)))
+        weights_x.append((qx, wx, (qx >= 0) & (qx < out_w) & (True if r == 0 else qx <= hi.x)))
     for j in range(reach_y):
         qy = lo.y + j
         wy = 1.0 if r == 0 else rfilter.eval((mi.Float(qy) + origin.y + 0.5) - put_at.y)
-        weights_y.append((qy, wy, (qy >= 0) & (qy < out.height) & (True if r == 0 else qy <= hi.y)))
+        weights_y.append((qy, wy, (qy >= 0) & (qy < out_h) & (True if r == 0 else qy <= hi.y)))
     for qy, wy, my in weights_y:
         for qx, wx, mx in weights_x:
-            index = (mi.UInt32(qy) * out.width + mi.UInt32(qx)) * n_channels
+            index = (mi.UInt32(qy) * mi.UInt32(out_w) + mi.UInt32(qx)) * n_channels
             weight = wx * wy
             # a zero weight adds nothing (and must not turn a NaN sample into a NaN pixel)
             contributions.append((index, weight, mx & my & (weight != 0.0)))
@@ -234,19 +244,33 @@ def develop_block(sensor: mi.Sensor, integrator: mi.SamplingIntegrator, block: m
 
 
 def render(integrator: mi.SamplingIntegrator, scene: mi.Scene, sensor=0, seed=0, spp: int = 0,
-           develop: bool = True, evaluate: bool = True) -> mi.TensorXf:
+           develop: bool = True, evaluate: bool = True, block: mi.TensorXf | None = None) -> mi.TensorXf:
     """``SamplingIntegrator.render`` through :func:`render_block`: the package's sampling
     integrators use it (``render = wavefront.render``), so that a render gives the same
-    bytes run after run, unlike Mitsuba's atomically accumulated film."""
+    bytes run after run, unlike Mitsuba's atomically accumulated film.
+
+    ``block`` (the whole crop's accumulated channels, e.g. stitched from windows)
+    is developed instead of rendering. An integrator may post-process the developed
+    image with a ``developed(image)`` method.
+    """
     if isinstance(sensor, int):
         sensor = scene.sensors()[sensor]
-    block = render_block(integrator, scene, sensor, seed, spp)
+    if block is None:
+        block = render_block(integrator, scene, sensor, seed, spp)
     if not develop:
         film = sensor.film()
         film.prepare(integrator.aov_names())
         film.put_block(mi.ImageBlock(block, offset=film.crop_offset(), rfilter=film.rfilter()))
         return mi.TensorXf()
     image = develop_block(sensor, integrator, block)
+    post = getattr(integrator, "developed", None)
+    if post is not None:
+        image = post(image)
     if evaluate:
         dr.eval(image)
     return image
+
+
+def renders_windows(integrator) -> bool:
+    """Does ``integrator`` render through :func:`render` (so that windows of its film can be rendered)?"""
+    return getattr(type(integrator), "render", None) is render
