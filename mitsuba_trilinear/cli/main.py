@@ -1,7 +1,7 @@
 """The ``mitsuba-trilinear`` command: the parser, :func:`main`, and how failures become one line.
 
-Each command lives in its own module (:mod:`.render`, :mod:`.demo`, :mod:`.bench`,
-:mod:`.info`, :mod:`.inverse`), which adds its options and runs it.
+Each command lives in its own module (:mod:`.render`, :mod:`.animate`, :mod:`.demo`,
+:mod:`.bench`, :mod:`.info`, :mod:`.inverse`), which adds its options and runs it.
 
 ``mitsuba-trilinear render SCENE.xml -o OUT.exr [--spp N] [-D name=value ...] [--iso [NAME=]VALUE ...] [--res W[xH]] [--aovs depth,position,normal,cell] [--allow-empty] [--keep-partial] [--quiet] [--seed S] [--exposure EV] [--variant V]``
     Render a Mitsuba XML scene (with ``trilinear`` / ``tetrahedral`` shapes) to OUT.exr (float32
@@ -21,6 +21,17 @@ Each command lives in its own module (:mod:`.render`, :mod:`.demo`, :mod:`.bench
     written (metadata ``spp`` = samples rendered, ``interrupted = true``)
     and the status is still 130, so scripts can tell the image is not the
     one asked for.
+
+``mitsuba-trilinear animate SCENE.xml -o OUTDIR (--turntable N | --iso-sweep [NAME=]START:STOP:N ... | --time-series) [--frame K ...] [--resume] [--video OUT.mp4 [--fps F]] [--ray [ADDRESS] [--workers K] [--retries R]]`` and render's ``--spp``, ``-D``, ``--iso``, ``--res``, ``--aovs``, ``--seed``, ``--quiet``, ...
+    Render an animation as OUTDIR/frame_0000.exr (+ .png), ... (metadata: frame,
+    frames, animation, animated_value, seed): the first sensor orbiting the
+    scene's bounding-box centre about its up axis, iso values swept from START
+    to STOP, or the volumes of a time series. Frame k uses seed S+k (``--seed
+    S``, default 0), so ``--frame k`` alone reproduces it. Each frame is
+    written atomically; Ctrl-C keeps the finished frames (status 130) and
+    ``--resume`` skips complete ones. ``--video`` adds an H.264 MP4 (the
+    ``video`` extra); ``--ray`` renders on a local Ray cluster of ``--workers``
+    processes, or on the cluster at ADDRESS (the ``ray`` extra).
 
 ``mitsuba-trilinear demo --out DIR [--spp N] [--res N]``
     Render the paper's blob scenes (built in, no data files) into DIR, their
@@ -59,7 +70,7 @@ import traceback
 import warnings
 from typing import Iterator, Sequence
 
-from . import bench, demo, info, inverse, render
+from . import animate, bench, demo, info, inverse, render
 from .common import INTERRUPTED, PROG, CliError, say
 
 _SOURCE_TAG = re.compile(r"\[[A-Za-z0-9_]+\.(?:cpp|h|py):\d+\] ")
@@ -78,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for command in (render, demo, info, bench, inverse):
+    for command in (render, animate, demo, info, bench, inverse):
         command.add_parser(sub)
     for subparser in sub.choices.values():  # --debug also after the command
         subparser.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
@@ -121,7 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         debug = debug or args.debug
         if args.command is None:
-            raise CliError(f"missing command: render, demo, bench or info (see '{PROG} --help')")
+            raise CliError(f"missing command: render, animate, demo, bench, info or inverse (see '{PROG} --help')")
         with _notices():
             return args.run(args)
     except KeyboardInterrupt:

@@ -1,0 +1,290 @@
+"""``mitsuba-trilinear animate``: a turntable, an iso-value sweep or a time series as numbered frames.
+
+The frames and how they change the scene come from
+:mod:`mitsuba_trilinear.scene.animation`; with ``--ray`` they are rendered by
+:mod:`mitsuba_trilinear.distributed` workers. Frame ``k`` is rendered with seed
+``S + k`` (``--seed S``, default 0), so ``--frame k`` alone gives the same image.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+from ..io.images import Image, read_exr, read_exr_header, read_png
+from ..plugins import register
+from ..plugins.integrators.aovs import parse_aovs
+from ..progress import Progress, duration
+from ..scene.animation import Animator, Frame, Plan, Sweep, iso_sweep_plan, render_frame, series_length, \
+    time_series_plan, turntable_plan
+from ..volume import EmptySurfaceWarning
+from .common import INTERRUPTED, CliError, check_counts, output_folder, say
+from .render import _define, _held_warnings, _iso_override, _load, _resolution
+
+#: ``--ray`` without an address: start a local cluster.
+_LOCAL = "local"
+
+_MODES = {"turntable": "--turntable", "iso_sweep": "--iso-sweep", "time_series": "--time-series"}
+#: The subjects of the library's messages, as options.
+_OPTIONS = {"seed": "--seed", "turntable": "--turntable", "iso sweep": "--iso-sweep", "time series": "--time-series"}
+
+
+def _sweep(text: str) -> Sweep:
+    name, sep, spec = text.rpartition("=")
+    name = name.strip()
+    parts = spec.split(":")
+    try:
+        if (sep and not name) or len(parts) != 3:
+            raise ValueError
+        start, stop, count = float(parts[0]), float(parts[1]), int(parts[2])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected [NAME=]START:STOP:N, got {text!r}") from None
+    try:
+        return Sweep(name if sep else None, start, stop, count)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_parser(sub) -> None:
+    """The ``animate`` subcommand's options."""
+    p = sub.add_parser(
+        "animate", help="render a turntable, an iso sweep or a time series as numbered frames",
+        epilog="Writes OUTDIR/frame_0000.exr (+ .png), ... Frame k is rendered with seed S+k (--seed S, "
+               "default 0), so --frame k alone reproduces it. Ctrl-C keeps the finished frames and exits "
+               "with status 130; --resume then renders only the missing ones.",
+    )
+    p.add_argument("scene", metavar="SCENE.xml", help="Mitsuba XML scene file")
+    p.add_argument("-o", "--output", metavar="OUTDIR", required=True, help="folder for the frames (made if absent)")
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--turntable", type=int, metavar="N",
+                      help="N frames of the first sensor orbiting the scene's centre about its up axis (360 deg)")
+    mode.add_argument("--iso-sweep", type=_sweep, action="append", metavar="[NAME=]START:STOP:N",
+                      help="N iso values from START to STOP (inclusive), for every isosurface shape or shape NAME; "
+                           "repeatable (one N)")
+    mode.add_argument("--time-series", action="store_true", help="one frame per volume of the shapes' time series")
+    p.add_argument("--frame", type=int, action="append", metavar="K",
+                   help="render only frame K (repeatable); it equals frame K of the full run")
+    p.add_argument("--resume", action="store_true", help="skip frames already complete in OUTDIR")
+    p.add_argument("--video", metavar="OUT.mp4", help="also write an H.264 video of the frames (needs the video extra)")
+    p.add_argument("--fps", type=float, default=24.0, help="video frame rate (default 24)")
+    p.add_argument("--spp", type=int, metavar="N", help="samples per pixel (default: the scene's sampler)")
+    p.add_argument("-D", dest="defines", action="append", type=_define, default=[], metavar="name=value",
+                   help="set a scene parameter ($name / <default>), repeatable")
+    p.add_argument("--variant", metavar="V", help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
+    p.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="PNG preview exposure in stops (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="frame k uses seed S+k (default 0)")
+    p.add_argument("--iso", type=_iso_override, action="append", default=[], metavar="[NAME=]VALUE",
+                   help="iso values to start from, as for render")
+    p.add_argument("--res", type=_resolution, metavar="W[xH]", help="film width and height (W alone: square)")
+    p.add_argument("--aovs", metavar="A,B", help="extra EXR channels, as for render")
+    p.add_argument("--allow-empty", action="store_true", help="render frames whose iso value leaves a surface empty")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--ray", nargs="?", const=_LOCAL, metavar="ADDRESS",
+                   help="render on Ray: a local cluster, or the one at ADDRESS (HOST:PORT of 'ray start --head')")
+    p.add_argument("--workers", type=int, metavar="K",
+                   help="Ray workers (default: a local cluster's cores, or the cluster's CPUs)")
+    p.add_argument("--retries", type=int, default=2, metavar="R", help="tries again of a failed frame on Ray (default 2)")
+    p.set_defaults(run=run)
+
+
+def frame_path(out: Path, plan: Plan, index: int) -> Path:
+    """``OUT/frame_0007.exr``: four digits, more for longer animations."""
+    return out / f"frame_{index:0{max(4, len(str(len(plan) - 1)))}d}.exr"
+
+
+def _plan(args: argparse.Namespace, scene) -> tuple[Plan, str]:
+    given = [dest for dest in _MODES if getattr(args, dest) not in (None, False)]
+    (mode,) = given  # argparse's group allows one; exactly one is required
+    option = _MODES[mode]
+    try:
+        if mode == "turntable":
+            return turntable_plan(args.turntable, args.seed), option
+        if mode == "iso_sweep":
+            return iso_sweep_plan(args.iso_sweep, args.seed), option
+        return time_series_plan(series_length(scene), args.seed), option
+    except ValueError as exc:  # the library's messages start with what they are about
+        head, _, rest = str(exc).partition(": ")
+        raise CliError(f"{_OPTIONS.get(head, option)}: {rest}") from None
+
+
+def _chosen(args: argparse.Namespace, plan: Plan) -> list[Frame]:
+    if not args.frame:
+        return list(plan.frames)
+    for k in args.frame:
+        if not 0 <= k < len(plan):
+            raise CliError(f"--frame {k}: expected a frame index in [0, {len(plan) - 1}] "
+                           f"(the {plan.mode} has {len(plan)} frames)")
+    return [plan.frames[k] for k in sorted(set(args.frame))]
+
+
+def _check_empty(args: argparse.Namespace, animator: Animator, plan: Plan, option: str) -> None:
+    """Set each frame's iso values once, before rendering anything: an empty surface is an error."""
+    if plan.mode != "iso-sweep":
+        return
+    with _held_warnings(EmptySurfaceWarning) as problems:
+        for frame in plan.frames:
+            animator.apply(frame)
+    problems = list(dict.fromkeys(problems))
+    if problems and not args.allow_empty:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise CliError(f"{option}: {problems[0]}{more}; --allow-empty renders it anyway")
+    for text in problems:
+        warnings.warn(text, EmptySurfaceWarning)
+
+
+def _finished(path: Path, plan: Plan, frame: Frame) -> bool:
+    """True for a complete frame of this animation; False for none or an unreadable leftover."""
+    if not (path.is_file() and path.with_suffix(".png").is_file()):
+        return False
+    try:
+        header = read_exr_header(path)
+        read_exr(path)  # all of its pixels, not just a header
+        read_png(path.with_suffix(".png"))
+    except Exception:
+        return False
+    got = (header.get("animation"), header.get("frame"), header.get("seed"))
+    want = (plan.description, str(frame.index), str(frame.seed))
+    if got != want:
+        raise CliError(f"--resume: {path} is another animation's frame (animation {got[0]!r}, frame {got[1]}, "
+                       f"seed {got[2]}; expected {want[0]!r}, frame {want[1]}, seed {want[2]}); "
+                       "use another OUTDIR or leave out --resume")
+    return True
+
+
+class _FrameBar(Progress):
+    """Frames done of the frames to render, the last one's value, time and ETA."""
+
+    def __init__(self, total: int, show: bool | None) -> None:
+        super().__init__("animating", "frames", total=total, show=show)
+        self.update(0, "ETA --")
+        self._first_s: float | None = None
+
+    def frame_done(self, frame: Frame) -> None:
+        done = self.done + 1
+        if self._first_s is None:
+            self._first_s = self.elapsed  # includes loading kernels: not used for the ETA
+        eta = "ETA --" if done < 2 else f"ETA {duration((self.elapsed - self._first_s) / (done - 1) * (self.total - done))}"
+        self.update(done, f"frame {frame.index} ({frame.value()}), {duration(self.elapsed)}, {eta}")
+
+
+def _worker_scene(options: dict[str, Any]) -> tuple[Animator, dict]:
+    """A Ray worker's ``setup``: load the scene as the driver did."""
+    args = argparse.Namespace(**options)
+    scene = _load(args, Path(args.scene_file), dict(args.defines))
+    return Animator(scene), args.metadata
+
+
+def _write_video(args: argparse.Namespace, out: Path, plan: Plan) -> Path:
+    from ..io.video import write_video
+
+    paths = [frame_path(out, plan, f.index).with_suffix(".png") for f in plan.frames]
+    missing = [p.name for p in paths if not p.is_file()]
+    if missing:
+        raise CliError(f"--video: {len(missing)} frames are not in {out} ({missing[0]}, ...); "
+                       "render them (--resume) before making the video")
+    return write_video(args.video, (read_png(p) for p in paths), fps=args.fps)
+
+
+def _check_options(args: argparse.Namespace) -> tuple[Path, Path]:
+    check_counts(args, "spp", "turntable", "workers")
+    if args.retries < 0:
+        raise CliError(f"--retries: expected an integer >= 0, got {args.retries}")
+    scene_path = Path(args.scene)
+    out = output_folder(args.output)
+    if not scene_path.is_file():
+        raise CliError(f"{scene_path}: no such scene file")
+    if args.aovs is not None:
+        parse_aovs(args.aovs, "--aovs", required=True)
+    if args.ray is None and args.workers is not None:
+        raise CliError("--workers: needs --ray")
+    if args.video is not None:
+        from ..io.video import import_ffmpeg
+
+        if Path(args.video).suffix.lower() != ".mp4":
+            raise CliError(f"--video {args.video}: expected an .mp4 file")
+        if not args.fps > 0:
+            raise CliError(f"--fps: expected a positive number, got {args.fps:g}")
+        try:
+            import_ffmpeg()
+        except ImportError as exc:
+            raise CliError(str(exc)) from None
+    if args.ray is not None:
+        from ..distributed.cluster import ClusterError, check_reachable, import_ray
+
+        try:
+            import_ray()
+            if args.ray not in (_LOCAL, "auto"):
+                check_reachable(args.ray)  # before loading anything: a wrong address fails in seconds
+        except ClusterError as exc:
+            raise CliError(str(exc)) from None
+    return scene_path, out
+
+
+def run(args: argparse.Namespace) -> int:
+    """Render the chosen frames of the animation into ``args.output``; 130 when Ctrl-C cut it short."""
+    scene_path, out = _check_options(args)
+    register(args.variant)
+    params = dict(args.defines)
+    scene = _load(args, scene_path, params)
+    animator = Animator(scene)
+    plan, option = _plan(args, scene)
+    try:
+        animator.check(plan, option)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    frames = _chosen(args, plan)
+    _check_empty(args, animator, plan, option)
+    todo = [f for f in frames if not (args.resume and _finished(frame_path(out, plan, f.index), plan, f))]
+    metadata = {"scene": str(scene_path), "parameters": " ".join(f"{k}={v}" for k, v in params.items())}
+
+    start = time.perf_counter()
+    written: list[int] = []
+    bar = _FrameBar(len(todo), show=False if args.quiet else None)
+
+    def write(frame: Frame, image: Image) -> None:
+        image.write(frame_path(out, plan, frame.index), exposure=args.exposure)
+        written.append(frame.index)
+        bar.frame_done(frame)
+
+    try:
+        with bar:
+            if args.ray is None:
+                for frame in todo:
+                    write(frame, render_frame(animator, plan, frame, spp=args.spp, **metadata))
+            elif todo:
+                _render_on_ray(args, scene_path, params, plan, todo, metadata, write)
+    except KeyboardInterrupt:
+        raise CliError(f"interrupted; {out} holds the {len(written)} frames finished in this run "
+                       "(--resume renders the rest)", INTERRUPTED) from None
+    seconds = time.perf_counter() - start
+    skipped = len(frames) - len(todo)
+    rate = f", {len(written) / seconds:.2f} frames/s" if written and seconds > 0 else ""
+    note = f", {skipped} already there" if skipped else ""
+    print(f"wrote {len(written)} frames to {out} ({seconds:.1f} s{rate}{note})")
+    if args.video is not None:
+        print(f"wrote {_write_video(args, out, plan)}")
+    return 0
+
+
+def _render_on_ray(args, scene_path: Path, params: dict, plan: Plan, todo: list[Frame], metadata: dict,
+                   write) -> None:
+    from ..distributed.cluster import ClusterError, TaskFailed, cluster
+    from ..distributed.frames import render_frames
+
+    options = {**vars(args), "scene_file": str(scene_path.resolve()), "metadata": metadata}
+    options.pop("run", None)  # the command's function: not needed by the workers
+    setup = functools.partial(_worker_scene, options)
+
+    def retry(label: str, tries: int, error: str) -> None:
+        say("note", f"{label} failed on try {tries} ({error}); trying again")
+
+    try:
+        with cluster(None if args.ray == _LOCAL else args.ray, args.workers) as running:
+            render_frames(setup, plan, todo, workers=min(running.worker_count, len(todo)), spp=args.spp,
+                          retries=args.retries, on_frame=write, on_retry=retry)
+    except (ClusterError, TaskFailed) as exc:
+        raise CliError(str(exc)) from None
