@@ -8,6 +8,7 @@ them on the scene with a box filter instead (deterministic in any case).
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import re
@@ -272,6 +273,7 @@ BAD = {
     "two modes": (["--turntable", "4", "--time-series"], "not allowed with argument"),
     "seed too large": (["--turntable", "4", "--seed", str(2**32 - 2)], "--seed"),
     "workers without ray": (["--turntable", "4", "--workers", "2"], "--workers: needs --ray"),
+    "video of missing frames": (["--turntable", "4", "--frame", "1", "--video", "v.mp4"], "--video: needs every frame"),
     "video suffix": (["--turntable", "4", "--video", "out.gif"], "--video out.gif: expected an .mp4 file"),
     "unreachable ray": (["--turntable", "4", "--ray", "127.0.0.1:1"], "--ray 127.0.0.1:1: no Ray cluster reachable"),
 }
@@ -288,6 +290,15 @@ def test_bad_input_is_one_line_and_writes_nothing(case, tmp_path, capsys):
     assert message in err, err
     assert not out.exists()
     assert files(tmp_path) == ["scene"]
+
+
+def test_progress_bar_counts_frames():
+    stream = io.StringIO()
+    with animate._FrameBar(2, show=True, stream=stream) as bar:
+        for frame in turntable_plan(2).frames:
+            bar.frame_done(frame)
+    text = stream.getvalue()
+    assert "animating" in text and "2/2 frames" in text and "frame 1 (180 deg)" in text
 
 
 def test_help_lists_animate(capsys):

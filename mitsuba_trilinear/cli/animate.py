@@ -158,8 +158,8 @@ def _finished(path: Path, plan: Plan, frame: Frame) -> bool:
 class _FrameBar(Progress):
     """Frames done of the frames to render, the last one's value, time and ETA."""
 
-    def __init__(self, total: int, show: bool | None) -> None:
-        super().__init__("animating", "frames", total=total, show=show)
+    def __init__(self, total: int, show: bool | None, stream=None) -> None:
+        super().__init__("animating", "frames", total=total, show=show, stream=stream)
         self.update(0, "ETA --")
         self._first_s: float | None = None
 
@@ -239,10 +239,16 @@ def run(args: argparse.Namespace) -> int:
     frames = _chosen(args, plan)
     _check_empty(args, animator, plan, option)
     todo = [f for f in frames if not (args.resume and _finished(frame_path(out, plan, f.index), plan, f))]
+    if args.video is not None and len(frames) < len(plan):
+        absent = [f.index for f in plan.frames if f not in frames and not _finished(frame_path(out, plan, f.index), plan, f)]
+        if absent:
+            raise CliError(f"--video: needs every frame; {len(absent)} of them (frame {absent[0]}, ...) are neither "
+                           f"in {out} nor chosen by --frame")
     metadata = {"scene": str(scene_path), "parameters": " ".join(f"{k}={v}" for k, v in params.items())}
 
     start = time.perf_counter()
     written: list[int] = []
+    started: dict = {}
     bar = _FrameBar(len(todo), show=False if args.quiet else None)
 
     def write(frame: Frame, image: Image) -> None:
@@ -256,13 +262,18 @@ def run(args: argparse.Namespace) -> int:
                 for frame in todo:
                     write(frame, render_frame(animator, plan, frame, spp=args.spp, **metadata))
             elif todo:
-                _render_on_ray(args, scene_path, params, plan, todo, metadata, write)
+                _render_on_ray(args, scene_path, params, plan, todo, metadata, write, started)
     except KeyboardInterrupt:
         raise CliError(f"interrupted; {out} holds the {len(written)} frames finished in this run "
                        "(--resume renders the rest)", INTERRUPTED) from None
     seconds = time.perf_counter() - start
+    rendering = seconds - started.get("s", 0.0)  # on Ray: from the workers' start
+    rate = f", {len(written) / rendering:.2f} frames/s" if written and rendering > 0 else ""
+    if "s" in started:
+        threads = started["threads"]
+        rate += (f" after {started['s']:.1f} s to start {len(threads)} Ray workers of "
+                 f"{'/'.join(map(str, sorted(set(threads))))} threads")
     skipped = len(frames) - len(todo)
-    rate = f", {len(written) / seconds:.2f} frames/s" if written and seconds > 0 else ""
     note = f", {skipped} already there" if skipped else ""
     print(f"wrote {len(written)} frames to {out} ({seconds:.1f} s{rate}{note})")
     if args.video is not None:
@@ -271,7 +282,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _render_on_ray(args, scene_path: Path, params: dict, plan: Plan, todo: list[Frame], metadata: dict,
-                   write) -> None:
+                   write, started: dict) -> None:
+    """Render ``todo`` on Ray workers, ``write`` each frame; ``started`` gets the seconds until the
+    workers were ready (cluster start and scene loads) and their thread counts."""
     from ..distributed.cluster import ClusterError, TaskFailed, cluster
     from ..distributed.frames import render_frames
 
@@ -282,9 +295,15 @@ def _render_on_ray(args, scene_path: Path, params: dict, plan: Plan, todo: list[
     def retry(label: str, tries: int, error: str) -> None:
         say("note", f"{label} failed on try {tries} ({error}); trying again")
 
+    start = time.perf_counter()
+
+    def ready(threads: list[int]) -> None:
+        started["s"] = time.perf_counter() - start
+        started["threads"] = threads
+
     try:
         with cluster(None if args.ray == _LOCAL else args.ray, args.workers) as running:
             render_frames(setup, plan, todo, workers=min(running.worker_count, len(todo)), spp=args.spp,
-                          retries=args.retries, on_frame=write, on_retry=retry)
+                          retries=args.retries, on_frame=write, on_retry=retry, on_ready=ready)
     except (ClusterError, TaskFailed) as exc:
         raise CliError(str(exc)) from None

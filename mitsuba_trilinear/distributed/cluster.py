@@ -112,7 +112,7 @@ def cluster(address: str | None, workers: int | None = None, option: str = "--ra
                     runtime_env={"env_vars": env} if env else None)
     try:
         if address is None:
-            ray.init(num_cpus=workers or os.cpu_count() or 1, **settings)
+            ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, **settings)  # never a running one
         else:
             ray.init(address=address.strip(), **settings)
     except Exception as exc:  # Ray raises ConnectionError, RuntimeError, ... for a cluster it cannot use

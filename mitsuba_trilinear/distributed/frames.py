@@ -58,14 +58,17 @@ def _render_task(state: WorkerState, item: tuple[Plan, Frame, int | None]) -> tu
 
 def render_frames(setup: Callable[[], WorkerState], plan: Plan, frames: Sequence[Frame], *, workers: int,
                   spp: int | None = None, retries: int = 2, on_frame: Callable[[Frame, Image], Any],
-                  on_retry: Callable[[str, int, str], None] | None = None) -> list[int]:
+                  on_retry: Callable[[str, int, str], None] | None = None,
+                  on_ready: Callable[[list[int]], None] | None = None) -> list[int]:
     """Render ``frames`` of ``plan`` on ``workers`` Ray workers of the current cluster; call
     ``on_frame(frame, image)`` as each finishes. A frame that fails is tried again up to
     ``retries`` times (``on_retry(label, try, error)`` hears of each failed try);
-    :class:`~.cluster.TaskFailed` when one fails on every try. Returns the workers' drjit
-    thread counts."""
+    :class:`~.cluster.TaskFailed` when one fails on every try. ``on_ready(threads)`` is called
+    once every worker has loaded the scene, with their drjit thread counts (also returned)."""
     items = [(plan, frame, spp) for frame in frames]
     with WorkerPool(setup, workers) as pool:
+        if on_ready is not None:
+            on_ready(list(pool.threads))
         for i, (channels, metadata) in pool.map(_render_task, items, labels=[f"frame {f.index}" for f in frames],
                                                 retries=retries, ordered=False, on_retry=on_retry):
             on_frame(frames[i], Image(channels, metadata))

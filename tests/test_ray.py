@@ -1,0 +1,100 @@
+"""``animate --ray``: frames rendered by a local Ray cluster equal the sequential command's, failed frames
+are retried and reported, and a cluster that is not there fails fast with one line.
+
+The cluster tests start a local cluster of 2 workers (about 15 s each on 2 cores).
+As in tests/test_animate.py, ``ANIMATE_TEST_RFILTER=box`` renders with a box filter.
+"""
+
+from __future__ import annotations
+
+import socket
+import sys
+import time
+
+import pytest
+
+pytest.importorskip("ray")
+pytest.importorskip("mitsuba_trilinear")
+
+from mitsuba_trilinear.distributed.cluster import ClusterError, parse_address  # noqa: E402
+from mitsuba_trilinear.distributed.frames import FAIL_HOOK  # noqa: E402
+from tests.test_animate import SMALL, copy_scene, files, pixels, run_cli  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def sequential(tmp_path_factory):
+    """The sequential command's 3-frame turntable: (scene, output folder)."""
+    from mitsuba_trilinear import cli
+
+    root = tmp_path_factory.mktemp("sequential")
+    scene = copy_scene(root / "scene")
+    assert cli.main(["animate", str(scene), "-o", str(root / "frames"), "--turntable", "3", *SMALL]) == 0
+    return scene, root / "frames"
+
+
+@pytest.mark.slow
+def test_local_cluster_frames_equal_the_sequential_ones_and_a_failed_frame_is_retried(
+        sequential, tmp_path, capsys, monkeypatch):
+    scene, expected = sequential
+    marker = tmp_path / "failed-once"
+    monkeypatch.setenv(FAIL_HOOK, f"1:{marker}")  # frame 1 fails on its first try
+    out = tmp_path / "frames"
+    rc, stdout, err = run_cli(capsys, "animate", scene, "-o", out, "--turntable", "3", "--ray", "--workers", "2",
+                              *SMALL)
+    assert rc == 0, err
+    assert marker.exists() and "wrote 3 frames" in stdout
+    assert "note: frame 1 failed on try 1 (InjectedFailure: frame 1: one failure injected" in err
+    assert "trying again" in err
+    assert files(out) == files(expected)
+    for k in range(3):
+        assert pixels(out / f"frame_{k:04d}.exr") == pixels(expected / f"frame_{k:04d}.exr"), k
+
+
+@pytest.mark.slow
+def test_a_frame_failing_every_try_is_reported_with_its_tries(sequential, tmp_path, capsys, monkeypatch):
+    scene, _ = sequential
+    monkeypatch.setenv(FAIL_HOOK, "2")
+    out = tmp_path / "frames"
+    rc, _, err = run_cli(capsys, "animate", scene, "-o", out, "--turntable", "3", "--ray", "--workers", "2",
+                         "--retries", "1", *SMALL)
+    assert rc == 1
+    last = err.strip().splitlines()[-1]
+    assert last == ("mitsuba-trilinear: error: frame 2 failed after 2 tries: "
+                    f"InjectedFailure: frame 2: failure injected by {FAIL_HOOK}"), err
+    assert "frame 2 failed on try 1" in err
+    assert "frame_0002.exr" not in files(out)
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # free once the socket closes: nothing listens there
+
+
+def test_an_unreachable_address_fails_fast_naming_ray(tmp_path, capsys):
+    scene = copy_scene(tmp_path / "scene")
+    address = f"127.0.0.1:{_closed_port()}"
+    start = time.perf_counter()
+    rc, _, err = run_cli(capsys, "animate", scene, "-o", tmp_path / "frames", "--turntable", "3", "--ray", address,
+                         *SMALL)
+    assert time.perf_counter() - start < 10
+    assert rc == 1 and err.count("\n") == 1
+    assert f"--ray {address}: no Ray cluster reachable" in err and "ray start --head" in err
+    assert not (tmp_path / "frames").exists()
+
+
+def test_addresses():
+    assert parse_address("10.0.0.5:6380") == ("10.0.0.5", 6380)
+    assert parse_address("headnode") == ("headnode", 6379)
+    assert parse_address("ray://headnode") == ("headnode", 10001)
+    for bad in ("host:port", ":6379", "host:70000", "http://host:1/x"):
+        with pytest.raises(ClusterError, match="--ray"):
+            parse_address(bad)
+
+
+def test_missing_ray_names_the_extra(tmp_path, capsys, monkeypatch):
+    scene = copy_scene(tmp_path / "scene")
+    monkeypatch.setitem(sys.modules, "ray", None)
+    rc, _, err = run_cli(capsys, "animate", scene, "-o", tmp_path / "frames", "--turntable", "3", "--ray", *SMALL)
+    assert rc == 1 and err.count("\n") == 1 and 'pip install ".[ray]"' in err and "--ray" in err
+    assert not (tmp_path / "frames").exists()
