@@ -13,7 +13,10 @@ import math
 import os
 import re
 import shutil
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -113,7 +116,7 @@ def test_a_frame_alone_equals_that_frame_of_the_full_run(turntable, tmp_path, ca
     scene, out = turntable
     alone = tmp_path / "alone"
     rc, stdout, _ = run_cli(capsys, "animate", scene, "-o", alone, "--turntable", "4", "--frame", "2", *SMALL)
-    assert rc == 0 and "wrote 1 frames" in stdout
+    assert rc == 0 and "wrote 1 frame to" in stdout
     assert files(alone) == ["frame_0002.exr", "frame_0002.png"]
     assert pixels(alone / "frame_0002.exr") == pixels(out / "frame_0002.exr")
 
@@ -176,6 +179,29 @@ def test_ctrl_c_keeps_only_finished_frames(tmp_path, capsys, monkeypatch):
     rc, _, err = run_cli(capsys, "animate", scene, "-o", out, "--turntable", "4", *SMALL)
     assert rc == 130 and "interrupted" in err and "2 frames" in err and err.count("\n") == 1
     assert files(out) == ["frame_0000.exr", "frame_0000.png", "frame_0001.exr", "frame_0001.png"]
+
+
+def test_sigint_in_a_real_process_exits_130_with_complete_frames(tmp_path):
+    scene = copy_scene(tmp_path / "scene")
+    out = tmp_path / "frames"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    command = [sys.executable, "-m", "mitsuba_trilinear.cli", "animate", str(scene), "-o", str(out),
+               "--turntable", "200", "--res", "24", "--spp", "64", "--quiet"]
+    # a child of a non-interactive shell may inherit an ignored SIGINT: restore the default
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.monotonic() + 120
+    while not (out / "frame_0001.exr").exists() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 130, err
+    assert "interrupted" in err and "--resume" in err
+    names = files(out)
+    frames = [n for n in names if n.endswith(".exr")]
+    assert 2 <= len(frames) < 200 and names == sorted(n for f in frames for n in (f, f[:-4] + ".png"))
+    for name in frames:  # every frame left is whole
+        assert read_exr(out / name)["R"].shape == (24, 24)
 
 
 def test_video_of_the_frames(turntable, tmp_path, capsys):

@@ -275,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
                  f"{'/'.join(map(str, sorted(set(threads))))} threads")
     skipped = len(frames) - len(todo)
     note = f", {skipped} already there" if skipped else ""
-    print(f"wrote {len(written)} frames to {out} ({seconds:.1f} s{rate}{note})")
+    print(f"wrote {len(written)} frame{'' if len(written) == 1 else 's'} to {out} ({seconds:.1f} s{rate}{note})")
     if args.video is not None:
         print(f"wrote {_write_video(args, out, plan)}")
     return 0
