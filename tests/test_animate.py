@@ -17,7 +17,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,42 +30,11 @@ from mitsuba_trilinear.io.images import read_exr, read_exr_header  # noqa: E402
 from mitsuba_trilinear.plugins.trilinear import TrilinearShape  # noqa: E402
 from mitsuba_trilinear.scene import load_file_with  # noqa: E402
 from mitsuba_trilinear.scene.animation import Animator, turntable_plan  # noqa: E402
+from tests.helpers.animation import ROOT, SMALL, copy_scene, files, pixels, run_cli  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
-SMALL = ["--res", "24", "--spp", "4", "--quiet"]
 #: The camera of scenes/blobs_cube.xml (its lookat) and its shapes' bounding box.
 ORIGIN = np.array([3.0, 2.2, 4.2])
 BBOX = (np.array([-20.0, -1.0, -20.0]), np.array([20.0, 4.0, 20.0]))
-
-
-def copy_scene(folder: Path, filter_type: str | None = None) -> Path:
-    """scenes/blobs_cube.xml and its volume in ``folder``; with ``ANIMATE_TEST_RFILTER`` (or ``filter_type``)
-    the film gets that reconstruction filter."""
-    (folder / "data").mkdir(parents=True, exist_ok=True)
-    shutil.copy(ROOT / "scenes" / "data" / "blobs_cube.npy", folder / "data")
-    text = (ROOT / "scenes" / "blobs_cube.xml").read_text()
-    filter_type = filter_type or os.environ.get("ANIMATE_TEST_RFILTER")
-    if filter_type:
-        text = text.replace('<string name="pixel_format" value="rgba"/>',
-                            f'<string name="pixel_format" value="rgba"/><rfilter type="{filter_type}"/>')
-    path = folder / "blobs_cube.xml"
-    path.write_text(text)
-    return path
-
-
-def run_cli(capsys, *args) -> tuple[int, str, str]:
-    rc = cli.main([str(a) for a in args])
-    captured = capsys.readouterr()
-    return rc, captured.out, captured.err
-
-
-def pixels(path: Path) -> dict[str, bytes]:
-    """The EXR's pixel data, channel by channel, as bytes (exact comparisons)."""
-    return {name: plane.tobytes() for name, plane in read_exr(path).items()}
-
-
-def files(folder: Path) -> list[str]:
-    return sorted(p.name for p in folder.iterdir()) if folder.exists() else []
 
 
 @pytest.fixture(scope="module")

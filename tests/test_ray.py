@@ -7,6 +7,8 @@ As in tests/test_animate.py, ``ANIMATE_TEST_RFILTER=box`` renders with a box fil
 
 from __future__ import annotations
 
+import operator
+import os
 import socket
 import sys
 import time
@@ -16,9 +18,9 @@ import pytest
 pytest.importorskip("ray")
 pytest.importorskip("mitsuba_trilinear")
 
-from mitsuba_trilinear.distributed.cluster import ClusterError, parse_address  # noqa: E402
+from mitsuba_trilinear.distributed.cluster import ClusterError, WorkerPool, cluster, parse_address  # noqa: E402
 from mitsuba_trilinear.distributed.frames import FAIL_HOOK  # noqa: E402
-from tests.test_animate import SMALL, copy_scene, files, pixels, run_cli  # noqa: E402
+from tests.helpers.animation import SMALL, copy_scene, files, pixels, run_cli  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +65,19 @@ def test_a_frame_failing_every_try_is_reported_with_its_tries(sequential, tmp_pa
                     f"InjectedFailure: frame 2: failure injected by {FAIL_HOOK}"), err
     assert "frame 2 failed on try 1" in err
     assert "frame_0002.exr" not in files(out)
+
+
+@pytest.mark.slow
+def test_the_pool_runs_setup_per_worker_and_maps_in_order():
+    """The API the command builds on: a local cluster, workers with a share of the cores, ordered results."""
+    with cluster(None, 2) as running:
+        assert (running.cpus, running.worker_count) == (2, 2)
+        with WorkerPool(os.getpid, 2) as pool:  # each worker's state: its process id
+            assert pool.threads == [max(1, (os.cpu_count() or 1) // 2)] * 2
+            results = list(pool.map(operator.add, list(range(8))))  # pid + item
+        assert [i for i, _ in results] == list(range(8))
+        pids = {value - i for i, value in results}
+        assert len(pids) == 2 and os.getpid() not in pids
 
 
 def _closed_port() -> int:
