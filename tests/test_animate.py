@@ -267,6 +267,8 @@ BAD = {
     "two modes": (["--turntable", "4", "--time-series"], "not allowed with argument"),
     "seed too large": (["--turntable", "4", "--seed", str(2**32 - 2)], "--seed"),
     "workers without ray": (["--turntable", "4", "--workers", "2"], "--workers: needs --ray"),
+    "no workers": (["--turntable", "4", "--ray", "--workers", "0"], "--workers: expected an integer >= 1, got 0"),
+    "negative retries": (["--turntable", "4", "--ray", "--retries", "-1"], "--retries: expected an integer >= 0"),
     "video of missing frames": (["--turntable", "4", "--frame", "1", "--video", "v.mp4"], "--video: needs every frame"),
     "video suffix": (["--turntable", "4", "--video", "out.gif"], "--video out.gif: expected an .mp4 file"),
     "unreachable ray": (["--turntable", "4", "--ray", "127.0.0.1:1"], "--ray 127.0.0.1:1: no Ray cluster reachable"),

@@ -22,11 +22,9 @@ from ..progress import Progress, duration
 from ..scene.animation import Animator, Frame, Plan, Sweep, iso_sweep_plan, render_frame, series_length, \
     time_series_plan, turntable_plan
 from ..volume import EmptySurfaceWarning
-from .common import INTERRUPTED, CliError, check_counts, output_folder, say
+from .common import INTERRUPTED, CliError, add_ray_options, check_counts, check_ray_options, output_folder, \
+    ray_address, say
 from .render import _define, _held_warnings, _iso_override, _load, _resolution
-
-#: ``--ray`` without an address: start a local cluster.
-_LOCAL = "local"
 
 _MODES = {"turntable": "--turntable", "iso_sweep": "--iso-sweep", "time_series": "--time-series"}
 #: The subjects of the library's messages, as options.
@@ -83,11 +81,7 @@ def add_parser(sub) -> None:
     p.add_argument("--aovs", metavar="A,B", help="extra EXR channels, as for render")
     p.add_argument("--allow-empty", action="store_true", help="render frames whose iso value leaves a surface empty")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--ray", nargs="?", const=_LOCAL, metavar="ADDRESS",
-                   help="render on Ray: a local cluster, or the one at ADDRESS (HOST:PORT of 'ray start --head')")
-    p.add_argument("--workers", type=int, metavar="K",
-                   help="Ray workers (default: a local cluster's cores, or the cluster's CPUs)")
-    p.add_argument("--retries", type=int, default=2, metavar="R", help="tries again of a failed frame on Ray (default 2)")
+    add_ray_options(p)
     p.set_defaults(run=run)
 
 
@@ -190,17 +184,13 @@ def _write_video(args: argparse.Namespace, out: Path, plan: Plan) -> Path:
 
 
 def _check_options(args: argparse.Namespace) -> tuple[Path, Path]:
-    check_counts(args, "spp", "turntable", "workers")
-    if args.retries < 0:
-        raise CliError(f"--retries: expected an integer >= 0, got {args.retries}")
+    check_counts(args, "spp", "turntable")
     scene_path = Path(args.scene)
     out = output_folder(args.output)
     if not scene_path.is_file():
         raise CliError(f"{scene_path}: no such scene file")
     if args.aovs is not None:
         parse_aovs(args.aovs, "--aovs", required=True)
-    if args.ray is None and args.workers is not None:
-        raise CliError("--workers: needs --ray")
     if args.video is not None:
         from ..io.video import import_ffmpeg
 
@@ -212,15 +202,7 @@ def _check_options(args: argparse.Namespace) -> tuple[Path, Path]:
             import_ffmpeg()
         except ImportError as exc:
             raise CliError(str(exc)) from None
-    if args.ray is not None:
-        from ..distributed.cluster import ClusterError, check_reachable, import_ray
-
-        try:
-            import_ray()
-            if args.ray not in (_LOCAL, "auto"):
-                check_reachable(args.ray)  # before loading anything: a wrong address fails in seconds
-        except ClusterError as exc:
-            raise CliError(str(exc)) from None
+    check_ray_options(args)
     return scene_path, out
 
 
@@ -302,7 +284,7 @@ def _render_on_ray(args, scene_path: Path, params: dict, plan: Plan, todo: list[
         started["threads"] = threads
 
     try:
-        with cluster(None if args.ray == _LOCAL else args.ray, args.workers) as running:
+        with cluster(ray_address(args), args.workers) as running:
             render_frames(setup, plan, todo, workers=min(running.worker_count, len(todo)), spp=args.spp,
                           retries=args.retries, on_frame=write, on_retry=retry, on_ready=ready)
     except (ClusterError, TaskFailed) as exc:

@@ -41,3 +41,42 @@ def output_folder(text: str) -> Path:
     if out.exists() and not out.is_dir():
         raise CliError(f"{out}: exists and is not a directory")
     return out
+
+
+#: ``--ray`` without an address: start a local cluster.
+LOCAL_RAY = "local"
+
+
+def add_ray_options(parser: argparse.ArgumentParser) -> None:
+    """``--ray [ADDRESS]``, ``--workers K`` and ``--retries R``, for a command that renders on Ray."""
+    parser.add_argument("--ray", nargs="?", const=LOCAL_RAY, metavar="ADDRESS",
+                        help="render on Ray: a local cluster, or the one at ADDRESS (HOST:PORT of 'ray start --head')")
+    parser.add_argument("--workers", type=int, metavar="K",
+                        help="Ray workers (default: a local cluster's cores, or the cluster's CPUs)")
+    parser.add_argument("--retries", type=int, default=2, metavar="R",
+                        help="tries again of a failed task on Ray (default 2)")
+
+
+def check_ray_options(args: argparse.Namespace) -> None:
+    """The Ray options of :func:`add_ray_options`: counts, Ray installed, the address reachable
+    (a short TCP connect, before anything is loaded, so a wrong address fails in seconds)."""
+    check_counts(args, "workers")
+    if args.retries < 0:
+        raise CliError(f"--retries: expected an integer >= 0, got {args.retries}")
+    if args.ray is None:
+        if args.workers is not None:
+            raise CliError("--workers: needs --ray")
+        return
+    from ..distributed.cluster import ClusterError, check_reachable, import_ray
+
+    try:
+        import_ray()
+        if args.ray not in (LOCAL_RAY, "auto"):
+            check_reachable(args.ray)
+    except ClusterError as exc:
+        raise CliError(str(exc)) from None
+
+
+def ray_address(args: argparse.Namespace) -> str | None:
+    """The address for :func:`mitsuba_trilinear.distributed.cluster.cluster`: ``None`` for a local cluster."""
+    return None if args.ray == LOCAL_RAY else args.ray
