@@ -109,6 +109,11 @@ def test_iso_sweep_frames_are_the_render_command_at_each_value(tmp_path, capsys)
                        "--seed", "2", *SMALL)
     assert rc == 0
     assert pixels(tmp_path / "single.exr") == pixels(out / "frame_0002.exr")
+    # without a name the sweep sets every isosurface shape
+    rc, _, _ = run_cli(capsys, "animate", scene, "-o", tmp_path / "all", "--iso-sweep", "0.3:0.6:4", "--frame", "3",
+                       *SMALL)
+    header = read_exr_header(tmp_path / "all" / "frame_0003.exr")
+    assert rc == 0 and header["iso"] == "0.6" and header["animated_value"] == "0.6"
 
 
 def test_resume_renders_only_missing_and_partial_frames(turntable, tmp_path, capsys):
