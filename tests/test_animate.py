@@ -1,9 +1,7 @@
 """``mitsuba-trilinear animate``: turntable, iso sweep and time series frames, resume, Ctrl-C, video, bad input.
 
 Frames are 24x24 at 4 spp of scenes/blobs_cube.xml. The identity checks compare
-pixels exactly. With Mitsuba's default (gaussian) reconstruction filter that
-needs a deterministic multi-threaded render; ``ANIMATE_TEST_RFILTER=box`` runs
-them on the scene with a box filter instead (deterministic in any case).
+pixels exactly (renders give the same bytes run after run, see tests/test_wavefront.py).
 """
 
 from __future__ import annotations

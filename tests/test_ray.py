@@ -1,8 +1,8 @@
-"""``animate --ray``: frames rendered by a local Ray cluster equal the sequential command's, failed frames
-are retried and reported, and a cluster that is not there fails fast with one line.
+"""``animate --ray`` and ``render --tiles --ray``: frames rendered by a local Ray cluster equal the
+sequential command's, the tiles of one render stitch into the single-process render, failed
+frames are retried and reported, and a cluster that is not there fails fast with one line.
 
 The cluster tests start a local cluster of 2 workers (about 15 s each on 2 cores).
-As in tests/test_animate.py, ``ANIMATE_TEST_RFILTER=box`` renders with a box filter.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ pytest.importorskip("mitsuba_trilinear")
 
 from mitsuba_trilinear.distributed.cluster import ClusterError, WorkerPool, cluster, parse_address  # noqa: E402
 from mitsuba_trilinear.distributed.frames import FAIL_HOOK  # noqa: E402
+from mitsuba_trilinear.io.images import read_exr_header  # noqa: E402
 from tests.helpers.animation import SMALL, copy_scene, files, pixels, run_cli  # noqa: E402
 
 
@@ -50,6 +51,18 @@ def test_local_cluster_frames_equal_the_sequential_ones_and_a_failed_frame_is_re
     assert files(out) == files(expected)
     for k in range(3):
         assert pixels(out / f"frame_{k:04d}.exr") == pixels(expected / f"frame_{k:04d}.exr"), k
+
+
+@pytest.mark.slow
+def test_render_tiles_on_a_local_cluster_equal_the_single_process_render(sequential, tmp_path, capsys):
+    scene, _ = sequential
+    rc, _, err = run_cli(capsys, "render", scene, "-o", tmp_path / "whole.exr", *SMALL)
+    assert rc == 0, err
+    rc, stdout, err = run_cli(capsys, "render", scene, "-o", tmp_path / "tiled.exr", "--tiles", "3", "--ray",
+                              "--workers", "2", *SMALL)
+    assert rc == 0, err
+    assert pixels(tmp_path / "tiled.exr") == pixels(tmp_path / "whole.exr")
+    assert read_exr_header(tmp_path / "tiled.exr")["render_tiles"] == "3"
 
 
 @pytest.mark.slow

@@ -121,3 +121,29 @@ def test_tile_errors_name_the_problem():
     scene = _scene()
     with pytest.raises(ValueError, match="lies outside the film's crop"):
         wf.render_block(scene.integrator(), scene, scene.sensors()[0], 0, 1, wf.Window(20, 0, 10, 5))
+
+
+def test_render_command_tiles(tmp_path, capsys):
+    from mitsuba_trilinear import cli
+    from mitsuba_trilinear.io.images import read_exr
+    from tests.helpers.animation import SMALL, copy_scene
+
+    scene = copy_scene(tmp_path / "scene")
+    assert cli.main(["render", str(scene), "-o", str(tmp_path / "whole.exr"), *SMALL]) == 0
+    assert cli.main(["render", str(scene), "-o", str(tmp_path / "tiled.exr"), "--tiles", "5", *SMALL]) == 0
+    whole, tiled = read_exr(tmp_path / "whole.exr"), read_exr(tmp_path / "tiled.exr")
+    assert {k: v.tobytes() for k, v in tiled.items()} == {k: v.tobytes() for k, v in whole.items()}
+    capsys.readouterr()
+    for extra, message in ((["--tiles", "0"], "--tiles: expected an integer >= 1, got 0"),
+                           (["--tiles", "25"], "--tiles: 25 tiles need a film at least 25 pixels high, got 24"),
+                           (["--ray"], "--ray: render needs --tiles N"),
+                           (["--workers", "2"], "--workers: needs --ray")):
+        out = tmp_path / "bad.exr"
+        assert cli.main(["render", str(scene), "-o", str(out), *SMALL, *extra]) != 0
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], (extra, err)
+        assert not out.exists()
+    strat = scene.with_name("stratified.xml")
+    strat.write_text(scene.read_text().replace('<sampler type="independent">', '<sampler type="stratified">'))
+    assert cli.main(["render", str(strat), "-o", str(tmp_path / "bad.exr"), "--tiles", "2", *SMALL]) != 0
+    assert "--tiles: a film window needs the 'independent' sampler, got StratifiedSampler" in capsys.readouterr().err

@@ -17,7 +17,7 @@ from ..plugins.base import iso_shapes
 from ..plugins.integrators.aovs import parse_aovs
 from ..scene import RenderBar, load_file_with, render_image
 from ..volume import EmptySurfaceWarning
-from .common import INTERRUPTED, CliError, check_counts
+from .common import INTERRUPTED, CliError, add_ray_options, check_counts, check_ray_options, ray_address, say
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -88,6 +88,10 @@ def add_parser(sub) -> None:
     render.add_argument("--keep-partial", action="store_true",
                         help="on Ctrl-C, write the passes done so far (exit status still 130)")
     render.add_argument("--quiet", action="store_true", help="no progress bar")
+    render.add_argument("--tiles", type=int, metavar="N",
+                        help="render the film as N horizontal bands, stitched into one image equal to the "
+                             "whole render (independent sampler; with --ray, on Ray workers)")
+    add_ray_options(render)
     render.set_defaults(run=run)
 
 
@@ -159,9 +163,55 @@ def _load(args: argparse.Namespace, scene_path: Path, params: dict) -> mi.Scene:
     return scene
 
 
+def _worker_scene(options: dict) -> mi.Scene:
+    """A Ray worker's ``setup``: load the scene as the driver did."""
+    args = argparse.Namespace(**options)
+    return _load(args, Path(args.scene_file), dict(args.defines))
+
+
+@contextlib.contextmanager
+def _tiles(args: argparse.Namespace, scene: mi.Scene, scene_path: Path) -> Iterator:
+    """The ``render_pass`` of ``--tiles`` (``None`` without), on Ray workers with ``--ray``."""
+    if args.tiles is None:
+        yield None
+        return
+    from ..scene.tiles import check_tileable, tile_windows, tiled_passes
+
+    sensor = scene.sensors()[0]
+    width, height = (int(v) for v in sensor.film().crop_size())
+    try:
+        windows = tile_windows(width, height, args.tiles)
+        check_tileable(scene, sensor)
+    except ValueError as exc:
+        raise CliError(f"--{exc}" if str(exc).startswith("tiles") else f"--tiles: {exc}") from None
+    if args.ray is None:
+        yield tiled_passes(scene, sensor, windows)
+        return
+    import functools
+
+    from ..distributed.cluster import ClusterError, TaskFailed, WorkerPool, cluster
+    from ..distributed.tiles import tile_blocks
+
+    options = {**vars(args), "scene_file": str(scene_path.resolve())}
+    options.pop("run", None)
+
+    def retry(label: str, tries: int, error: str) -> None:
+        say("note", f"{label} failed on try {tries} ({error}); trying again")
+
+    try:
+        with cluster(ray_address(args), args.workers) as running:
+            with WorkerPool(functools.partial(_worker_scene, options), min(running.worker_count, len(windows))) as pool:
+                yield tiled_passes(scene, sensor, windows, tile_blocks(pool, windows, args.retries, retry))
+    except (ClusterError, TaskFailed) as exc:
+        raise CliError(str(exc)) from None
+
+
 def run(args: argparse.Namespace) -> int:
     """Render ``args.scene`` to ``args.output`` (EXR + PNG); 130 when Ctrl-C cut it short."""
-    check_counts(args, "spp")
+    check_counts(args, "spp", "tiles")
+    check_ray_options(args)
+    if args.ray is not None and args.tiles is None:
+        raise CliError("--ray: render needs --tiles N (the bands the workers render)")
     scene_path = Path(args.scene)
     out = Path(args.output)
     _check_output(out)
@@ -173,11 +223,14 @@ def run(args: argparse.Namespace) -> int:
 
     params = dict(args.defines)
     scene = _load(args, scene_path, params)
+    extra = {} if args.tiles is None else {"render_tiles": args.tiles}  # "tiles" is an OpenEXR attribute
     try:
-        with RenderBar(show=False if args.quiet else None) as bar:  # a bar only on a terminal
+        with _tiles(args, scene, scene_path) as render_pass, \
+                RenderBar(show=False if args.quiet else None) as bar:  # a bar only on a terminal
             image = render_image(
                 scene, spp=args.spp, seed=args.seed, progress=bar, keep_partial=args.keep_partial,
-                scene=scene_path, parameters=" ".join(f"{k}={v}" for k, v in params.items()),
+                render_pass=render_pass, scene=scene_path,
+                parameters=" ".join(f"{k}={v}" for k, v in params.items()), **extra,
             )
     except KeyboardInterrupt:
         message = ("interrupted before the first pass was done; no file written" if args.keep_partial

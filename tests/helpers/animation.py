@@ -3,7 +3,6 @@ comparing EXR pixel data exactly (tests/test_animate.py, tests/test_ray.py)."""
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 
@@ -14,18 +13,12 @@ ROOT = Path(__file__).resolve().parents[2]
 SMALL = ["--res", "24", "--spp", "4", "--quiet"]
 
 
-def copy_scene(folder: Path, filter_type: str | None = None) -> Path:
-    """scenes/blobs_cube.xml and its volume in ``folder``; with ``ANIMATE_TEST_RFILTER`` (or ``filter_type``)
-    the film gets that reconstruction filter."""
+def copy_scene(folder: Path) -> Path:
+    """scenes/blobs_cube.xml and its volume in ``folder``."""
     (folder / "data").mkdir(parents=True, exist_ok=True)
     shutil.copy(ROOT / "scenes" / "data" / "blobs_cube.npy", folder / "data")
-    text = (ROOT / "scenes" / "blobs_cube.xml").read_text()
-    filter_type = filter_type or os.environ.get("ANIMATE_TEST_RFILTER")
-    if filter_type:
-        text = text.replace('<string name="pixel_format" value="rgba"/>',
-                            f'<string name="pixel_format" value="rgba"/><rfilter type="{filter_type}"/>')
     path = folder / "blobs_cube.xml"
-    path.write_text(text)
+    shutil.copy(ROOT / "scenes" / "blobs_cube.xml", path)
     return path
 
 
