@@ -24,7 +24,7 @@ from ..scene.animation import Animator, Frame, Plan, Sweep, iso_sweep_plan, rend
 from ..volume import EmptySurfaceWarning
 from .common import INTERRUPTED, CliError, add_ray_options, check_counts, check_ray_options, output_folder, \
     ray_address, say
-from .render import _define, _held_warnings, _iso_override, _load, _resolution
+from .scene_options import held_warnings, load_scene, parse_define, parse_iso_override, parse_resolution
 
 _MODES = {"turntable": "--turntable", "iso_sweep": "--iso-sweep", "time_series": "--time-series"}
 #: The subjects of the library's messages, as options.
@@ -70,14 +70,14 @@ def add_parser(sub) -> None:
     p.add_argument("--video", metavar="OUT.mp4", help="also write an H.264 video of the frames (needs the video extra)")
     p.add_argument("--fps", type=float, default=24.0, help="video frame rate (default 24)")
     p.add_argument("--spp", type=int, metavar="N", help="samples per pixel (default: the scene's sampler)")
-    p.add_argument("-D", dest="defines", action="append", type=_define, default=[], metavar="name=value",
+    p.add_argument("-D", dest="defines", action="append", type=parse_define, default=[], metavar="name=value",
                    help="set a scene parameter ($name / <default>), repeatable")
     p.add_argument("--variant", metavar="V", help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
     p.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="PNG preview exposure in stops (default 0)")
     p.add_argument("--seed", type=int, default=0, help="frame k uses seed S+k (default 0)")
-    p.add_argument("--iso", type=_iso_override, action="append", default=[], metavar="[NAME=]VALUE",
+    p.add_argument("--iso", type=parse_iso_override, action="append", default=[], metavar="[NAME=]VALUE",
                    help="iso values to start from, as for render")
-    p.add_argument("--res", type=_resolution, metavar="W[xH]", help="film width and height (W alone: square)")
+    p.add_argument("--res", type=parse_resolution, metavar="W[xH]", help="film width and height (W alone: square)")
     p.add_argument("--aovs", metavar="A,B", help="extra EXR channels, as for render")
     p.add_argument("--allow-empty", action="store_true", help="render frames whose iso value leaves a surface empty")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -119,7 +119,7 @@ def _check_empty(args: argparse.Namespace, animator: Animator, plan: Plan, optio
     """Set each frame's iso values once, before rendering anything: an empty surface is an error."""
     if plan.mode != "iso-sweep":
         return
-    with _held_warnings(EmptySurfaceWarning) as problems:
+    with held_warnings(EmptySurfaceWarning) as problems:
         for frame in plan.frames:
             animator.apply(frame)
     problems = list(dict.fromkeys(problems))
@@ -168,7 +168,7 @@ class _FrameBar(Progress):
 def _worker_scene(options: dict[str, Any]) -> tuple[Animator, dict]:
     """A Ray worker's ``setup``: load the scene as the driver did."""
     args = argparse.Namespace(**options)
-    scene = _load(args, Path(args.scene_file), dict(args.defines))
+    scene = load_scene(args, Path(args.scene_file), dict(args.defines))
     return Animator(scene), args.metadata
 
 
@@ -211,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
     scene_path, out = _check_options(args)
     register(args.variant)
     params = dict(args.defines)
-    scene = _load(args, scene_path, params)
+    scene = load_scene(args, scene_path, params)
     animator = Animator(scene)
     plan, option = _plan(args, scene)
     try:

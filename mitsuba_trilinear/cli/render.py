@@ -4,55 +4,16 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import math
-import re
-import warnings
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Iterator
 
 import mitsuba as mi
 
 from ..plugins import register
-from ..plugins.base import iso_shapes
 from ..plugins.integrators.aovs import parse_aovs
-from ..scene import RenderBar, load_file_with, render_image
-from ..volume import EmptySurfaceWarning
+from ..scene import RenderBar, render_image
 from .common import INTERRUPTED, CliError, add_ray_options, check_counts, check_ray_options, ray_address, say
-
-_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
-
-
-def _define(text: str) -> tuple[str, str]:
-    name, sep, value = text.partition("=")
-    name = name.strip()
-    if not sep or not _NAME.match(name):
-        raise argparse.ArgumentTypeError(f"expected name=value, got {text!r}")
-    return name, value
-
-
-def _iso_override(text: str) -> tuple[str | None, float]:
-    name, sep, value = text.rpartition("=")
-    name = name.strip()
-    if sep and not name:
-        raise argparse.ArgumentTypeError(f"expected VALUE or NAME=VALUE, got {text!r}")
-    try:
-        iso = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected VALUE or NAME=VALUE with a number, got {text!r}") from None
-    if not math.isfinite(iso):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return (name if sep else None), iso
-
-
-def _resolution(text: str) -> tuple[int, int]:
-    parts = text.lower().split("x")
-    try:
-        sizes = [int(part) for part in parts]
-    except ValueError:
-        sizes = []
-    if len(sizes) not in (1, 2) or min(sizes) < 1:
-        raise argparse.ArgumentTypeError(f"expected W or WxH with positive integers, got {text!r}")
-    return sizes[0], sizes[-1]
+from .scene_options import load_scene, parse_define, parse_iso_override, parse_resolution
 
 
 def add_parser(sub) -> None:
@@ -70,7 +31,7 @@ def add_parser(sub) -> None:
         "-D",
         dest="defines",
         action="append",
-        type=_define,
+        type=parse_define,
         default=[],
         metavar="name=value",
         help="set a scene parameter ($name / <default>), repeatable",
@@ -78,9 +39,9 @@ def add_parser(sub) -> None:
     render.add_argument("--variant", metavar="V", help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb)")
     render.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="PNG preview exposure in stops (default 0)")
     render.add_argument("--seed", type=int, default=0, help="sampler seed (default 0; each pass derives its own)")
-    render.add_argument("--iso", type=_iso_override, action="append", default=[], metavar="[NAME=]VALUE",
+    render.add_argument("--iso", type=parse_iso_override, action="append", default=[], metavar="[NAME=]VALUE",
                         help="iso value of every trilinear shape, or of the shape with id NAME; repeatable, applied in order")
-    render.add_argument("--res", type=_resolution, metavar="W[xH]", help="film width and height (W alone: square)")
+    render.add_argument("--res", type=parse_resolution, metavar="W[xH]", help="film width and height (W alone: square)")
     render.add_argument("--aovs", metavar="A,B",
                         help="extra EXR channels: depth, position, normal, cell (or any iso_aov type, NAME:TYPE)")
     render.add_argument("--allow-empty", action="store_true",
@@ -102,71 +63,10 @@ def _check_output(path: Path) -> None:
         raise CliError(f"{path}: is a directory")
 
 
-@contextlib.contextmanager
-def _held_warnings(category: type[Warning]) -> Iterator[list[str]]:
-    """Collect the messages of ``category`` warnings raised inside; pass the others on (to the notices)."""
-    held: list[str] = []
-    caught: list = []
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            yield held
-    finally:
-        for w in caught:
-            if issubclass(w.category, category):
-                held.append(str(w.message))
-            else:
-                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-
-
-def _apply_iso(scene: mi.Scene, overrides: Sequence[tuple[str | None, float]]) -> list:
-    """Set the ``--iso`` values in order; return the shapes that got one."""
-    if not overrides:
-        return []
-    shapes = iso_shapes(scene)
-    if not shapes:
-        raise CliError("--iso: the scene has no trilinear shapes")
-    by_id = {s.shape_id: s for s in shapes}
-    changed = []
-    for name, value in overrides:
-        if name is not None and name not in by_id:
-            raise CliError(f"--iso: no trilinear shape {name!r}; the scene's trilinear shapes: {', '.join(by_id)}")
-        for shape in shapes if name is None else [by_id[name]]:
-            shape.set_iso(value)
-            if shape not in changed:
-                changed.append(shape)
-    return changed
-
-
-def _load(args: argparse.Namespace, scene_path: Path, params: dict) -> mi.Scene:
-    """Load the scene with the command's edits and iso values; refuse empty surfaces unless allowed."""
-    with _held_warnings(EmptySurfaceWarning) as at_load:
-        scene = load_file_with(scene_path, params, film_size=args.res, aovs=args.aovs)
-    if not isinstance(scene, mi.Scene):
-        raise CliError(f"{scene_path}: describes a {type(scene).__name__}, not a <scene>")
-    if not scene.sensors():
-        raise CliError(f"{scene_path}: the scene has no sensor")
-    with _held_warnings(EmptySurfaceWarning) as at_override:
-        changed = _apply_iso(scene, args.iso)
-        if changed and at_load:
-            # the load-time warning may be about a shape whose iso value was
-            # just replaced; setting the others' again tells which are empty
-            for shape in iso_shapes(scene):
-                if shape not in changed:
-                    shape.set_iso(shape.iso)
-    problems = list(dict.fromkeys(at_override if changed else at_load))
-    if problems and not args.allow_empty:
-        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
-        raise CliError(f"{problems[0]}{more}; --allow-empty renders it anyway")
-    for text in problems:
-        warnings.warn(text, EmptySurfaceWarning)  # a note, through the notices
-    return scene
-
-
 def _worker_scene(options: dict) -> mi.Scene:
     """A Ray worker's ``setup``: load the scene as the driver did."""
     args = argparse.Namespace(**options)
-    return _load(args, Path(args.scene_file), dict(args.defines))
+    return load_scene(args, Path(args.scene_file), dict(args.defines))
 
 
 @contextlib.contextmanager
@@ -222,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     register(args.variant)
 
     params = dict(args.defines)
-    scene = _load(args, scene_path, params)
+    scene = load_scene(args, scene_path, params)
     extra = {} if args.tiles is None else {"render_tiles": args.tiles}  # "tiles" is an OpenEXR attribute
     try:
         with _tiles(args, scene, scene_path) as render_pass, \
