@@ -14,6 +14,7 @@ from mitsuba_trilinear.plugins.base import iso_shapes
 from mitsuba_trilinear.tet.build import cube_grid_tets
 from mitsuba_trilinear.tet.mesh import TetMesh
 from tests.helpers.kernels import kernel_hashes
+from tests.helpers.scenes import blob_scene
 
 STAND_IN = ("faces", "vertex_positions", "vertex_normals", "vertex_texcoords")
 VALUES = data.blobs("cube", 16).values.astype(np.float32)
@@ -27,15 +28,7 @@ def _scene(iso: float = 0.4, values: np.ndarray = VALUES, to_world: np.ndarray |
         shape = {"type": "trilinear", "data": mi.TensorXf(values), "iso": iso, "bsdf": {"type": "diffuse"}, **extra}
         if to_world is not None:
             shape["to_world"] = mi.ScalarTransform4f(to_world)
-    return mt.load_dict({
-        "type": "scene", "integrator": {"type": "iso_path", "max_depth": 3},
-        # a box filter: no splat reaches two pixels, so renders are bit-reproducible
-        "sensor": {"type": "perspective",
-                   "to_world": mi.ScalarTransform4f().look_at([2.2, 1.6, 2.6], [0.5, 0.5, 0.5], [0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}}},
-        "light": {"type": "constant"},
-        "blob": shape,
-    })
+    return blob_scene(shape)
 
 
 def _render(scene: mi.Scene) -> np.ndarray:

@@ -22,6 +22,7 @@ from mitsuba_trilinear.plugins.base import iso_shapes  # noqa: E402
 from mitsuba_trilinear.plugins.sources import volume_from_props  # noqa: E402
 from mitsuba_trilinear.tet.build import cube_grid_tets  # noqa: E402
 from tests.helpers.kernels import kernel_hashes  # noqa: E402
+from tests.helpers.scenes import blob_scene  # noqa: E402
 
 N = 12
 FRAMES = 4
@@ -63,15 +64,7 @@ class _Spy:
 
 
 def _scene(shape: dict) -> mi.Scene:
-    return mt.load_dict({
-        "type": "scene", "integrator": {"type": "iso_path", "max_depth": 3},
-        # a box filter: no splat reaches two pixels, so renders are bit-reproducible
-        "sensor": {"type": "perspective",
-                   "to_world": mi.ScalarTransform4f().look_at([2.2, 1.6, 2.6], [0.5, 0.5, 0.5], [0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}}},
-        "light": {"type": "constant"},
-        "blob": {"type": "trilinear", "iso": 0.4, "bsdf": {"type": "diffuse"}, **shape},
-    })
+    return blob_scene({"type": "trilinear", "iso": 0.4, "bsdf": {"type": "diffuse"}, **shape})
 
 
 def _render(scene: mi.Scene) -> np.ndarray:

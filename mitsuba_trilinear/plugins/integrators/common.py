@@ -221,3 +221,22 @@ class PropertyReader:
                 f"{self.plugin}: unknown parameter(s) {', '.join(repr(n) for n in unknown)}; "
                 f"known: {', '.join(sorted(self.known))} (and Mitsuba's block_size, timeout)"
             )
+
+
+#: ``max_depth = -1`` (unbounded) as the unsigned depth limit the path loops compare with.
+UNBOUNDED = 2**32 - 1
+
+
+def path_options(read: PropertyReader, default_depth: int = -1) -> tuple[int, int, bool]:
+    """``max_depth`` (-1 becomes :data:`UNBOUNDED`), ``rr_depth`` and ``hide_emitters``, as
+    Mitsuba's path tracers read them."""
+    max_depth = read.int("max_depth", default_depth, minimum=-1)
+    rr_depth = read.int("rr_depth", 5, minimum=1)
+    hide = read.bool("hide_emitters", False)
+    return (UNBOUNDED if max_depth == -1 else max_depth), rr_depth, hide
+
+
+def depth_text(max_depth: int) -> int:
+    """``max_depth`` as the user gave it (-1 for unbounded), for descriptions."""
+    return -1 if max_depth == UNBOUNDED else max_depth
+

@@ -13,7 +13,6 @@ from mitsuba.ad.integrators.common import RBIntegrator, solid_angle_to_area_jaco
 from . import common
 from ..base import iso_shapes
 
-_UNBOUNDED = 2**32 - 1  # max_depth = -1
 
 
 def path_replay(cls):
@@ -34,14 +33,9 @@ def init_path_replay(integrator, props: mi.Properties, base_init, base_options: 
     common.check_variant(integrator.PLUGIN)
     read = common.PropertyReader(integrator.PLUGIN, props)
     read.known.update(base_options)
-    max_depth = read.int("max_depth", 6, minimum=-1)
-    rr_depth = read.int("rr_depth", 5, minimum=1)
-    hide = read.bool("hide_emitters", False)
+    integrator.max_depth, integrator.rr_depth, integrator.hide = common.path_options(read, default_depth=6)
     base_init(props)
     read.finish()
-    integrator.max_depth = _UNBOUNDED if max_depth == -1 else max_depth
-    integrator.rr_depth = rr_depth
-    integrator.hide = hide
 
 
 class IsoPathReplay:
@@ -51,7 +45,7 @@ class IsoPathReplay:
         return []
 
     def to_string(self) -> str:
-        depth = -1 if self.max_depth == _UNBOUNDED else self.max_depth
+        depth = common.depth_text(self.max_depth)
         return f"{type(self).__name__}[max_depth={depth}, rr_depth={self.rr_depth}, hide_emitters={self.hide}]"
 
     @dr.syntax

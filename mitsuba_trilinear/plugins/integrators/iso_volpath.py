@@ -8,9 +8,6 @@ import mitsuba as mi
 from . import common, wavefront
 from ..base import iso_shapes
 
-#: ``max_depth = -1`` (unbounded) as the unsigned depth limit used in the loop.
-_UNBOUNDED = 2**32 - 1
-
 
 def _channel_value(spec: mi.Spectrum, channel: mi.UInt32) -> mi.Float:
     """Component ``channel`` of ``spec`` (the colour channel that drives distance sampling)."""
@@ -98,10 +95,7 @@ class IsoVolpathIntegrator(mi.SamplingIntegrator):
         super().__init__(props)
         common.check_variant(self.PLUGIN)
         read = common.PropertyReader(self.PLUGIN, props)
-        max_depth = read.int("max_depth", -1, minimum=-1)
-        self.max_depth = _UNBOUNDED if max_depth == -1 else max_depth
-        self.rr_depth = read.int("rr_depth", 5, minimum=1)
-        self.hide_emitters = read.bool("hide_emitters", False)
+        self.max_depth, self.rr_depth, self.hide_emitters = common.path_options(read)
         read.finish()
 
     render = wavefront.render  # the same bytes run after run (see wavefront)
@@ -110,7 +104,7 @@ class IsoVolpathIntegrator(mi.SamplingIntegrator):
         return []
 
     def to_string(self) -> str:
-        depth = -1 if self.max_depth == _UNBOUNDED else self.max_depth
+        depth = common.depth_text(self.max_depth)
         return (
             f"IsoVolpathIntegrator[max_depth={depth}, rr_depth={self.rr_depth}, "
             f"hide_emitters={self.hide_emitters}]"
