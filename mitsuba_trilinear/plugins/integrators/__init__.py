@@ -24,9 +24,9 @@ def register_all(fresh) -> None:
     """Register the integrators; ``fresh(module_name)`` imports a module for the active variant."""
     import mitsuba as mi
 
-    # The shared module first, so the plugin modules bind to its fresh copy.
-    fresh(".integrators.common")
+    # The shared modules first, so the plugin modules bind to their fresh copies.
     fresh(".integrators.wavefront")
+    fresh(".integrators.common")
     for plugin, (module_name, class_name) in PLUGINS.items():
         cls = getattr(fresh(module_name), class_name)
         mi.register_integrator(plugin, lambda props, cls=cls: cls(props))

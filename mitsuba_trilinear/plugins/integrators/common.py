@@ -12,8 +12,9 @@ of this package therefore traces rays through the two functions here:
 The trilinear shapes of a scene are a Python list; each shape adds its own
 kernel to the traced program (a Python loop over the shapes at trace time).
 
-This module also holds the helpers the integrators share: property parsing
-with clear errors and the power-heuristic MIS weight.
+This module also holds what the integrators share: property parsing with
+clear errors, the power-heuristic MIS weight, and :class:`PathIntegrator`,
+the base of the path tracers.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ...checks import as_int
+from . import wavefront
 
 
 # --------------------------------------------------------------------------
@@ -239,4 +241,28 @@ def path_options(read: PropertyReader, default_depth: int = -1) -> tuple[int, in
 def depth_text(max_depth: int) -> int:
     """``max_depth`` as the user gave it (-1 for unbounded), for descriptions."""
     return -1 if max_depth == UNBOUNDED else max_depth
+
+
+class PathIntegrator(mi.SamplingIntegrator):
+    """Base of the package's path tracers (``iso_path``, ``iso_volpath``): Mitsuba's path
+    options (``max_depth``, ``rr_depth``, ``hide_emitters``) and a render that gives the same
+    bytes run after run (:mod:`.wavefront`). Subclasses name their ``PLUGIN`` and ``sample``."""
+
+    PLUGIN = ""  # plugin name; also how the scene loader recognises the package's integrators
+
+    def __init__(self, props: mi.Properties):
+        super().__init__(props)
+        check_variant(self.PLUGIN)
+        read = PropertyReader(self.PLUGIN, props)
+        self.max_depth, self.rr_depth, self.hide_emitters = path_options(read)
+        read.finish()
+
+    render = wavefront.render
+
+    def aov_names(self) -> list[str]:
+        return []
+
+    def to_string(self) -> str:
+        return (f"{type(self).__name__}[max_depth={depth_text(self.max_depth)}, rr_depth={self.rr_depth}, "
+                f"hide_emitters={self.hide_emitters}]")
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from . import common, wavefront
+from . import common
 from ..base import iso_shapes
 
 
-class IsoPathIntegrator(mi.SamplingIntegrator):
+class IsoPathIntegrator(common.PathIntegrator):
     r"""
     .. _integrator-iso_path:
 
@@ -56,26 +56,7 @@ class IsoPathIntegrator(mi.SamplingIntegrator):
             'max_depth': 8
     """
 
-    PLUGIN = "iso_path"  # plugin name; also how the scene loader recognises the package's integrators
-
-    def __init__(self, props: mi.Properties):
-        super().__init__(props)
-        common.check_variant(self.PLUGIN)
-        read = common.PropertyReader(self.PLUGIN, props)
-        self.max_depth, self.rr_depth, self.hide_emitters = common.path_options(read)
-        read.finish()
-
-    render = wavefront.render  # the same bytes run after run (see wavefront)
-
-    def aov_names(self) -> list[str]:
-        return []
-
-    def to_string(self) -> str:
-        depth = common.depth_text(self.max_depth)
-        return (
-            f"IsoPathIntegrator[max_depth={depth}, rr_depth={self.rr_depth}, "
-            f"hide_emitters={self.hide_emitters}]"
-        )
+    PLUGIN = "iso_path"
 
     @dr.syntax
     def sample(self, scene, sampler, ray, medium=None, active=True):
