@@ -303,3 +303,77 @@ def test_progress_bar_counts_frames():
 def test_help_lists_animate(capsys):
     rc, stdout, _ = run_cli(capsys, "--help")
     assert rc == 0 and re.search(r"\banimate\b", stdout)
+
+
+# --------------------------------------------------------------------------
+# The example series: scenes/blobs_series.xml and its committed frames
+# --------------------------------------------------------------------------
+
+SERIES_SCENE = ROOT / "scenes" / "blobs_series.xml"
+SERIES_FILES = sorted((ROOT / "scenes" / "data" / "blobs_merge").glob("frame_*.npy"))
+
+
+def test_committed_series_equals_its_generator():
+    fresh = mt.data.blobs_merging(32, 20)
+    assert [p.name for p in SERIES_FILES] == [f"frame_{k:02d}.npy" for k in range(20)]
+    for path, volume in zip(SERIES_FILES, fresh):
+        committed = np.load(path, allow_pickle=False)
+        assert committed.dtype == np.float16 and committed.shape == (32, 32, 32)
+        # float16 rounding (half an ulp, 2^-11 relative), and numpy's exp differing in the last bits
+        # across CPUs may round to the neighbouring float16: one ulp; 2^-24 is the smallest subnormal
+        np.testing.assert_allclose(committed.astype(np.float32), volume.values, rtol=2.0**-10, atol=2.0**-24)
+    assert (volume.spacing, volume.offset) == ((2 / 31,) * 3, (-1.0,) * 3)
+
+
+def test_series_merges_four_blobs_into_one_body_inside_the_grid():
+    ndimage = pytest.importorskip("scipy.ndimage")
+    series = mt.data.blobs_merging(32, 20)
+    iso = 0.25
+    counts = [ndimage.label(v.values > iso)[1] for v in series]
+    assert counts[0] == 4 and counts[-1] == 1 and counts == sorted(counts, reverse=True)
+    for v in series:  # no frame's surface is cut by the grid box (the scene's default iso and a bit below)
+        faces = [v.values[0], v.values[-1], v.values[:, 0], v.values[:, -1], v.values[:, :, 0], v.values[:, :, -1]]
+        assert max(f.max() for f in faces) < 0.2
+    # the centres: the tetrahedron's, spread 1.4x at the start and 0.55x at the end, a quarter turn about +y
+    tet = mt.data.BLOB_CENTRES["tetrahedron"]
+    np.testing.assert_allclose(mt.data.merging_centres(0.0), 1.4 * tet, atol=1e-12)
+    np.testing.assert_allclose(mt.data.merging_centres(1.0), 0.55 * tet[:, [2, 1, 0]] * [1, 1, -1], atol=1e-12)
+    with pytest.raises(ValueError, match=r"t: expected a time in \[0, 1\], got 1.5"):
+        mt.data.merging_centres(1.5)
+    with pytest.raises(ValueError, match="frames"):
+        mt.data.blobs_merging(8, 1)
+
+
+def test_write_blobs_merging(tmp_path):
+    paths = mt.data.write_blobs_merging(tmp_path / "frames", n=6, frames=3)
+    assert [p.name for p in paths] == ["frame_00.npy", "frame_01.npy", "frame_02.npy"]
+    assert sorted(p.name for p in (tmp_path / "frames").iterdir()) == [p.name for p in paths]  # no temporary files
+    for path, volume in zip(paths, mt.data.blobs_merging(6, 3)):
+        np.testing.assert_array_equal(np.load(path), volume.values.astype(np.float16))
+
+
+def test_series_scene_loads_every_committed_frame():
+    scene = mt.load_file(SERIES_SCENE, res=8)
+    (shape,) = mt.iso_shapes(scene)
+    assert (shape.frame_count, shape.frame, shape.iso) == (20, 0, 0.25)
+    assert mi.traverse(scene)["blobs.frame"] == 0
+    last = mt.load_file(SERIES_SCENE, res=8, frame=19)
+    (shape,) = mt.iso_shapes(last)
+    assert shape.frame == 19
+    np.testing.assert_array_equal(shape.series.frame(19).values, np.load(SERIES_FILES[19]).astype(np.float32))
+
+
+def test_animate_the_series_scene_equals_single_renders_of_its_frames(tmp_path, capsys):
+    small = ["--res", "16", "--spp", "2", "--quiet"]
+    out = tmp_path / "series"
+    rc, _, err = run_cli(capsys, "animate", SERIES_SCENE, "-o", out, "--time-series", *small)
+    assert rc == 0, err
+    assert files(out) == [f"frame_{k:04d}.{ext}" for k in range(20) for ext in ("exr", "png")]
+    for k in (0, 19):
+        header = read_exr_header(out / f"frame_{k:04d}.exr")
+        assert (header["series_frame"], header["frames"], header["seed"]) == (str(k), "20", str(k))
+        single = tmp_path / f"single{k}.exr"
+        rc, _, err = run_cli(capsys, "render", SERIES_SCENE, "-o", single, "-D", f"frame={k}", "--seed", str(k), *small)
+        assert rc == 0, err
+        assert pixels(single) == pixels(out / f"frame_{k:04d}.exr")
+    assert pixels(out / "frame_0000.exr") != pixels(out / "frame_0019.exr")
