@@ -6,15 +6,20 @@
   both with placement unit and the same to_world, so the density lines up
   with the isosurface).
 
-  mitsuba-trilinear render scenes/blobs_media.xml -o out/blobs_media.exr -D spp=256
+  Lit by a large soft light and a bright sky: emitter samples cannot pass
+  the glass, so inside it light arrives only along refracted paths that
+  happen to reach an emitter; a small bright light would leave the medium
+  speckled. docs/blobs_media.png is this scene at its defaults (320^2, 96 spp):
+
+  mitsuba-trilinear render scenes/blobs_media.xml -o out/blobs_media.exr
 -->
 <scene version="3.0.0">
     <default name="iso" value="0.25"/>
-    <default name="spp" value="64"/>
-    <default name="res" value="256"/>
+    <default name="spp" value="96"/>
+    <default name="res" value="320"/>
 
     <integrator type="volpath">  <!-- becomes iso_volpath -->
-        <integer name="max_depth" value="32"/>
+        <integer name="max_depth" value="24"/>
     </integrator>
 
     <sensor type="perspective">
@@ -42,7 +47,7 @@
             <float name="int_ior" value="1.33"/>
         </bsdf>
         <medium type="heterogeneous" name="interior">
-            <rgb name="albedo" value="0.95, 0.75, 0.45"/>
+            <rgb name="albedo" value="0.9, 0.65, 0.35"/>
             <float name="scale" value="12"/>
             <volume type="gridvolume" name="sigma_t">
                 <string name="filename" value="data/blobs_cube.npy"/>
@@ -70,16 +75,16 @@
 
     <shape type="rectangle" id="light">
         <transform name="to_world">
-            <scale value="1.2"/>
+            <scale value="4"/>
             <rotate x="1" angle="90"/>
             <translate value="-1, 4, 1.5"/>
         </transform>
         <emitter type="area">
-            <rgb name="radiance" value="14, 13, 11.5"/>
+            <rgb name="radiance" value="2.0, 1.85, 1.65"/>
         </emitter>
     </shape>
 
     <emitter type="constant" id="sky">
-        <rgb name="radiance" value="0.22, 0.26, 0.33"/>
+        <rgb name="radiance" value="0.55, 0.65, 0.8"/>
     </emitter>
 </scene>
