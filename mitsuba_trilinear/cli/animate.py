@@ -253,8 +253,9 @@ def run(args: argparse.Namespace) -> int:
     rate = f", {len(written) / rendering:.2f} frames/s" if written and rendering > 0 else ""
     if "s" in started:
         threads = started["threads"]
-        rate += (f" after {started['s']:.1f} s to start {len(threads)} Ray workers of "
-                 f"{'/'.join(map(str, sorted(set(threads))))} threads")
+        counts = sorted(set(threads))
+        rate += (f" after {started['s']:.1f} s to start {len(threads)} Ray worker{'' if len(threads) == 1 else 's'}"
+                 f" of {'/'.join(map(str, counts))} thread{'' if counts == [1] else 's'}")
     skipped = len(frames) - len(todo)
     note = f", {skipped} already there" if skipped else ""
     print(f"wrote {len(written)} frame{'' if len(written) == 1 else 's'} to {out} ({seconds:.1f} s{rate}{note})")
