@@ -14,14 +14,12 @@ import sys
 import time
 
 import pytest
+import ray  # noqa: F401  (the test extra brings Ray: missing, these tests fail rather than skip)
 
-pytest.importorskip("ray")
-pytest.importorskip("mitsuba_trilinear")
-
-from mitsuba_trilinear.distributed.cluster import ClusterError, WorkerPool, cluster, parse_address  # noqa: E402
-from mitsuba_trilinear.distributed.frames import FAIL_HOOK  # noqa: E402
-from mitsuba_trilinear.io.images import read_exr_header  # noqa: E402
-from tests.helpers.animation import SMALL, copy_scene, files, pixels, run_cli  # noqa: E402
+from mitsuba_trilinear.distributed.cluster import ClusterError, WorkerPool, cluster, parse_address
+from mitsuba_trilinear.distributed.frames import FAIL_HOOK
+from mitsuba_trilinear.io.images import read_exr_header
+from tests.helpers.animation import SMALL, copy_scene, files, pixels, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +47,54 @@ def test_local_cluster_frames_equal_the_sequential_ones_and_a_failed_frame_is_re
     assert "note: frame 1 failed on try 1 (InjectedFailure: frame 1: one failure injected" in err
     assert "trying again" in err
     assert files(out) == files(expected)
+    for k in range(3):
+        assert pixels(out / f"frame_{k:04d}.exr") == pixels(expected / f"frame_{k:04d}.exr"), k
+
+
+@pytest.fixture
+def running_cluster():
+    """A cluster started as users start one (``ray start --head --block`` on a free port): its address.
+    Its processes share a new session, which is ended afterwards (``ray stop`` would end every
+    cluster on the machine)."""
+    import shutil
+    import signal
+    import subprocess
+
+    ray_cli = shutil.which("ray")
+    if ray_cli is None:
+        pytest.fail("the 'ray' command is missing (pip install \".[ray]\")")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    head = subprocess.Popen([ray_cli, "start", "--head", f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
+                             "--disable-usage-stats", "--block"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert head.poll() is None and time.monotonic() < deadline, "ray start --head did not come up"
+                time.sleep(0.5)
+        yield f"127.0.0.1:{port}"
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+
+
+@pytest.mark.slow
+def test_joining_a_running_cluster_by_address(sequential, running_cluster, tmp_path, capsys):
+    scene, expected = sequential
+    out = tmp_path / "frames"
+    rc, stdout, err = run_cli(capsys, "animate", scene, "-o", out, "--turntable", "3", "--ray", running_cluster,
+                              "--workers", "2", *SMALL)
+    assert rc == 0, err
+    assert "to start 2 Ray workers" in stdout
     for k in range(3):
         assert pixels(out / f"frame_{k:04d}.exr") == pixels(expected / f"frame_{k:04d}.exr"), k
 
