@@ -82,9 +82,10 @@ def running_cluster():
     finally:
         os.killpg(head.pid, signal.SIGTERM)
         try:
-            head.wait(timeout=30)
-        except subprocess.TimeoutExpired:
+            head.wait(timeout=5)
+        except subprocess.TimeoutExpired:  # Ray's own shutdown takes its time; the session goes at once
             os.killpg(head.pid, signal.SIGKILL)
+            head.wait()
 
 
 @pytest.mark.slow

@@ -80,15 +80,15 @@ def test_film_sums_are_mitsubas_image_block(rfilter):
     np.testing.assert_allclose(ours, np.array(block.tensor()), rtol=1e-5, atol=2e-5)
 
 
-@pytest.mark.parametrize("case", ["gaussian", "box", "aovs", "crop"])
+@pytest.mark.parametrize("case", ["gaussian, crop window, AOVs", "box"])
 def test_tiles_equal_the_whole_film_bit_for_bit(case):
+    # (the default film and iso_path: tests/test_ray.py and test_render_command_tiles below)
     film = {"type": "hdrfilm", "width": 29, "height": 23}
     integrator = None
     if case == "box":
         film["rfilter"] = {"type": "box"}
-    elif case == "crop":
+    else:
         film.update(crop_offset_x=4, crop_offset_y=3, crop_width=21, crop_height=17)
-    elif case == "aovs":
         integrator = {"type": "iso_aov", "aovs": "dd:depth,nn:sh_normal,c:cell", "img": {"type": "iso_path"}}
     scene = _scene(integrator, film)
     sensor = scene.sensors()[0]
