@@ -5,9 +5,10 @@ that equal the same pixels of the whole render.
 Mitsuba's C++ ``SamplingIntegrator.render`` splats each sample into the film with atomic
 additions from every thread. With a filter wider than a pixel (the default gaussian) a
 pixel receives samples from several threads, whose order of addition changes from run to
-run, and so do the last bits of a few per cent of the pixels. Here every pixel gathers
-the samples that reach it instead, in a fixed order (:func:`_accumulate`), so a render
-depends only on its scene, seed and sample count.
+run, and so do the last bits of a few per cent of the pixels. Here the samples'
+contributions are added by one thread in a fixed order (:func:`_accumulate`; the
+samples themselves are computed by all threads), so a render depends only on its
+scene, seed and sample count.
 
 A sample's random numbers come from the sensor's sampler as in Mitsuba. For the
 ``independent`` sampler they depend only on the sample's index in the wavefront of the
@@ -171,7 +172,7 @@ def render_block(integrator: mi.SamplingIntegrator, scene: mi.Scene, sensor: mi.
         raise ValueError(f"{type(integrator).__name__}: {len(channels)} sample channels, film expects {channel_count}")
     put_at = pos if r == 0 else sample_pos  # the box filter ignores the offset, as Mitsuba does
 
-    # -- Film: every output pixel gathers what reaches it --
+    # -- Film: the contributions added in a fixed order --
     values = _accumulate(film, put_at, channels, out, r)
     return mi.TensorXf(values, shape=(out.height, out.width, channel_count))
 
