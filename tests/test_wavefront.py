@@ -59,6 +59,29 @@ def test_keyed_sampler_draws_what_the_independent_sampler_draws():
         wf.base_seed(mi.load_dict({"type": "stratified"}))
 
 
+@pytest.mark.parametrize("film", [
+    {"sample_border": True},
+    {"pixel_format": "rgba", "rfilter": {"type": "lanczos"}, "crop_offset_x": 3, "crop_width": 12},
+    {"pixel_format": "luminance"},
+], ids=["sample_border", "lanczos-rgba-crop", "luminance"])
+def test_the_image_is_mitsubas_own_render_up_to_the_order_of_additions(film):
+    # Mitsuba's C++ render of the same integrator, samples and film: the same camera
+    # samples and film semantics, only the order of the film's additions differs.
+    scene = _scene(film={"type": "hdrfilm", "width": 21, "height": 15, **film})
+    ours = type(scene.integrator())
+
+    class MitsubaFilm(ours):
+        render = mi.SamplingIntegrator.render
+
+    props = mi.Properties()
+    props["max_depth"] = 4
+    mine = np.array(mi.render(scene, spp=4, seed=2))
+    theirs = np.array(mi.render(scene, integrator=MitsubaFilm(props), spp=4, seed=2))
+    assert mine.shape == theirs.shape
+    np.testing.assert_allclose(mine, theirs, rtol=1e-5, atol=2e-6)
+    assert not np.array_equal(mine, np.array(mi.render(scene, spp=4, seed=3)))
+
+
 @pytest.mark.parametrize("rfilter", ["gaussian", "box", "tent", "mitchell"])
 def test_film_sums_are_mitsubas_image_block(rfilter):
     # Same samples into Mitsuba's image block and into ours: equal up to the order of additions.
