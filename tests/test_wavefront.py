@@ -99,7 +99,8 @@ def test_film_sums_are_mitsubas_image_block(rfilter):
     if r == 0:  # Mitsuba's box filter puts a sample at its pixel's corner
         pos = mi.Point2f(dr.floor(pos.x), dr.floor(pos.y))
     block.put(pos, channels)
-    ours = np.array(wf._accumulate(film, pos, channels, wf.Window(0, 0, 13, 9), r)).reshape(9, 13, 4)
+    ours = np.array(wf._accumulate(film, pos, channels, wf.Window(0, 0, 13, 9), r, wf.Window(0, 0, 13, 9), 8))
+    ours = ours.reshape(9, 13, 4)
     np.testing.assert_allclose(ours, np.array(block.tensor()), rtol=1e-5, atol=2e-5)
 
 

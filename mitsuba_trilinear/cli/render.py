@@ -91,6 +91,7 @@ def _tiles(args: argparse.Namespace, scene: mi.Scene, scene_path: Path) -> Itera
 
     from ..distributed.cluster import ClusterError, TaskFailed, WorkerPool, cluster
     from ..distributed.tiles import tile_blocks
+    from ..scene.rendering import plan_passes
 
     options = {**vars(args), "scene_file": str(scene_path.resolve())}
     options.pop("run", None)
@@ -101,7 +102,8 @@ def _tiles(args: argparse.Namespace, scene: mi.Scene, scene_path: Path) -> Itera
     try:
         with cluster(ray_address(args), args.workers) as running:
             with WorkerPool(functools.partial(_worker_scene, options), min(running.worker_count, len(windows))) as pool:
-                yield tiled_passes(scene, sensor, windows, tile_blocks(pool, windows, args.retries, retry))
+                _, passes = plan_passes(args.spp or sensor.sampler().sample_count())
+                yield tiled_passes(scene, sensor, windows, tile_blocks(pool, windows, passes, args.retries, retry))
     except (ClusterError, TaskFailed) as exc:
         raise CliError(str(exc)) from None
 

@@ -132,6 +132,11 @@ MIN_PASSES = 16
 _SEED_STRIDE = 0x9E3779B9
 
 
+def pass_seed(seed: int, index: int) -> int:
+    """The seed of pass ``index`` of a render with ``seed`` (:func:`render_passes`)."""
+    return (int(seed) + index * _SEED_STRIDE) % 2**32
+
+
 class SinglePassNote(UserWarning):
     """A render could not be split into passes (its sampler constrains sample counts)."""
 
@@ -233,11 +238,11 @@ def render_passes(
     try:
         report()
         for index in range(passes):
-            pass_seed = (int(seed) + index * _SEED_STRIDE) % 2**32
+            seed_i = pass_seed(seed, index)
             if render_pass is None:
-                image = _render_once(scene, per_pass, pass_seed, chosen)
+                image = _render_once(scene, per_pass, seed_i, chosen)
             else:
-                image = render_pass(index, per_pass, pass_seed)
+                image = render_pass(index, per_pass, seed_i)
                 sampler.set_sample_count(per_pass)
             total_image = image if total_image is None else total_image + image
             dr.eval(total_image)

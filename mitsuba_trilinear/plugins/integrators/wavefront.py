@@ -5,10 +5,9 @@ that equal the same pixels of the whole render.
 Mitsuba's C++ ``SamplingIntegrator.render`` splats each sample into the film with atomic
 additions from every thread. With a filter wider than a pixel (the default gaussian) a
 pixel receives samples from several threads, whose order of addition changes from run to
-run, and so do the last bits of a few per cent of the pixels. Here the samples'
-contributions are added by one thread in a fixed order (:func:`_accumulate`; the
-samples themselves are computed by all threads), so a render depends only on its
-scene, seed and sample count.
+run, and so do the last bits of a few per cent of the pixels. Here the film sums are
+block reductions and gathers in a fixed order (:func:`_accumulate`), so a render
+depends only on its scene, seed and sample count, whatever the threads.
 
 A sample's random numbers come from the sensor's sampler as in Mitsuba. For the
 ``independent`` sampler they depend only on the sample's index in the wavefront of the
@@ -172,8 +171,8 @@ def render_block(integrator: mi.SamplingIntegrator, scene: mi.Scene, sensor: mi.
         raise ValueError(f"{type(integrator).__name__}: {len(channels)} sample channels, film expects {channel_count}")
     put_at = pos if r == 0 else sample_pos  # the box filter ignores the offset, as Mitsuba does
 
-    # -- Film: the contributions added in a fixed order --
-    values = _accumulate(film, put_at, channels, out, r)
+    # -- Film: the sums in a fixed order --
+    values = _accumulate(film, put_at, channels, out, r, Window(lo_x + grid_x0, lo_y + grid_x0, lane_w, lane_h), spp)
     return mi.TensorXf(values, shape=(out.height, out.width, channel_count))
 
 
@@ -181,59 +180,65 @@ def _opaque_point(p) -> mi.Point2f:
     return mi.Point2f(dr.opaque(mi.Float, float(p[0])), dr.opaque(mi.Float, float(p[1])))
 
 
-def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, r: int) -> mi.Float:
-    """Channel-interleaved sums over the output pixels of filter weight x sample channels.
+def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, r: int,
+                lanes: Window, spp: int) -> mi.Float:
+    """Channel-interleaved sums over the ``out`` pixels of filter weight x sample channels.
 
-    Each sample reaches the pixels whose centres lie within the filter's radius, with
-    Mitsuba's image-block weights (the filter at the pixel centre minus the sample
-    position), summed in a fixed order (below).
+    The samples lie in the pixels of ``lanes`` (crop-relative), ``spp`` consecutive
+    lanes per pixel, row by row. Each reaches the pixels within ``r`` of its own whose
+    centres lie within the filter's radius, with Mitsuba's image-block weights (the
+    filter at the pixel centre minus the sample position; weight 1 at its own pixel
+    for the box filter). For every offset ``d`` the weighted samples of each pixel are
+    summed by a block reduction, whose order of additions is fixed whatever the
+    threads, and each output pixel then adds the sums of its neighbours ``q - d`` in
+    one fixed order: so every bit of a pixel depends on its samples only, and a window
+    sums exactly as the whole film does. A zero weight adds nothing (a NaN sample does
+    not reach pixels its filter does not).
     """
+    n_channels, count = len(channels), dr.width(put_at)
     crop_offset = mi.ScalarPoint2f(film.crop_offset())
-    # film position of output pixel (0, 0), and the output size: opaque, as in render_block
-    origin = _opaque_point(crop_offset + mi.ScalarVector2f(out.x, out.y))
-    out_w, out_h = dr.opaque(mi.Int32, out.width), dr.opaque(mi.Int32, out.height)
-    n_channels = len(channels)
-    if r == 0:  # box filter: the sample's own pixel, weight 1
-        reach_x = reach_y = 1
-        lo = mi.Point2i(dr.floor(put_at - origin))
-    else:
+    lane = dr.arange(mi.UInt32, count)
+    pixel = lane // dr.opaque(mi.UInt32, spp)
+    width = dr.opaque(mi.UInt32, lanes.width)
+    # the sample's own pixel centre in film coordinates
+    centre = (mi.Point2f(mi.Float(pixel % width), mi.Float(pixel // width))
+              + _opaque_point(crop_offset + mi.ScalarVector2f(lanes.x + 0.5, lanes.y + 0.5)))
+    if r > 0:
         rfilter, radius = film.rfilter(), film.rfilter().radius()
-        reach_x = reach_y = int(dr.ceil(2.0 * radius))
-        lo = mi.Point2i(dr.ceil(put_at - origin - 0.5 - radius))
-        hi = mi.Point2i(dr.floor(put_at - origin - 0.5 + radius))
-    contributions = []  # (output index, weight, mask) per reached pixel
-    weights_x, weights_y = [], []
-    for i in range(reach_x):
-        qx = lo.x + i
-        wx = 1.0 if r == 0 else rfilter.eval((mi.Float(qx) + origin.x + 0.5) - put_at.x)
-        weights_x.append((qx, wx, (qx >= 0) & (qx < out_w) & (True if r == 0 else qx <= hi.x)))
-    for j in range(reach_y):
-        qy = lo.y + j
-        wy = 1.0 if r == 0 else rfilter.eval((mi.Float(qy) + origin.y + 0.5) - put_at.y)
-        weights_y.append((qy, wy, (qy >= 0) & (qy < out_h) & (True if r == 0 else qy <= hi.y)))
-    for qy, wy, my in weights_y:
-        for qx, wx, mx in weights_x:
-            index = (mi.UInt32(qy) * mi.UInt32(out_w) + mi.UInt32(qx)) * n_channels
-            weight = wx * wy
-            # a zero weight adds nothing (and must not turn a NaN sample into a NaN pixel)
-            contributions.append((index, weight, mx & my & (weight != 0.0)))
+        weights_x, weights_y = [], []
+        for i in range(-r, r + 1):
+            for weights, rel in ((weights_x, centre.x + float(i) - put_at.x), (weights_y, centre.y + float(i) - put_at.y)):
+                weights.append(dr.select(dr.abs(rel) <= radius, rfilter.eval(rel), 0.0))
+    dr.eval(channels)
 
-    # One thread adds the contributions, one kernel per reached-pixel slot, each in lane
-    # order (row-major source pixels, then their samples): the order of additions, and
-    # so every bit of the sums, is fixed, and a window adds what reaches its pixels in
-    # the same order as the whole film does, whatever the SIMD width.
-    dr.eval(put_at, channels, contributions)
-    threads = dr.thread_count()
-    total = dr.zeros(mi.Float, out.width * out.height * n_channels)
-    try:
-        dr.set_thread_count(1)
-        for index, weight, mask in contributions:
+    pixels = lanes.width * lanes.height
+    sums = []  # per offset (row by row): channel-major sums over each sampled pixel's samples
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            weighted = dr.zeros(mi.Float, n_channels * count)
+            weight = mi.Float(1.0) if r == 0 else weights_x[dx + r] * weights_y[dy + r]
             for k, value in enumerate(channels):
-                dr.scatter_reduce(dr.ReduceOp.Add, total, weight * value, index + k, mask, mode=dr.ReduceMode.Direct)
-            dr.eval(total)
-    finally:
-        dr.set_thread_count(threads)
-    return total
+                dr.scatter(weighted, dr.select(weight != 0.0, weight * value, 0.0), lane + k * count)
+            sums.append(dr.block_reduce(dr.ReduceOp.Add, weighted, spp, mode="evaluated"))
+
+    q = dr.arange(mi.UInt32, out.width * out.height)
+    qx = mi.Int32(q % dr.opaque(mi.UInt32, out.width)) + dr.opaque(mi.Int32, out.x - lanes.x)
+    qy = mi.Int32(q // dr.opaque(mi.UInt32, out.width)) + dr.opaque(mi.Int32, out.y - lanes.y)
+    lw, lh = dr.opaque(mi.Int32, lanes.width), dr.opaque(mi.Int32, lanes.height)
+    totals = [mi.Float(0.0) for _ in range(n_channels)]
+    index = 0
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            sx, sy = qx - dx, qy - dy  # the source pixel, in the lanes' grid
+            inside = (sx >= 0) & (sx < lw) & (sy >= 0) & (sy < lh)
+            source = mi.UInt32(sy) * mi.UInt32(lw) + mi.UInt32(sx)
+            for k in range(n_channels):
+                totals[k] += dr.gather(mi.Float, sums[index], source + k * pixels, inside)
+            index += 1
+    interleaved = dr.zeros(mi.Float, out.width * out.height * n_channels)
+    for k, total in enumerate(totals):
+        dr.scatter(interleaved, total, q * n_channels + k)
+    return interleaved
 
 
 def develop_block(sensor: mi.Sensor, integrator: mi.SamplingIntegrator, block: mi.TensorXf) -> mi.TensorXf:
