@@ -212,14 +212,14 @@ def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, 
     dr.eval(channels)
 
     # sizes as opaque values, so that another window or film reuses the compiled kernels
-    lanes_o, pixels = dr.opaque(mi.UInt32, count), dr.opaque(mi.UInt32, lanes.width * lanes.height)
+    channel_stride, pixels = dr.opaque(mi.UInt32, count), dr.opaque(mi.UInt32, lanes.width * lanes.height)
     sums = []  # per offset (row by row): channel-major sums over each sampled pixel's samples
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
             weighted = dr.zeros(mi.Float, n_channels * count)
             weight = mi.Float(1.0) if r == 0 else weights_x[dx + r] * weights_y[dy + r]
             for k, value in enumerate(channels):
-                dr.scatter(weighted, dr.select(weight != 0.0, weight * value, 0.0), lane + k * lanes_o)
+                dr.scatter(weighted, dr.select(weight != 0.0, weight * value, 0.0), lane + k * channel_stride)
             sums.append(dr.block_reduce(dr.ReduceOp.Add, weighted, spp, mode="evaluated"))
 
     q = dr.arange(mi.UInt32, out.width * out.height)
