@@ -12,7 +12,7 @@ from mitsuba.ad.integrators.common import RBIntegrator, solid_angle_to_area_jaco
 
 from . import common
 from ..base import iso_shapes
-
+from ...frozen import collector_paused
 
 
 def path_replay(cls):
@@ -23,6 +23,10 @@ def path_replay(cls):
     for name, value in vars(IsoPathReplay).items():
         if not name.startswith("__"):
             setattr(cls, name, value)
+    # as in wavefront.render: no scene freed while a kernel records (drjit 1.5 would
+    # define a shape method's callable twice when the shape count changes mid-kernel)
+    for name in ("render", "render_forward", "render_backward"):
+        setattr(cls, name, collector_paused()(getattr(cls, name)))
     return cls
 
 

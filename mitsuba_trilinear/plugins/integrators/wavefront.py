@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
+from ...frozen import collector_paused
+
 
 @dataclass(frozen=True)
 class Window:
@@ -263,7 +265,11 @@ def render(integrator: mi.SamplingIntegrator, scene: mi.Scene, sensor=0, seed=0,
     if isinstance(sensor, int):
         sensor = scene.sensors()[sensor]
     if block is None:
-        block = render_block(integrator, scene, sensor, seed, spp)
+        # Paused collector: a garbage scene freed while the kernel records changes the
+        # number of registered shapes between two calls of one shape method, and drjit
+        # 1.5 then defines the same callable twice in the kernel (LLVM aborts).
+        with collector_paused():
+            block = render_block(integrator, scene, sensor, seed, spp)
     if not develop:
         film = sensor.film()
         film.prepare(integrator.aov_names())
