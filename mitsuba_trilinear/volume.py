@@ -19,11 +19,18 @@ import numpy as np
 from .checks import as_triple
 
 
-def validate_values(values, source: str = "values") -> np.ndarray:
-    """Return ``values`` as a C-contiguous ``[z, y, x]`` float array, or raise.
+#: Sample types kept as they are (on the host and on the device, converted in the kernel):
+#: every value of them is exact in float32.
+NATIVE_DTYPES = tuple(np.dtype(t) for t in ("uint8", "int8", "uint16", "int16", "float16", "float32"))
 
-    float64 and 32/64-bit integer input stays float64, everything else becomes
-    float32.
+
+def validate_values(values, source: str = "values") -> np.ndarray:
+    """Return ``values`` as a C-contiguous ``[z, y, x]`` array in native byte order, or raise.
+
+    uint8, int8, uint16, int16, float16 and float32 keep their type (a
+    memory-mapped array stays mapped, nothing is copied); bool becomes uint8;
+    float64 and 32/64-bit integers become float64, which the kernel centres
+    before rounding to float32.
 
     ``source`` names the parameter or file in error messages.
     """
@@ -45,10 +52,14 @@ def validate_values(values, source: str = "values") -> np.ndarray:
         raise ValueError(
             f"{source}: every axis needs at least 2 samples to form a cell, got shape {arr.shape} [z, y, x]"
         )
-    # float64 and wide integers keep float64, so that data with a large offset
-    # (values ~1e6 varying by 1e-2) survives until the kernel centres it.
-    wide = arr.dtype == np.float64 or (np.issubdtype(arr.dtype, np.integer) and arr.dtype.itemsize >= 4)
-    return np.ascontiguousarray(arr, dtype=np.float64 if wide else np.float32)
+    native = arr.dtype.newbyteorder("=")
+    if arr.dtype == np.bool_:
+        native = np.dtype(np.uint8)
+    elif native not in NATIVE_DTYPES:
+        # float64 and wide integers keep float64, so that data with a large offset
+        # (values ~1e6 varying by 1e-2) survives until the kernel centres it.
+        native = np.dtype(np.float64)
+    return np.ascontiguousarray(arr, dtype=native)  # no copy when it already is (a memory map stays one)
 
 
 def _orientation(value) -> tuple[tuple[float, ...], ...]:
@@ -102,8 +113,9 @@ class Volume:
     Parameters
     ----------
     values : array_like, shape (nz, ny, nx)
-        Samples, indexed ``[z, y, x]``; at least 2 per axis. Stored as float64
-        when given as float64 or 32/64-bit integers, else as float32.
+        Samples, indexed ``[z, y, x]``; at least 2 per axis. uint8, int8,
+        uint16, int16, float16 and float32 keep their type (and a memory map
+        stays one); bool becomes uint8; float64 and 32/64-bit integers float64.
     spacing : float or (sx, sy, sz)
         Distance between neighbouring samples along x, y, z (world units).
     offset : (ox, oy, oz)

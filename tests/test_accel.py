@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
-from mitsuba_trilinear.grid import accel, layout
+from mitsuba_trilinear.grid import accel
 
 
 def _random_volume(rng, shape=(7, 9, 11), nan_fraction=0.02):
@@ -94,7 +94,7 @@ def test_brick_ranges_match_brute_force(rng, size):
     v = _random_volume(rng)
     v[:3, :3, :3] = np.nan  # a brick with no finite sample at size 1 and 2
     nz, ny, nx = v.shape
-    lo, hi = accel.brick_ranges(mi.Float(layout.blocked(v)), (nx, ny, nz), size)
+    lo, hi = accel.brick_ranges(v, size)
     b_lo, b_hi = _brute_brick_ranges(v, size)
     np.testing.assert_array_equal(lo, b_lo)
     np.testing.assert_array_equal(hi, b_hi)
@@ -117,13 +117,14 @@ def test_brick_clearance_is_chebyshev_distance(rng):
 def test_cell_bits_are_the_corner_test(rng, size):
     v = _random_volume(rng, shape=(9, 12, 14))
     for iso in (0.5, 0.97, float(v[3, 4, 5])):  # the last: a sample value exactly
-        surf = mt.Isosurface(v, iso, macrocell=size)
-        expected = _brute_cell_brackets(surf.volume.values - np.float32(surf._centre),
+        surf = mt.Isosurface(mt.Volume(v), iso, macrocell=size, iso_range="iso")
+        expected = _brute_cell_brackets(surf._shared.kernel_value(surf.volume.values),
                                         np.float32(surf._kernel_iso(iso)))
         assert expected.any()
         np.testing.assert_array_equal(_decode_cell_bits(surf), expected)
-        # every bracketing cell lies in an occupied brick, and nothing else is stored
-        assert surf.occupied_bricks * accel.words_per_brick(size) == len(np.array(surf.grid.bits))
+        # every bracketing cell lies in an occupied brick, and only those bricks are stored
+        assert surf.occupied_bricks == surf.stored_bricks
+        assert surf.stored_bricks * accel.words_per_brick(size) == len(np.array(surf.grid.bits))
         nbx, nby, nbz = surf.grid.brick_res
         bz, by, bx = np.meshgrid(np.arange(nbz), np.arange(nby), np.arange(nbx), indexing="ij")
         words = _word_of_brick(surf, bz, by, bx)
@@ -158,33 +159,42 @@ def test_set_iso_rebuilds_what_a_fresh_build_has(rng):
 
 
 def test_memory_is_a_few_bits_per_cell():
-    vol = mt.data.blobs("cube", 64)  # a multiple of the layout's block: no padding
+    vol = mt.data.blobs("cube", 64)
     surf = mt.Isosurface(vol, 0.25)
     cells = 63**3
-    # brick ranges (1 bit per cell at 4^3), brick words (0.5), cell bits of occupied bricks
-    assert surf.memory_bytes * 8 / cells < 2.5
-    surf.set_iso(5.0)  # nothing occupied: no cell bits at all
-    assert surf.occupied_bricks == 0 and surf.memory_bytes * 8 / cells < 1.6
-    # other sizes pad each axis up to a multiple of 4 samples, and say so
-    odd = mt.Isosurface(mt.data.blobs("cube", 65), 0.25)
-    assert odd.memory_bytes - mt.Isosurface(vol, 0.25).memory_bytes > 4 * (68**3 - 65**3) - 20000
+    # brick ranges (1 bit per cell at 4^3), brick words (0.5), cell bits of the stored bricks (1)
+    assert surf.memory_bytes * 8 / cells < 2.7
+    # every brick's record: (4 + 1)^3 samples padded to 128, float32
+    assert surf.stored_bricks == 16**3 and surf.sample_bytes == 4 * 128 * 16**3
+    surf.set_iso(5.0)  # nothing occupied: no cell bit is set (the stored bricks keep theirs)
+    assert surf.occupied_bricks == 0
 
 
-@pytest.mark.parametrize("shape", [(4, 4, 4), (5, 9, 6), (13, 7, 17), (2, 3, 5)])
-def test_blocked_layout_corners_are_the_cell_corners(rng, shape):
-    import drjit as dr
-    import mitsuba as mi
+@pytest.mark.parametrize("dtype", ["float32", "float64", "float16", "uint8", "int8", "uint16", "int16"])
+@pytest.mark.parametrize("shape, size", [((5, 9, 6), 4), ((13, 7, 17), 3), ((2, 3, 5), 2), ((9, 9, 9), 1)])
+def test_stored_corners_are_the_cell_corners(rng, shape, size, dtype):
+    """Every cell's 8 corners, read from its brick's record as the kernel reads them,
+    are the samples, for every stored type (centred float32 for float data)."""
+    from mitsuba_trilinear.grid import kernel
 
-    values = rng.random(shape).astype(np.float32)
-    flat = mi.Float(layout.blocked(values))
-    assert dr.width(flat) == np.prod(layout.padded_shape(shape)) == np.prod(shape) + layout.padding_samples(shape)
+    info = np.iinfo(dtype) if np.issubdtype(np.dtype(dtype), np.integer) else None
+    raw = rng.random(shape)
+    values = (info.min + raw * (int(info.max) - int(info.min))).astype(dtype) if info else raw.astype(dtype)
+    surf = mt.Isosurface(values, float(np.median(values)), macrocell=size, iso_range="all")
+    grid = surf.grid
     nz, ny, nx = shape
     k, j, i = np.meshgrid(np.arange(nz - 1), np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
     cell = mi.Vector3i(*(mi.Int32(a.ravel().astype(np.int32)) for a in (i, j, k)))
-    for corner, index in enumerate(layout.corner_indices((nx, ny, nz), cell)):
+    b = np.stack([a.ravel() // size for a in (k, j, i)])
+    nbx, nby, _ = grid.brick_res
+    slot = mi.UInt32(surf._pool.slot_of[(b[0] * nby + b[1]) * nbx + b[2]].astype(np.uint32))
+    corners = kernel._corners_in(grid, slot, cell, True)
+    iso = np.array(grid.iso)[0]
+    for corner, got in enumerate(corners):
         dx, dy, dz = corner & 1, (corner >> 1) & 1, corner >> 2
-        expected = values[k + dz, j + dy, i + dx].ravel()
-        np.testing.assert_array_equal(np.array(dr.gather(mi.Float, flat, index)), expected)
+        expected = surf._shared.kernel_value(values[k + dz, j + dy, i + dx].ravel()) - iso  # float32
+        np.testing.assert_array_equal(np.array(got), expected)
+    assert grid.dtype == ("float32" if dtype == "float64" else dtype)
 
 
 def test_too_many_occupied_bricks_is_a_clear_error(monkeypatch):

@@ -163,7 +163,9 @@ def test_shapes_of_one_file_share_one_copy(tmp_path, rng):
     scene = mt.load_string(xml)
     outer, inner, other = sorted(mt.iso_shapes(scene), key=lambda s: ["outer", "inner", "other"].index(s.shape_id))
     assert outer.isosurface.volume is inner.isosurface.volume is other.isosurface.volume
-    assert outer.isosurface.grid.values.index == inner.isosurface.grid.values.index == other.isosurface.grid.values.index
+    # one device copy per brick size (the stored records are bricks with their aprons)
+    assert outer.isosurface.grid.values.index == inner.isosurface.grid.values.index
+    assert other.isosurface._shared is outer.isosurface._shared and other.isosurface.grid.brick == 2
     assert not outer.isosurface.volume.values.flags.writeable
     o, d = _rays(rng, 500, np.full(3, 0.5), 1.5)
     for shape, iso, options in ((outer, 0.2, {}), (inner, 0.6, {"normals": "smooth"}), (other, 0.6, {"macrocell": 2})):

@@ -23,7 +23,7 @@ def _vol_bytes(nx, ny, nz, channels=1, version=3, encoding=1, magic=b"VOL", data
 def test_volume_placement_and_conversion():
     values = np.arange(24, dtype=np.int16).reshape(2, 3, 4)
     vol = mt.Volume(values, spacing=(0.5, 1.0, 2.0), offset=(1, 2, 3))
-    assert vol.values.dtype == np.float32 and vol.values.flags.c_contiguous
+    assert vol.values.dtype == np.int16 and vol.values.flags.c_contiguous  # exact in float32: kept
     assert vol.shape == (2, 3, 4) and vol.resolution == (4, 3, 2)
     assert vol.extent == (1.5, 2.0, 2.0)
     assert mt.Volume(values, spacing=2).spacing == (2.0, 2.0, 2.0)
@@ -88,7 +88,7 @@ def test_bad_options():
         with pytest.raises(ValueError, match="macrocell: expected an integer >= 1"):
             mt.Isosurface(values, 0, macrocell=bad)
     surf = mt.Isosurface(values, 0, method="march", step=0.25)
-    assert surf.options == {"step": 0.25, "refine": 10, "normals": "analytic", "macrocell": 4}
+    assert surf.options == {"step": 0.25, "refine": 10, "normals": "analytic", "macrocell": 4, "iso_range": None}
 
 
 def test_bad_rays():

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..bench import gradient, perf, tet
+from ..bench import gradient, perf, scale, tet
 from ..bench import run as bench_run
 from ..bench.common import BenchError
 from ..plugins import register
@@ -45,6 +45,9 @@ def add_parser(sub) -> None:
     bench.add_argument("--quick", action="store_true", help="a smaller suite (a few minutes)")
     bench.add_argument("--perf", action="store_true",
                        help="speed only: ours vs sdfgrid vs a marching-cubes mesh, iso changes, a render (perf.json, perf.md)")
+    bench.add_argument("--scale", action="store_true",
+                       help="--perf: large synthetic uint16 scans (512^3, 1024^3; --quick 128^3, 256^3) from raw "
+                            "files: set-up, peak and steady memory, bytes per voxel, hits (scale.json, scale.md)")
     bench.add_argument("--tet", action="store_true",
                        help="tetrahedral meshes: our walk vs a marching-tetrahedra mesh through Embree (tet.json, tet.md)")
     bench.add_argument("--gradient", action="store_true",
@@ -88,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         return _perf(args, out)
     if args.tet:
         return _tet(args, out)
-    _refuse(args, ("sizes", "no_render", "no_ct"), "only with --perf (--sizes also with --gradient)")
+    _refuse(args, ("sizes", "no_render", "no_ct", "scale"), "only with --perf (--sizes also with --gradient)")
     baselines = args.baselines
     if baselines is not None and [b.lower() for b in baselines] == ["none"]:
         baselines = []
@@ -110,6 +113,15 @@ def run(args: argparse.Namespace) -> int:
 
 def _perf(args: argparse.Namespace, out: Path) -> int:
     _refuse(args, ("volumes", "methods", "baselines", "families", "rays", "camera_rays"), "not used with --perf")
+    if args.scale:
+        _refuse(args, ("no_render", "no_ct"), "not used with --scale")
+        try:
+            results = scale.run_scale(out, quick=args.quick, sizes=args.sizes, rounds=args.rounds)
+        except BenchError as exc:
+            raise CliError(str(exc)) from None
+        print(scale.scale_markdown(results))
+        print(f"wrote scale.json and scale.md into {out} ({results['settings']['elapsed_s']:.0f} s)")
+        return 0
     try:
         results = perf.run_perf(out, quick=args.quick, sizes=args.sizes, rounds=args.rounds, ct=not args.no_ct,
                                 render=not args.no_render, seed=args.seed)
@@ -123,7 +135,8 @@ def _perf(args: argparse.Namespace, out: Path) -> int:
 
 
 def _tet(args: argparse.Namespace, out: Path) -> int:
-    _refuse(args, ("volumes", "methods", "baselines", "families", "rays", "camera_rays", "sizes"), "not used with --tet")
+    _refuse(args, ("volumes", "methods", "baselines", "families", "rays", "camera_rays", "sizes", "scale"),
+            "not used with --tet")
     results = tet.run_tet(out, quick=args.quick, rounds=args.rounds, seed=args.seed)
     print(tet.tet_markdown(results))
     print(f"wrote tet.json and tet.md into {out} ({results['settings']['elapsed_s']:.0f} s)")
@@ -131,8 +144,8 @@ def _tet(args: argparse.Namespace, out: Path) -> int:
 
 
 def _gradient(args: argparse.Namespace, out: Path) -> int:
-    _refuse(args, ("volumes", "methods", "baselines", "families", "rays", "camera_rays", "no_render", "no_ct"),
-            "not used with --gradient")
+    _refuse(args, ("volumes", "methods", "baselines", "families", "rays", "camera_rays", "no_render", "no_ct",
+                   "scale"), "not used with --gradient")
     try:
         results = gradient.run_gradient(out, quick=args.quick, sizes=args.sizes, rounds=args.rounds,
                                         integrator=args.integrator or "iso_prb")

@@ -6,7 +6,8 @@ corners); the same holds for a brick (macrocell) of ``size^3`` cells and the
 samples it covers. So the structure has two parts:
 
 * once per volume, :func:`brick_ranges`: the value range of every brick
-  (8 bytes per brick, 1 bit per cell at the default brick of 4^3 cells);
+  (8 bytes per brick, 1 bit per cell at the default brick of 4^3 cells), which
+  also decides which bricks' samples are stored (:mod:`.layout`);
 * per iso value, :func:`brick_table` and :func:`occupied_cell_bits`: one
   32-bit word per brick (empty bricks hold their clearance, occupied ones an
   index into the cell bits and which of their 8 half-size sub-bricks hold an
@@ -26,6 +27,8 @@ import numpy as np
 
 from . import layout
 
+#: Default brick (macrocell) side in cells.
+DEFAULT_BRICK = 4
 #: Largest clearance stored per empty brick (in bricks; it fits the word's low byte).
 MAX_CLEARANCE = 255
 #: An occupied brick's word: this flag, its slot in bits 8..30, its sub-brick mask in bits 0..7.
@@ -38,39 +41,49 @@ def brick_shape(res: tuple[int, int, int], size: int) -> tuple[int, int, int]:
     return tuple(-(-(n - 1) // size) for n in res)
 
 
-@dr.syntax
-def brick_ranges(values: mi.Float, res: tuple[int, int, int], size: int) -> tuple[np.ndarray, np.ndarray]:
+def _windows(a: np.ndarray, axis: int, size: int, count: int, ufunc) -> np.ndarray:
+    """``ufunc.reduce`` over windows ``[b*size, b*size + size]`` (``size + 1`` samples) of
+    ``axis``, ``b < count``; the axis is padded with its last sample to ``count*size + 1``."""
+    need = count * size + 1 - a.shape[axis]
+    if need > 0:
+        pad = [(0, 0)] * a.ndim
+        pad[axis] = (0, need)
+        a = np.pad(a, pad, mode="edge")  # repeats a sample of the last window: no new values
+    head = np.take(a, np.arange(count * size), axis=axis)
+    shape = list(head.shape)
+    shape[axis:axis + 1] = [count, size]
+    blocks = ufunc.reduce(head.reshape(shape), axis=axis + 1)
+    tails = np.take(a, np.arange(1, count + 1) * size, axis=axis)  # each window's last sample
+    return ufunc(blocks, tails)
+
+
+def brick_ranges(values: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
     """Per-brick ``(min, max)`` of the samples it covers, shape ``brick_shape`` as ``[z, y, x]``.
 
     Brick ``b`` holds cells ``b*size .. b*size + size - 1`` on each axis and so
     the samples ``b*size .. (b+1)*size`` (the last one shared with the next
-    brick). Computed on the device from the kernel's samples (``values``, in
-    the blocked layout of :mod:`mitsuba_trilinear.grid.layout`). Non-finite
-    samples are ignored: cells touching them are excluded per cell instead. A
-    brick with no finite sample gets NaN bounds and stays empty.
+    brick). Computed on the host a slab of bricks at a time
+    (:func:`mitsuba_trilinear.io.mapped.slabs`: a memory-mapped scan is never
+    read whole), in the samples' own type. Non-finite samples are ignored:
+    cells touching them are excluded per cell instead. A brick with no finite
+    sample gets NaN bounds (in float64 for integer data, which has none).
     """
-    nx, ny, nz = res
-    nbx, nby, nbz = brick_shape(res, size)
-    brick = dr.arange(mi.UInt32, nbx * nby * nbz)
-    bx, by, bz = brick % nbx, (brick // nbx) % nby, brick // (nbx * nby)
-    lo = dr.full(mi.Float, dr.inf, nbx * nby * nbz)
-    hi = dr.full(mi.Float, -dr.inf, nbx * nby * nbz)
-    side = size + 1
-    k = mi.UInt32(0)
-    while k < side**3:  # the same sample offset for every brick at once
-        x = bx * size + k % side
-        y = by * size + (k // side) % side
-        z = bz * size + k // (side * side)
-        inside = (x < nx) & (y < ny) & (z < nz)
-        v = dr.gather(mi.Float, values, layout.sample_index(res, x, y, z), inside)
-        use = inside & dr.isfinite(v)
-        lo = dr.select(use & (v < lo), v, lo)
-        hi = dr.select(use & (v > hi), v, hi)
-        k += 1
-    none = lo > hi  # no finite sample
-    shape = (nbz, nby, nbx)
-    return (np.array(dr.select(none, dr.nan, lo)).reshape(shape),
-            np.array(dr.select(none, dr.nan, hi)).reshape(shape))
+    from ..io.mapped import slabs
+
+    nz, ny, nx = values.shape
+    nbx, nby, nbz = brick_shape((nx, ny, nz), size)
+    floating = np.issubdtype(values.dtype, np.floating)
+    out = np.float64 if not floating else values.dtype
+    lo = np.empty((nbz, nby, nbx), out)
+    hi = np.empty((nbz, nby, nbx), out)
+    for z0, slab in slabs(values, size + 1, size):
+        if floating:
+            slab = np.where(np.isfinite(slab), slab, np.nan)  # fmin/fmax skip NaN
+        for result, ufunc in ((lo, np.fmin), (hi, np.fmax)):
+            plane = ufunc.reduce(slab, axis=0)
+            rows = _windows(plane, 0, size, nby, ufunc)
+            result[z0 // size] = _windows(rows, 1, size, nbx, ufunc)
+    return lo, hi
 
 
 def brick_occupancy(brick_min: np.ndarray, brick_max: np.ndarray, iso: float) -> np.ndarray:
@@ -121,7 +134,7 @@ def crop(occupied: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, in
     return tuple(lo), tuple(h - l for l, h in zip(lo, hi))
 
 
-def brick_table(occupied: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, tuple, tuple]:
+def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple, tuple]:
     """One uint32 word per brick of the crop region (flat ``[z, y, x]`` order within
     it), the occupied bricks' flat indices in the whole brick grid, and the crop
     region itself (``lo``, ``shape`` of :func:`crop`).
@@ -129,24 +142,28 @@ def brick_table(occupied: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray
     Only the crop region gets words: rays are clipped to it, and everything
     outside is empty.
 
-    An occupied brick's word is ``OCCUPIED | slot << 8 | mask``: its cell bits
-    start at word ``slot * words_per_brick`` of :func:`occupied_cell_bits`,
-    which also fills ``mask`` (bit ``sx | sy << 1 | sz << 2`` for the
-    sub-brick of side ``size / 2`` at ``(sx, sy, sz)`` that holds an occupied
-    cell; for odd sizes there are no sub-bricks and the mask is all ones). An
-    empty brick's word is its clearance (1..255, see :func:`brick_clearance`).
+    An occupied brick's word is ``OCCUPIED | slot << 8 | mask``: ``slot`` is its
+    record among the stored bricks (``slot_of``, per brick of the grid; see
+    :mod:`.layout`), which also numbers its cell bits (word ``slot *
+    words_per_brick`` of :func:`occupied_cell_bits`, which fills ``mask``: bit
+    ``sx | sy << 1 | sz << 2`` for the sub-brick of side ``size / 2`` at ``(sx,
+    sy, sz)`` that holds an occupied cell; for odd sizes there are no
+    sub-bricks and the mask is all ones). An empty brick's word is its
+    clearance (1..255, see :func:`brick_clearance`).
     """
     flat = np.flatnonzero(occupied.ravel())
-    if flat.size >= MAX_OCCUPIED_BRICKS:
-        raise ValueError(
-            f"macrocell: {flat.size} occupied bricks exceed the limit of {MAX_OCCUPIED_BRICKS}; "
-            "use larger macrocells"
-        )
+    slots = slot_of[flat]
+    for what, count in (("occupied", flat.size), ("stored", int(slot_of.max()) + 1)):
+        if count >= MAX_OCCUPIED_BRICKS:
+            raise ValueError(f"macrocell: {count} {what} bricks exceed the limit of {MAX_OCCUPIED_BRICKS}; "
+                             "use larger macrocells" + (" or a narrower iso_range" if what == "stored" else ""))
+    if np.any(slots < 0):
+        raise AssertionError("an occupied brick is not stored")  # the pool covers every iso value asked for
     lo, shape = crop(occupied)
     (z0, y0, x0), (cz, cy, cx) = lo, shape
     region = occupied[z0:z0 + cz, y0:y0 + cy, x0:x0 + cx]
     words = brick_clearance(region).astype(np.uint32).ravel()
-    words[np.flatnonzero(region.ravel())] = (OCCUPIED | (np.arange(flat.size, dtype=np.uint32) << 8)
+    words[np.flatnonzero(region.ravel())] = (OCCUPIED | (slots.astype(np.uint32) << 8)
                                             | (0 if size % 2 == 0 else 0xFF))
     if words.size == 0:
         words = np.ones(1, np.uint32)  # nothing occupied: one empty word (drjit cannot gather from nothing)
@@ -158,32 +175,34 @@ def words_per_brick(size: int) -> int:
     return -(-(size**3) // 32)
 
 
-def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
-                       occupied_flat: np.ndarray, iso, bricks: mi.UInt32,
+def occupied_cell_bits(pool, dtype, res: tuple[int, int, int], size: int, occupied_flat: np.ndarray,
+                       slots: np.ndarray, stored: int, iso, bricks: mi.UInt32,
                        crop_lo: tuple[int, int, int], crop_shape: tuple[int, int, int]) -> mi.UInt32:
     """One bit per cell of the occupied bricks, computed on the device; sets the
     sub-brick masks of ``bricks`` (the words of :func:`brick_table`, over the crop
     region ``crop_lo``, ``crop_shape``, ``[z, y, x]``) on the way.
 
-    Cell ``(lx, ly, lz)`` of the brick in slot ``s`` is bit ``l & 31`` of word
-    ``s * words_per_brick(size) + (l >> 5)``, ``l = (lz*size + ly)*size + lx``.
-    A cell's bit is set when its 8 corners are finite and bracket ``iso``.
-    ``values`` are the kernel's samples (blocked, :mod:`mitsuba_trilinear.grid.layout`), ``iso`` the
-    kernel's iso value (a drjit array, so the kernel is reused for new values).
+    Cell ``(lx, ly, lz)`` of the brick stored in record ``s`` is bit ``l & 31`` of
+    word ``s * words_per_brick(size) + (l >> 5)``, ``l = (lz*size + ly)*size + lx``;
+    there are ``stored`` records, ``slots`` those of ``occupied_flat``. A cell's bit
+    is set when its 8 corners are finite and bracket ``iso``. ``pool``, ``dtype``:
+    the stored samples (:mod:`.layout`); ``iso`` the kernel's iso value (a drjit
+    array, so the kernel is reused for new values).
     """
     nx, ny, nz = res
     nbx, nby, _ = brick_shape(res, size)
     per = size**3
     wpb = words_per_brick(size)
     n_occ = int(occupied_flat.size)
-    bits = dr.zeros(mi.UInt32, max(n_occ * wpb, 1))
+    bits = dr.zeros(mi.UInt32, max(stored * wpb, 1))
     if n_occ == 0:
         return bits
     dr.make_opaque(bits)  # a buffer of its own first: a literal's size would end up in the kernel
     lane = dr.arange(mi.UInt32, n_occ * per)
-    slot = lane // per
-    local = lane - slot * per
-    brick = dr.gather(mi.UInt32, mi.UInt32(occupied_flat), slot)
+    index = lane // per
+    local = lane - index * per
+    brick = dr.gather(mi.UInt32, mi.UInt32(occupied_flat), index)
+    slot = dr.gather(mi.UInt32, mi.UInt32(slots.astype(np.uint32)), index)
     bx = brick % nbx
     by = (brick // nbx) % nby
     bz = brick // (nbx * nby)
@@ -193,8 +212,8 @@ def occupied_cell_bits(values: mi.Float, res: tuple[int, int, int], size: int,
     cx, cy, cz = bx * size + lx, by * size + ly, bz * size + lz
     valid = (cx < nx - 1) & (cy < ny - 1) & (cz < nz - 1)
     below, above, finite = mi.Bool(False), mi.Bool(False), mi.Bool(True)
-    for index in layout.corner_indices(res, mi.Vector3i(mi.Int32(cx), mi.Int32(cy), mi.Int32(cz))):
-        c = dr.gather(mi.Float, values, index, valid)
+    for corner in layout.corner_indices(size, slot, mi.Vector3i(mi.Int32(lx), mi.Int32(ly), mi.Int32(lz))):
+        c = layout.sample(pool, dtype, corner, valid)
         below |= c <= iso
         above |= c >= iso
         finite &= dr.isfinite(c)

@@ -17,12 +17,13 @@ from . import accel, kernel, layout, solvers
 from .. import clipping
 from ..checks import as_int
 from ..hits import Hits, validated_normals, validated_rays
+from . import samples as _samples
 from .samples import shared_samples
 from ..volume import Volume, as_volume, validate_iso, warn_if_empty
 from ..frozen import frozen_kernel
 
 #: Macrocell (brick) side in cells for empty-space skipping.
-DEFAULT_MACROCELL = 4
+DEFAULT_MACROCELL = accel.DEFAULT_BRICK
 
 #: Intersection methods selectable with ``method=`` and their default options.
 METHODS = {name: dict(defaults) for name, (_, defaults) in solvers.METHODS.items()}
@@ -58,6 +59,14 @@ class Isosurface:
         Side of the bricks of cells (default 4). Each brick's value range is
         kept; for an iso value, a ray crosses a cube of empty bricks in one
         step and tests cells only inside bricks that bracket the iso value.
+    iso_range : (lo, hi), "iso" or "all", optional
+        Which bricks' samples are stored on the device: those whose value
+        range meets the iso value or ``[lo, hi]`` (later ``set_iso`` calls
+        within it read nothing again), only those the iso value needs
+        (``"iso"``), or every brick with a finite sample (``"all"``). Default: ``"all"`` for volumes of at most 2^24 samples,
+        else only the bricks the iso value needs; an iso value outside what
+        is stored reads the samples again (from the host array or memory
+        map), which takes about as long as building the isosurface.
 
     The drjit-level methods work in kernel space: grid coordinates, sample
     ``[k, j, i]`` at ``(i, j, k)``.
@@ -79,19 +88,24 @@ class Isosurface:
         self.volume = as_volume(values, spacing, offset)
         normals = validated_normals(options.pop("normals", "analytic"))
         brick = as_int(options.pop("macrocell", DEFAULT_MACROCELL), "macrocell", minimum=1)
+        iso_range = _iso_range(options.pop("iso_range", None))
         self.method = method
         self.normals = normals
         self.solver = solvers.make_solver(method, **options)
-        self.options = {**self.solver.options, "normals": normals, "macrocell": brick}
+        self.options = {**self.solver.options, "normals": normals, "macrocell": brick, "iso_range": iso_range}
         self._iso = validate_iso(iso)
         shared = self._shared = shared_samples(self.volume)
-        self._centre = shared.centre
         self._finite_range = shared.finite_range
+        if iso_range is None:
+            iso_range = _samples.ALL if self.volume.values.size <= _samples.ALL_BRICKS_SAMPLES else "iso"
+        self._iso_range = iso_range
         gradients = shared.gradients() if normals == "smooth" else None
-        self.grid = kernel.GridData(res=self.volume.resolution, values=shared.device_values,
+        self.grid = kernel.GridData(res=self.volume.resolution, values=mi.Float(0.0),
                                     iso=dr.opaque(mi.Float, self._kernel_iso(self._iso), 1), brick=brick,
-                                    bricks=mi.UInt32(0), bits=mi.UInt32(0), gradients=gradients)
-        self._brick_min, self._brick_max = shared.brick_ranges(brick)
+                                    bricks=mi.UInt32(0), bits=mi.UInt32(0), gradients=gradients,
+                                    dtype=str(shared.dtype))
+        self._brick_min, self._brick_max = shared.kernel_ranges(brick)
+        self._pool = None
         self.clip = clipping.ClipData()
         self._warn_if_empty()
         self._update_acceleration()
@@ -112,21 +126,49 @@ class Isosurface:
         warn_if_empty(self.volume.source, self._finite_range, self._iso, stacklevel=3)
 
     def _kernel_iso(self, iso: float) -> float:
-        """The iso value in the samples' precision, centred by the same arithmetic as
-        the samples (so a sample equal to the iso value stays equal), as float32."""
-        dtype = self.volume.values.dtype.type
-        return float(np.float32(dtype(iso) - dtype(self._centre)))
+        """The iso value in the kernel's units (see :meth:`SharedSamples.kernel_value`)."""
+        return float(self._shared.kernel_value(iso))
+
+    def _needed(self):
+        """The values whose bricks must be stored (kernel units), or ``"all"``."""
+        k = self._kernel_iso(self._iso)
+        if self._iso_range == _samples.ALL:
+            return _samples.ALL
+        if self._iso_range == "iso":
+            return (k, k)
+        lo, hi = (self._kernel_iso(v) for v in self._iso_range)
+        return (min(lo, k), max(hi, k))
 
     def _update_acceleration(self) -> None:
-        """Brick words and occupied-brick cell bits for the current iso value."""
+        """Stored bricks (if the iso value needs others), brick words and occupied-brick
+        cell bits for the current iso value."""
+        pool = self._pool = self._shared.pool(self.grid.brick, self._needed(), user=self)
         occupied = accel.brick_occupancy(self._brick_min, self._brick_max, self._kernel_iso(self._iso))
-        words, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick)
+        words, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick, pool.slot_of)
         self.occupied_bricks = int(flat.size)
         bricks = mi.UInt32(words)
-        self.grid.bits = accel.occupied_cell_bits(self.grid.values, self.grid.res, self.grid.brick, flat,
-                                                  self.grid.iso, bricks, crop_lo, crop_shape)
+        self.grid.bits = accel.occupied_cell_bits(pool.samples, pool.dtype, self.grid.res, self.grid.brick, flat,
+                                                  pool.slot_of[flat], pool.count, self.grid.iso, bricks,
+                                                  crop_lo, crop_shape)
+        self.grid.values = pool.samples
         self.grid.bricks = bricks
+        if self.solver.uses_field:
+            self.grid.slots = mi.UInt32(pool.slot_of.astype(np.uint32))  # -1 -> kernel.NOT_STORED
         self.grid.set_crop(crop_lo[::-1], crop_shape[::-1])
+
+    def _pool_changed(self) -> None:
+        """Another isosurface of the volume made the stored bricks change: use the new ones."""
+        self._update_acceleration()
+
+    @property
+    def stored_bricks(self) -> int:
+        """Bricks whose samples are on the device (see ``iso_range``)."""
+        return self._pool.count if self._pool.count > 1 or self._pool.slot_of.max() >= 0 else 0
+
+    @property
+    def sample_bytes(self) -> int:
+        """Device bytes of the stored bricks' samples (their own type, with aprons)."""
+        return self._pool.nbytes
 
     # -- cut regions -------------------------------------------------------
     def set_clip(self, plane: tuple | None = None, box: tuple | None = None,
@@ -143,12 +185,13 @@ class Isosurface:
 
     @property
     def memory_bytes(self) -> int:
-        """Bytes held beyond the samples themselves: brick ranges, brick words, cell
-        bits of the occupied bricks, the padding of the blocked sample layout, and
-        per-sample gradients if smooth normals."""
+        """Bytes held beyond the stored samples (:attr:`sample_bytes`): brick ranges, brick
+        words, cell bits of the stored bricks, the bricks' record slots (for solvers
+        that need them), and per-sample gradients if smooth normals."""
         extra = self._brick_min.nbytes + self._brick_max.nbytes
-        extra += 4 * layout.padding_samples(self.volume.values.shape)
         extra += 4 * dr.width(self.grid.bricks) + 4 * dr.width(self.grid.bits)
+        if self.grid.slots is not None:
+            extra += 4 * dr.width(self.grid.slots)
         if self.grid.gradients is not None:
             extra += 4 * dr.width(self.grid.gradients)
         return extra
@@ -211,6 +254,21 @@ class Isosurface:
             cell=np.where(valid_np, np.array(hit.cell).astype(np.int64), -1),
             local=np.array(hit.local).T.astype(np.float32),
         )
+
+
+def _iso_range(value):
+    """The ``iso_range`` option: None, ``"iso"``, ``"all"``, or a finite ``(lo, hi)`` with ``lo <= hi``."""
+    if value is None or (isinstance(value, str) and value in ("iso", _samples.ALL)):
+        return value
+    if isinstance(value, str):
+        raise ValueError(f"iso_range: expected (lo, hi), 'iso' or 'all', got {value!r}")
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"iso_range: expected (lo, hi), 'iso' or 'all', got {value!r}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+        raise ValueError(f"iso_range: expected finite lo <= hi, got ({lo}, {hi})")
+    return (lo, hi)
 
 
 def _grid_gradient(grid, hit, active, normals: str) -> mi.Vector3f:

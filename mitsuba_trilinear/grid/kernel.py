@@ -61,6 +61,9 @@ from .solvers import (
 
 __all__ = ["GridData", "GridHit", "intersect_grid"]
 
+#: ``GridData.slots`` of a brick whose samples are not stored.
+NOT_STORED = 0xFFFFFFFF
+
 
 class GridHit:
     """Result of :func:`intersect_grid`: where a ray first crosses the iso value.
@@ -84,15 +87,17 @@ class GridHit:
 class GridData:
     """Device-side grid: samples, acceleration words and the iso value.
 
-    ``values`` holds the samples in the blocked order of :mod:`mitsuba_trilinear.grid.layout`. Cells are grouped in
-    bricks of ``brick^3``; ``bricks`` holds one word per brick and ``bits`` one
-    bit per cell of the occupied bricks (see :mod:`mitsuba_trilinear.grid.accel`).
+    ``values`` holds the stored bricks' samples, a record per brick in its own
+    type (:mod:`mitsuba_trilinear.grid.layout`). Cells are grouped in bricks of
+    ``brick^3``; ``bricks`` holds one word per brick and ``bits`` one bit per
+    cell of the stored bricks, set for the occupied ones (see
+    :mod:`mitsuba_trilinear.grid.accel`).
     ``iso`` is a one-element opaque array, so a new iso value reuses compiled
     kernels. ``gradients`` (x, y, z interleaved per sample) backs smooth normals.
     """
 
     res: tuple[int, int, int]  # (nx, ny, nz)
-    values: mi.Float
+    values: object  # the stored brick records (:mod:`.layout`)
     iso: mi.Float
     brick: int  # brick side in cells
     bricks: mi.UInt32  # per brick of the crop region: clearance (empty) or OCCUPIED | slot << 8 | mask
@@ -102,6 +107,10 @@ class GridData:
     # bricks. Opaque arrays, so a new iso value reuses compiled kernels.
     crop_lo: mi.Vector3i | None = None
     crop_res: mi.Vector3i | None = None
+    dtype: str = "float32"  # the records' storage type (:func:`layout.storage_dtype`)
+    # Per brick of the grid: its record, or NOT_STORED (for solvers that sample the
+    # field anywhere along the ray, e.g. march; None otherwise).
+    slots: mi.UInt32 | None = None
 
     @property
     def brick_res(self) -> tuple[int, int, int]:
@@ -114,10 +123,28 @@ class GridData:
         self.crop_res = mi.Vector3i(*(dr.opaque(mi.Int32, int(v), 1) for v in res))
 
 
-def _gather_corners(grid: GridData, cell: mi.Vector3i, active) -> list:
-    """The 8 corner samples minus iso, ordered by bits (x | y << 1 | z << 2)."""
-    return [dr.gather(mi.Float, grid.values, index, active) - grid.iso
-            for index in layout.corner_indices(grid.res, cell)]
+def _word(grid: GridData, cell: mi.Vector3i, active) -> mi.UInt32:
+    """The word of ``cell``'s brick (1, an empty brick's step, outside the crop region)."""
+    c = cell // grid.brick - grid.crop_lo
+    in_crop = dr.all((c >= 0) & (c < grid.crop_res))
+    word = dr.gather(mi.UInt32, grid.bricks, mi.UInt32((c.z * grid.crop_res.y + c.y) * grid.crop_res.x + c.x),
+                     active & in_crop)
+    return dr.select(in_crop, word, 1)
+
+
+def _corners_in(grid: GridData, slot: mi.UInt32, cell: mi.Vector3i, active) -> list:
+    """The 8 corner samples of ``cell`` minus iso from the brick record ``slot`` (bit order)."""
+    local = cell - (cell // grid.brick) * grid.brick
+    return [layout.sample(grid.values, grid.dtype, index, active) - grid.iso
+            for index in layout.corner_indices(grid.brick, slot, local)]
+
+
+def _gather_corners(grid: GridData, cell: mi.Vector3i, active, word=None) -> list:
+    """The 8 corner samples minus iso of a cell of an occupied brick (bit order
+    x | y << 1 | z << 2); ``word``: its brick word, if known."""
+    if word is None:
+        word = _word(grid, cell, active)
+    return _corners_in(grid, (word >> 8) & 0x7FFFFF, cell, active)
 
 
 def _cell_of(grid: GridData, p: mi.Point3f) -> mi.Vector3i:
@@ -126,23 +153,18 @@ def _cell_of(grid: GridData, p: mi.Point3f) -> mi.Vector3i:
 
 
 def _locate(grid: GridData, cell: mi.Vector3i, active):
-    """Where ``cell`` sits in the acceleration words: ``(clearance, hop, occupied)``.
+    """Where ``cell`` sits in the acceleration words: ``(clearance, hop, occupied, word)``.
 
     ``clearance`` is 0 in a brick that brackets the iso value, otherwise the
     brick's distance in bricks to the nearest one that does; ``hop``: the
     cell's half-size sub-brick of an occupied brick holds no occupied cell;
-    ``occupied``: the cell's own bit.
+    ``occupied``: the cell's own bit; ``word``: the brick's word.
     """
     size = grid.brick
-    b = cell // size
-    c = b - grid.crop_lo
-    in_crop = dr.all((c >= 0) & (c < grid.crop_res))
-    word = dr.gather(mi.UInt32, grid.bricks, mi.UInt32((c.z * grid.crop_res.y + c.y) * grid.crop_res.x + c.x),
-                     active & in_crop)
-    word = dr.select(in_crop, word, 1)  # outside the crop region all is empty: a brick-sized step
+    word = _word(grid, cell, active)
     in_use = word >= OCCUPIED
     clearance = dr.select(in_use, 0, word & 255)
-    local = cell - b * size
+    local = cell - (cell // size) * size
     hop = mi.Bool(False)
     if size % 2 == 0:
         sub = local // (size // 2)
@@ -150,14 +172,22 @@ def _locate(grid: GridData, cell: mi.Vector3i, active):
     flat = mi.UInt32((local.z * size + local.y) * size + local.x)
     index = ((word >> 8) & 0x7FFFFF) * words_per_brick(size) + (flat >> 5)
     bit = dr.gather(mi.UInt32, grid.bits, index, active & in_use & ~hop)
-    return clearance, hop, in_use & ~hop & (((bit >> (flat & 31)) & 1) == 1)
+    return clearance, hop, in_use & ~hop & (((bit >> (flat & 31)) & 1) == 1), word
 
 
 def field_at(grid: GridData, p: mi.Point3f, active) -> mi.Float:
-    """Trilinear interpolant minus iso at grid-space points ``p`` (clamped to the box)."""
+    """Trilinear interpolant minus iso at grid-space points ``p`` (clamped to the box).
+
+    Needs ``grid.slots`` (every brick's record); NaN in a brick that is not stored.
+    """
     cell = _cell_of(grid, p)
     u = fclip(p - mi.Vector3f(cell), 0.0, 1.0)
-    return bernstein_coefficients(_gather_corners(grid, cell, active), u, u)[0]
+    nbx, nby, _ = grid.brick_res
+    b = cell // grid.brick
+    slot = dr.gather(mi.UInt32, grid.slots, mi.UInt32((b.z * nby + b.y) * nbx + b.x), active)
+    stored = slot != NOT_STORED
+    value = bernstein_coefficients(_corners_in(grid, slot, cell, active & stored), u, u)[0]
+    return dr.select(stored, value, dr.nan)
 
 
 def clip_to_box(lo: mi.Vector3f, hi: mi.Vector3f, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float, tmax: mi.Float):
@@ -293,7 +323,7 @@ def intersect_grid(
         # space is crossed a cube of bricks or a cell per step.
         walking = active & ~searching
         while walking:
-            clearance, hop, occupied = _locate(grid, cell, walking & ~leaving)
+            clearance, hop, occupied, word = _locate(grid, cell, walking & ~leaving)
             occupied &= ~leaving
             # The box to leave: the cell; or the cube of empty bricks around an
             # empty brick (clearance k: k - 1 bricks on every side are empty too);
@@ -328,7 +358,7 @@ def intersect_grid(
                 # Cheap per-ray test of an occupied cell, without leaving the walk.
                 if occupied:
                     u_a, u_b, t_b = segment(cell, t_in, axis_in, t_face)  # the box is the cell here
-                    bern = bernstein_coefficients(_gather_corners(grid, cell, occupied), u_a, u_b)
+                    bern = bernstein_coefficients(_gather_corners(grid, cell, occupied, word), u_a, u_b)
                     occupied &= solver.may_hold(bern)
                     if dr.hint(any_hit, mode="scalar"):
                         certain = occupied & strictly_opposite(bern[0], bern[3])

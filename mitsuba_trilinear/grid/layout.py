@@ -1,14 +1,17 @@
-"""Device layout of the samples: blocks of 4 x 4 x 4, for memory locality.
+"""Device layout of the samples: the stored bricks, each with its apron, in the samples' own type.
 
-The kernel reads the 8 corners of a cell at a time, and neighbouring rays of
-a packet read neighbouring cells. In plain ``[z, y, x]`` order the corners
-of one cell lie on 4 cache lines up to ``nx * ny`` samples apart; in blocks
-of 4^3 samples (64 floats, 4 cache lines, x fastest within a block) a cell
-and its neighbours mostly share a few lines. This measured 1.14-1.19x on
-camera rays at 256^3 (no change at 64^3, where everything fits in L2).
+Cells are grouped in bricks of ``s^3`` (the macrocell). Only the bricks that
+the scene's iso values need are stored (:mod:`mitsuba_trilinear.grid.samples`
+decides which), each as one record of its ``(s + 1)^3`` samples: the samples
+on its far faces are repeated from the next brick, so the 8 corners of any of
+its cells lie in its own record, a few cache lines, found from the brick word
+alone (no second table). Records are padded to a multiple of 4 samples.
 
-Each axis is padded up to a multiple of 4 (the padding is never read as a
-cell corner); :func:`padding_samples` says how many samples that adds.
+Types: 8- and 16-bit integers are packed into 32-bit words (drjit has no
+16-bit integer arrays) and unpacked in the kernel, float16 stays float16,
+float32 and float64 data are stored as centred float32 (see
+:class:`~mitsuba_trilinear.grid.samples.SharedSamples`). Every stored type is
+exact in float32, which the kernel computes in.
 """
 
 from __future__ import annotations
@@ -17,59 +20,65 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-BLOCK = 4
+#: Storage kinds by sample dtype: (bits per sample, signed) for the packed integers.
+PACKED = {np.dtype(np.uint8): (8, False), np.dtype(np.int8): (8, True),
+          np.dtype(np.uint16): (16, False), np.dtype(np.int16): (16, True)}
 
 
-def padded_shape(shape: tuple[int, int, int]) -> tuple[int, int, int]:
-    """``[z, y, x]`` shape rounded up to whole blocks."""
-    return tuple(-(-n // BLOCK) * BLOCK for n in shape)
+def storage_dtype(dtype: np.dtype) -> np.dtype:
+    """The type a sample of ``dtype`` is stored in on the device."""
+    dtype = np.dtype(dtype)
+    if dtype in PACKED or dtype == np.float16:
+        return dtype
+    return np.dtype(np.float32)
 
 
-def padding_samples(shape: tuple[int, int, int]) -> int:
-    """Samples the blocked layout stores beyond ``shape`` (zeros)."""
-    return int(np.prod(padded_shape(shape))) - int(np.prod(shape))
+def record_side(size: int) -> int:
+    """Samples per axis of a brick record: ``size + 1``."""
+    return size + 1
 
 
-def blocked(values: np.ndarray) -> np.ndarray:
-    """``values [z, y, x]`` in block order, flattened (float32)."""
-    nz, ny, nx = values.shape
-    pz, py, px = padded_shape(values.shape)
-    padded = np.zeros((pz, py, px), np.float32)
-    padded[:nz, :ny, :nx] = values
-    b = BLOCK
-    return np.ascontiguousarray(padded.reshape(pz // b, b, py // b, b, px // b, b).transpose(0, 2, 4, 1, 3, 5)).ravel()
+def record_stride(size: int) -> int:
+    """Samples per record: ``(size + 1)^3`` rounded up to a multiple of 4."""
+    return -(-record_side(size) ** 3 // 4) * 4
 
 
-def sample_index(res: tuple[int, int, int], x: mi.UInt32, y: mi.UInt32, z: mi.UInt32) -> mi.UInt32:
-    """Index of sample ``(x, y, z)`` in the blocked array (``res = (nx, ny, nz)``)."""
-    nx, ny, _ = res
-    bnx, bny = -(-nx // BLOCK), -(-ny // BLOCK)
-    block = ((z >> 2) * bny + (y >> 2)) * bnx + (x >> 2)
-    return block * 64 + (((z & 3) * 4 + (y & 3)) * 4 + (x & 3))
+def upload(records: np.ndarray):
+    """The device array of ``records`` (flat, in a :func:`storage_dtype`)."""
+    dtype = records.dtype
+    flat = np.ascontiguousarray(records).ravel()
+    if dtype in PACKED:
+        return mi.UInt32(flat.view(np.uint32))  # records are multiples of 4 samples
+    if dtype == np.float16:
+        return dr.float16_array_t(mi.Float)(flat)
+    return mi.Float(flat.astype(np.float32, copy=False))
 
 
-def corner_indices(res: tuple[int, int, int], cell: mi.Vector3i) -> list:
-    """Indices of the 8 corners of ``cell`` (ordered by bits x | y << 1 | z << 2) in the blocked array.
+def pool_bytes(pool) -> int:
+    """Device bytes of a pool made by :func:`upload`."""
+    itemsize = 2 if dr.type_v(pool) == dr.VarType.Float16 else 4
+    return itemsize * dr.width(pool)
 
-    ``res = (nx, ny, nz)``; ``cell`` must lie in the grid (``0 <= cell <= n - 2``).
-    """
-    nx, ny, _ = res
-    bnx, bny = -(-nx // BLOCK), -(-ny // BLOCK)
-    c = mi.Vector3u(cell)
-    local = c & 3
-    base = sample_index(res, c.x, c.y, c.z)
-    # +1 along an axis stays in the block, or (from its last sample) enters the next one.
-    step_x = dr.select(local.x == 3, mi.UInt32(64 - 3), mi.UInt32(1))
-    step_y = dr.select(local.y == 3, mi.UInt32(bnx * 64 - 3 * 4), mi.UInt32(4))
-    step_z = dr.select(local.z == 3, mi.UInt32(bnx * bny * 64 - 3 * 16), mi.UInt32(16))
-    out = []
-    for corner in range(8):
-        index = base
-        if corner & 1:
-            index = index + step_x
-        if corner & 2:
-            index = index + step_y
-        if corner & 4:
-            index = index + step_z
-        out.append(index)
-    return out
+
+def sample(pool, dtype: np.dtype, index: mi.UInt32, active) -> mi.Float:
+    """Sample ``index`` of the pool as float32 (``dtype``: the pool's :func:`storage_dtype`)."""
+    dtype = np.dtype(dtype)
+    if dtype in PACKED:
+        bits, signed = PACKED[dtype]
+        per_word = 32 // bits
+        word = dr.gather(mi.UInt32, pool, index // per_word, active)
+        shift = (index % per_word) * bits
+        if signed:  # the sample's top bit to bit 31, then an arithmetic shift back
+            return mi.Float(mi.Int32(word << (32 - bits - shift)) >> (32 - bits))
+        return mi.Float((word >> shift) & ((1 << bits) - 1))
+    if dtype == np.float16:
+        return mi.Float(dr.gather(dr.float16_array_t(mi.Float), pool, index, active))
+    return dr.gather(mi.Float, pool, index, active)
+
+
+def corner_indices(size: int, slot: mi.UInt32, local: mi.Vector3i) -> list:
+    """Pool indices of the 8 corners (bits x | y << 1 | z << 2) of the cell at ``local``
+    (``0 <= local < size``) of the brick stored in record ``slot``."""
+    side = record_side(size)
+    base = slot * record_stride(size) + mi.UInt32((local.z * side + local.y) * side + local.x)
+    return [base + ((k & 1) + ((k >> 1) & 1) * side + (k >> 2) * side * side) for k in range(8)]

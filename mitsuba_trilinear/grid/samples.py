@@ -1,43 +1,175 @@
-"""The device copy of a volume's samples that all its isosurfaces share."""
+"""The device copy of a volume's samples that all its isosurfaces share: only the bricks they need.
+
+Which bricks are stored (sparse residency): those whose value range meets
+one of the value intervals the volume's isosurfaces asked for (each its iso
+value, or an ``iso_range`` declared for later ``set_iso`` calls, or all
+bricks). An isosurface asking for values not covered yet makes a new set of
+stored bricks for everybody: the isosurfaces of the volume are told and
+rebuild their acceleration words (nothing is recompiled).
+"""
 
 from __future__ import annotations
 
+import threading
 import weakref
+from dataclasses import dataclass
 
-import mitsuba as mi
 import numpy as np
 
 from ..cache import SharedCache
+from ..io.mapped import slabs
 from ..volume import Volume
 from . import accel, layout
 
+#: Volumes of at most this many samples store every brick by default (a new iso value
+#: never reads the samples again); larger ones only the bricks their iso values need.
+ALL_BRICKS_SAMPLES = 1 << 24
+
+#: ``iso_range`` value that stores every brick with a finite sample.
+ALL = "all"
+
+
+@dataclass(frozen=True, eq=False)
+class Pool:
+    """The stored bricks of one volume for one brick size.
+
+    ``samples``: the device records (:mod:`.layout`), ``dtype`` their storage type;
+    ``slot_of``: per brick (flat ``[z, y, x]``) its record, -1 if not stored;
+    ``covers``: the value intervals (kernel units, or :data:`ALL`) it was made for.
+    """
+
+    samples: object
+    dtype: np.dtype
+    slot_of: np.ndarray
+    count: int
+    covers: tuple
+
+    @property
+    def nbytes(self) -> int:
+        return layout.pool_bytes(self.samples)
+
+    def covered(self, interval) -> bool:
+        if ALL in self.covers:
+            return True
+        if interval == ALL:
+            return False
+        lo, hi = interval
+        return any(a <= lo and hi <= b for a, b in self.covers)
+
 
 class SharedSamples:
-    """Device data of one Volume that every isosurface of it shares: the centred
-    float32 samples in blocked order, brick value ranges per brick size and
-    per-sample gradients (the latter two computed on first use)."""
+    """Device data of one Volume that every isosurface of it shares: per brick size the
+    value ranges of the bricks (computed on first use, streaming) and the stored bricks."""
 
     def __init__(self, volume: Volume) -> None:
-        values = volume.values
-        finite = values[np.isfinite(values)]
-        if finite.size == 0:
-            raise ValueError(f"{volume.source}: no finite samples (all NaN or infinite)")
-        self.finite_range = (float(finite.min()), float(finite.max()))
-        # The kernel works on float32 samples centred on the data's mid-range:
-        # differences stay resolved even for values like 1e6 +- 1e-2, and a new
-        # iso value does not touch the samples.
-        self.centre = float(0.5 * (self.finite_range[0] + self.finite_range[1]))
-        centred = (values - values.dtype.type(self.centre)).astype(np.float32)
-        self.device_values = mi.Float(layout.blocked(centred))
         self._volume = weakref.ref(volume)
+        source = volume.values.dtype
+        self.source_dtype = source
+        self.dtype = layout.storage_dtype(source)
+        # float data are stored centred on their mid-range, in float32: differences stay
+        # resolved even for values like 1e6 +- 1e-2, and a new iso value does not touch
+        # them. Integer and float16 samples are exact in float32 as they are.
+        self._centred = self.dtype == np.float32
         # brick ranges by brick size, and the gradients: made on first use, kept
         self._derived: SharedCache[object, object] = SharedCache(weak=False)
+        lo, hi = self.ranges(accel.DEFAULT_BRICK)
+        finite = np.isfinite(lo)
+        if not finite.any():
+            raise ValueError(f"{volume.source}: no finite samples (all NaN or infinite)")
+        self.finite_range = (float(lo[finite].min()), float(hi[finite].max()))
+        self.centre = float(0.5 * (self.finite_range[0] + self.finite_range[1])) if self._centred else 0.0
+        self._lock = threading.Lock()
+        self._pools: dict[int, Pool] = {}
+        self._users: dict[int, weakref.WeakSet] = {}
 
-    def brick_ranges(self, brick: int) -> tuple[np.ndarray, np.ndarray]:
-        return self._derived.get_or_make(
-            ("ranges", brick), lambda: accel.brick_ranges(self.device_values, self._volume().resolution, brick))
+    # -- units -------------------------------------------------------------
+    def kernel_value(self, x):
+        """Value(s) ``x`` of the data in the kernel's units: centred float32 for float data
+        (the same arithmetic as the samples, so a sample equal to ``x`` stays equal), plain
+        float32 for the others."""
+        if self._centred:
+            dt = self.source_dtype.type
+            return (np.asarray(x, dtype=self.source_dtype) - dt(self.centre)).astype(np.float32)
+        return np.asarray(x, dtype=np.float32)
 
-    def gradients(self) -> mi.Float:
+    def _stored(self, slab: np.ndarray) -> np.ndarray:
+        if self._centred:
+            return (slab - self.source_dtype.type(self.centre)).astype(np.float32)
+        return slab
+
+    # -- per brick size ----------------------------------------------------
+    def ranges(self, brick: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per-brick ``(min, max)`` in the data's units (:func:`accel.brick_ranges`)."""
+        return self._derived.get_or_make(("ranges", brick), lambda: accel.brick_ranges(self._volume().values, brick))
+
+    def kernel_ranges(self, brick: int) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`ranges` in kernel units (NaN where a brick has no finite sample)."""
+        def make():
+            lo, hi = self.ranges(brick)
+            return tuple(np.where(np.isfinite(r), self.kernel_value(np.nan_to_num(r)), np.nan).astype(np.float32)
+                         for r in (lo, hi))
+        return self._derived.get_or_make(("kernel ranges", brick), make)
+
+    def pool(self, brick: int, interval, user=None) -> Pool:
+        """The stored bricks of size ``brick`` covering ``interval`` (kernel units ``(lo, hi)``
+        or :data:`ALL`); ``user`` (an isosurface) is told through ``user._pool_changed()``
+        when a later request stores another set."""
+        with self._lock:
+            current = self._pools.get(brick)
+            if user is not None:
+                self._users.setdefault(brick, weakref.WeakSet()).add(user)
+            if current is not None and current.covered(interval):
+                return current
+            covers = (interval,) if current is None else current.covers + (interval,)
+        made = self._make_pool(brick, covers)  # outside the lock: it reads the samples
+        with self._lock:
+            current = self._pools.get(brick)
+            if current is not None and current.covered(interval) and set(covers) <= set(current.covers):
+                return current  # another thread stored at least as much meanwhile
+            self._pools[brick] = made
+            others = [u for u in self._users.get(brick, ()) if u is not user]
+        for other in others:
+            other._pool_changed()
+        return made
+
+    def _make_pool(self, brick: int, covers: tuple) -> Pool:
+        lo, hi = self.kernel_ranges(brick)
+        finite = np.isfinite(lo)
+        if ALL in covers:
+            stored = finite
+        else:
+            stored = np.zeros(lo.shape, bool)
+            for a, b in covers:
+                stored |= finite & (lo <= b) & (hi >= a)
+        records, slot_of = self._records(brick, stored)
+        return Pool(layout.upload(records), self.dtype, slot_of, int(records.shape[0]), tuple(covers))
+
+    def _records(self, size: int, stored: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The records of the ``stored`` bricks (flat order) and every brick's slot."""
+        values = self._volume().values
+        nbz, nby, nbx = stored.shape
+        flat = np.flatnonzero(stored.ravel())
+        slot_of = np.full(stored.size, -1, np.int32)
+        slot_of[flat] = np.arange(flat.size, dtype=np.int32)
+        side, stride = layout.record_side(size), layout.record_stride(size)
+        records = np.zeros((max(flat.size, 1), stride), self.dtype)  # drjit cannot gather from nothing
+        layers = np.flatnonzero(stored.reshape(nbz, -1).any(axis=1))
+        for z0, slab in slabs(values, side, size, only=layers):
+            bz = z0 // size
+            slab = self._stored(slab)
+            # zeros beyond the grid: never a corner of a valid cell
+            padded = np.zeros((side, nby * size + 1, nbx * size + 1), self.dtype)
+            padded[:slab.shape[0], :slab.shape[1], :slab.shape[2]] = slab
+            sz, sy, sx = padded.strides
+            view = np.lib.stride_tricks.as_strided(padded, (nby, nbx, side, side, side),
+                                                   (size * sy, size * sx, sz, sy, sx), writeable=False)
+            by, bx = np.nonzero(stored[bz])
+            records[slot_of[(bz * nby + by) * nbx + bx], :side**3] = view[by, bx].reshape(by.size, side**3)
+        return records, slot_of
+
+    def gradients(self):
+        import mitsuba as mi
+
         return self._derived.get_or_make(
             "gradients", lambda: mi.Float(accel.vertex_gradients(self._volume().values).ravel()))
 

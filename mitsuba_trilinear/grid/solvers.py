@@ -239,6 +239,9 @@ class Solver:
     uses_bernstein = True
     #: Does the traversal ask :meth:`may_hold` before handing a cell over?
     prefilter = False
+    #: Whether ``step`` samples ``Segment.field`` (anywhere along the ray, also in cells
+    #: of bricks that are not occupied: the grid then keeps every brick's record slot).
+    uses_field = False
 
     def may_hold(self, bern: tuple) -> mi.Bool:
         """Can a segment with Bernstein coefficients ``bern`` hold a crossing? (Only if ``prefilter``.)"""
@@ -455,6 +458,8 @@ class MarchSolver(Solver):
     that clamps its last sample to the end of a non-empty interval, it sees a
     crossing just before the gap). Sheets thinner than the step are missed.
     """
+
+    uses_field = True
 
     class State:
         DRJIT_STRUCT = {"f_prev": mi.Float, "t_prev": mi.Float, "k": mi.Float,

@@ -30,10 +30,28 @@ def _given(spacing, offset) -> dict:
             "placed": spacing is not None or offset is not None}
 
 
+#: Files at least this large are memory-mapped (raw, ``.npy``, uncompressed NIfTI): their
+#: samples are read brick by brick and never held whole. Smaller ones are read, so that
+#: rewriting a small file in place cannot change a Volume made from it.
+MAP_BYTES = 64 << 20
+
+
+def _mapped(path: Path) -> bool:
+    return path.stat().st_size >= MAP_BYTES
+
+
 def load_npy(path: Path, spacing=None, offset=None) -> Volume:
-    """A NumPy ``.npy`` array ``[z, y, x]``; pickled objects are refused."""
+    """A NumPy ``.npy`` array ``[z, y, x]`` (memory-mapped from :data:`MAP_BYTES` on); pickled
+    objects are refused."""
     try:
-        values = np.load(path, allow_pickle=False)
+        values = None
+        if _mapped(path):
+            try:
+                values = np.load(path, mmap_mode="r", allow_pickle=False)
+            except ValueError:
+                values = None  # e.g. an object array, which the plain read below names
+        if values is None:
+            values = np.load(path, allow_pickle=False)
     except ValueError as exc:
         # numpy reports object arrays as "allow_pickle=False"; say what it means
         if "pickle" in str(exc):
@@ -107,8 +125,11 @@ def load_raw(path: Path, dims=None, dtype=None, byte_order: str = "little", head
     if size != expected:
         raise VolumeFileError(f"{path}: {size} bytes, expected {expected} for {nx}x{ny}x{nz} {kind.name} "
                               f"samples after {header_bytes} header bytes")
-    values = np.fromfile(path, dtype=kind, count=nx * ny * nz, offset=header_bytes).reshape(nz, ny, nx)
-    return Volume(values.astype(kind.newbyteorder("="), copy=False), source=str(path), **_given(spacing, offset))
+    if _mapped(path) and kind.isnative:
+        values = np.memmap(path, dtype=kind, mode="r", offset=header_bytes, shape=(nz, ny, nx))
+    else:
+        values = np.fromfile(path, dtype=kind, count=nx * ny * nz, offset=header_bytes).reshape(nz, ny, nx)
+    return Volume(values, source=str(path), **_given(spacing, offset))
 
 
 @dataclass(frozen=True)
@@ -178,7 +199,7 @@ def load_nifti(path: Path, volume: int | None = None) -> Volume:
     except ImportError:
         raise VolumeFileError(f"{path}: reading NIfTI needs nibabel: pip install \"mitsuba-trilinear[nifti]\"") from None
     try:
-        img = nibabel.load(str(path))
+        img = nibabel.load(str(path), mmap=_mapped(path))
     except Exception as exc:  # noqa: BLE001 (nibabel raises many kinds on bad files)
         raise VolumeFileError(f"{path}: not a readable NIfTI file ({exc})") from None
     shape = tuple(img.shape)
@@ -193,13 +214,12 @@ def load_nifti(path: Path, volume: int | None = None) -> Volume:
         raise VolumeFileError(f"{path}: {len(shape)}-D data of shape {shape}, expected 3-D (or 4-D with volume=)")
     elif volume is not None:
         raise VolumeFileError(f"{path}: volume={volume!r} given, but the file holds a single 3-D volume")
-    wide = np.dtype(img.get_data_dtype()).itemsize > 2
     try:
         data = np.asarray(img.dataobj[..., volume] if len(shape) == 4 else img.dataobj).reshape(shape[:3])
     except Exception as exc:  # noqa: BLE001 (truncated or compressed-stream errors)
         raise VolumeFileError(f"{path}: cannot read the data ({exc})") from None
-    # nibabel's array proxy has applied scl_slope / scl_inter already
-    data = data.astype(np.float64 if wide or data.dtype == np.float64 else np.float32, copy=False)
+    # nibabel's array proxy has applied scl_slope / scl_inter already; unscaled samples of an
+    # uncompressed file stay memory-mapped, in their own type (see Volume)
     return from_affine(path, data, np.asarray(img.affine, dtype=np.float64))
 
 

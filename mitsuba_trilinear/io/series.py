@@ -251,8 +251,6 @@ def _read_nifti_frame(image, layout, path: Path, k: int) -> Volume:
         data = np.asarray(image.dataobj[..., k]).reshape(shape[:3])
     except Exception as exc:  # noqa: BLE001 (truncated or compressed-stream errors)
         raise VolumeFileError(f"{path}: cannot read volume {k} ({exc})") from None
-    wide = np.dtype(image.get_data_dtype()).itemsize > 2
-    data = data.astype(np.float64 if wide or data.dtype == np.float64 else np.float32, copy=False)
     volume = layout.volume(data, f"{path} volume {k}")
     volume.values.flags.writeable = False  # shared by the shapes that show it, as loaded files are
     return volume

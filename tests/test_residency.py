@@ -1,0 +1,158 @@
+"""Sparse residency and native sample types: only the bricks the iso values need are stored,
+in the samples' own type, read slab by slab from memory-mapped files; the hits do not change."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import mitsuba_trilinear as mt
+from mitsuba_trilinear.grid import accel, layout
+from mitsuba_trilinear.io import formats, mapped
+
+
+def _rays(rng, n=3000):
+    """Rays from a sphere around the unit cube through random points inside it."""
+    target = rng.uniform(-0.8, 0.8, (n, 3))
+    origin = rng.normal(size=(n, 3))
+    origin = 3.0 * origin / np.linalg.norm(origin, axis=1, keepdims=True)
+    return origin, target - origin
+
+
+@pytest.fixture(scope="module")
+def blobs():
+    return mt.data.blobs("cube", 64)
+
+
+def _volume(blobs):
+    return mt.Volume(blobs.values, spacing=blobs.spacing, offset=blobs.offset)  # a Volume of its own: its own store
+
+
+def test_iso_stores_only_the_bricks_it_needs_and_hits_do_not_change(blobs, rng):
+    o, d = _rays(rng)
+    every = mt.Isosurface(_volume(blobs), 0.25, iso_range="all")
+    only = mt.Isosurface(_volume(blobs), 0.25, iso_range="iso")
+    assert only.stored_bricks == only.occupied_bricks < every.stored_bricks // 2
+    assert only.sample_bytes == 4 * layout.record_stride(4) * only.stored_bricks
+    a, b = every.intersect(o, d), only.intersect(o, d)
+    assert np.isfinite(a.t).sum() > 500
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_array_equal(a.normal, b.normal)
+    # a value outside what is stored reads the samples again, and is as a fresh build
+    only.set_iso(0.6)
+    fresh = mt.Isosurface(_volume(blobs), 0.6, iso_range="all")
+    np.testing.assert_array_equal(only.intersect(o, d).t, fresh.intersect(o, d).t)
+
+
+def test_a_declared_range_serves_later_values_without_storing_again(blobs, rng):
+    o, d = _rays(rng, 500)
+    surf = mt.Isosurface(_volume(blobs), 0.3, iso_range=(0.2, 0.5))
+    pool = surf._pool
+    for iso in (0.2, 0.41, 0.5):
+        surf.set_iso(iso)
+        assert surf._pool is pool
+        np.testing.assert_array_equal(surf.intersect(o, d).t,
+                                      mt.Isosurface(_volume(blobs), iso, iso_range="all").intersect(o, d).t)
+    surf.set_iso(0.7)
+    assert surf._pool is not pool and surf.stored_bricks > pool.count
+
+
+def test_isosurfaces_of_one_volume_share_one_store(blobs, rng):
+    o, d = _rays(rng, 500)
+    vol = _volume(blobs)
+    low = mt.Isosurface(vol, 0.2, iso_range="iso")
+    high = mt.Isosurface(vol, 0.6, iso_range="iso")  # needs bricks that low did not store
+    assert low.grid.values.index == high.grid.values.index  # low was told and moved over
+    for surf, iso in ((low, 0.2), (high, 0.6)):
+        np.testing.assert_array_equal(surf.intersect(o, d).t,
+                                      mt.Isosurface(_volume(blobs), iso, iso_range="all").intersect(o, d).t)
+
+
+def test_large_volumes_store_by_iso_value_by_default(blobs, monkeypatch):
+    from mitsuba_trilinear.grid import samples
+
+    monkeypatch.setattr(samples, "ALL_BRICKS_SAMPLES", 1000)
+    surf = mt.Isosurface(_volume(blobs), 0.25)
+    assert surf.stored_bricks == surf.occupied_bricks
+
+
+@pytest.mark.parametrize("dtype", ["uint8", "int8", "uint16", "int16", "float16"])
+def test_native_types_stay_native_and_hit_like_float32(dtype, rng):
+    scale = {"uint8": 200, "int8": 100, "uint16": 60000, "int16": 30000, "float16": 1.0}[dtype]
+    values = (mt.data.blobs("cube", 40).values * scale).astype(dtype)
+    vol = mt.Volume(values, spacing=2 / 39, offset=(-1, -1, -1))
+    assert vol.values.dtype == np.dtype(dtype)
+    iso = 0.25 * scale + 0.5
+    surf = mt.Isosurface(vol, iso)
+    assert surf.grid.dtype == dtype
+    assert surf.sample_bytes == np.dtype(dtype).itemsize * layout.record_stride(4) * surf.stored_bricks
+    wide = mt.Isosurface(values.astype(np.float32), iso, spacing=2 / 39, offset=(-1, -1, -1))
+    o, d = _rays(rng)
+    a, b = surf.intersect(o, d), wide.intersect(o, d)
+    np.testing.assert_array_equal(np.isfinite(a.t), np.isfinite(b.t))
+    hit = np.isfinite(a.t)
+    assert hit.sum() > 500
+    np.testing.assert_allclose(a.t[hit], b.t[hit], atol=2e-5)
+
+
+def test_bool_and_wide_types():
+    assert mt.Volume(np.zeros((2, 2, 2), bool)).values.dtype == np.uint8
+    for dtype in ("int32", "uint32", "int64", "float64"):
+        assert mt.Volume(np.zeros((2, 2, 2), dtype)).values.dtype == np.float64
+    big = mt.Volume(np.zeros((2, 2, 2), ">u2"))
+    assert big.values.dtype == np.dtype("uint16") and big.values.dtype.isnative
+
+
+@pytest.mark.parametrize("suffix", [".raw", ".npy", ".nii"])
+def test_large_files_are_memory_mapped_and_read_in_slabs(suffix, tmp_path, monkeypatch, rng):
+    monkeypatch.setattr(formats, "MAP_BYTES", 0)  # map every file here
+    values = (mt.data.blobs("cube", 33).values * 1000).astype(np.uint16)
+    path = tmp_path / f"scan{suffix}"
+    placement = {"spacing": 2 / 32, "offset": (-1, -1, -1)}
+    if suffix == ".raw":
+        values.tofile(path)
+        vol = mt.load_volume(path, dims=(33, 33, 33), dtype="uint16", **placement)
+    elif suffix == ".npy":
+        np.save(path, values)
+        vol = mt.load_volume(path, **placement)
+    else:
+        import nibabel
+
+        affine = np.diag([2 / 32, 2 / 32, 2 / 32, 1.0])
+        affine[:3, 3] = -1
+        img = nibabel.Nifti1Image(np.asfortranarray(values.transpose(2, 1, 0)), affine)
+        img.header.set_slope_inter(1, 0)
+        nibabel.save(img, str(path))
+        vol = mt.load_volume(path)
+    assert vol.values.dtype == np.uint16 and mapped.mapping(vol.values) is not None
+    np.testing.assert_array_equal(vol.values, values)
+    lo, hi = accel.brick_ranges(vol.values, 4)
+    np.testing.assert_array_equal((lo, hi), accel.brick_ranges(np.array(values), 4))
+    o, d = _rays(rng, 500)
+    got = mt.Isosurface(vol, 250.5).intersect(o, d).t
+    assert np.isfinite(got).sum() > 100
+    np.testing.assert_array_equal(got, mt.Isosurface(np.array(values), 250.5, spacing=vol.spacing,
+                                                     offset=vol.offset).intersect(o, d).t)
+
+
+def test_small_files_are_read():
+    assert formats.MAP_BYTES >= 1 << 20  # a test file rewritten in place cannot change a Volume
+
+
+def test_slabs_cover_every_brick_once_and_overlap_by_a_row():
+    values = np.arange(11 * 2 * 2).reshape(11, 2, 2)
+    got = [(z0, slab[:, 0, 0] // 4) for z0, slab in mapped.slabs(values, 5, 4)]
+    assert [z0 for z0, _ in got] == [0, 4, 8]
+    assert [list(rows) for _, rows in got] == [[0, 1, 2, 3, 4], [4, 5, 6, 7, 8], [8, 9, 10]]
+    assert [z0 for z0, _ in mapped.slabs(values, 5, 4, only=[2])] == [8]
+
+
+@pytest.mark.parametrize("value, message", [
+    ("some", "iso_range: expected \\(lo, hi\\), 'iso' or 'all', got 'some'"),
+    ((1.0,), "iso_range: expected \\(lo, hi\\)"),
+    ((0.5, 0.2), "iso_range: expected finite lo <= hi, got \\(0.5, 0.2\\)"),
+    ((0.0, np.nan), "iso_range: expected finite lo <= hi"),
+])
+def test_bad_iso_range(blobs, value, message):
+    with pytest.raises(ValueError, match=message):
+        mt.Isosurface(blobs, 0.25, iso_range=value)
