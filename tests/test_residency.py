@@ -139,12 +139,32 @@ def test_small_files_are_read():
     assert formats.MAP_BYTES >= 1 << 20  # a test file rewritten in place cannot change a Volume
 
 
-def test_slabs_cover_every_brick_once_and_overlap_by_a_row():
+@pytest.mark.parametrize("cores", [1, 2, 3])
+def test_slabs_cover_every_brick_once_and_overlap_by_a_row(cores, monkeypatch):
+    monkeypatch.setattr(mapped, "usable_cores", lambda: cores)
     values = np.arange(11 * 2 * 2).reshape(11, 2, 2)
-    got = [(z0, slab[:, 0, 0] // 4) for z0, slab in mapped.slabs(values, 5, 4)]
-    assert [z0 for z0, _ in got] == [0, 4, 8]
-    assert [list(rows) for _, rows in got] == [[0, 1, 2, 3, 4], [4, 5, 6, 7, 8], [8, 9, 10]]
-    assert [z0 for z0, _ in mapped.slabs(values, 5, 4, only=[2])] == [8]
+    got = {}
+
+    def work(z0, slab):
+        assert slab.base is not None  # a view, not a copy
+        got[z0] = list(slab[:, 0, 0] // 4)
+
+    mapped.for_each_slab(values, 5, 4, work)
+    assert got == {0: [0, 1, 2, 3, 4], 4: [4, 5, 6, 7, 8], 8: [8, 9, 10]}
+    got.clear()
+    mapped.for_each_slab(values, 5, 4, work, only=[2])
+    assert list(got) == [8]
+
+
+def test_a_failing_slab_is_raised(monkeypatch):
+    monkeypatch.setattr(mapped, "usable_cores", lambda: 2)
+
+    def work(z0, slab):
+        if z0 == 4:
+            raise RuntimeError("slab 4")
+
+    with pytest.raises(RuntimeError, match="slab 4"):
+        mapped.for_each_slab(np.zeros((11, 2, 2)), 5, 4, work)
 
 
 @pytest.mark.parametrize("value, message", [

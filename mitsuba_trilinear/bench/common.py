@@ -11,6 +11,8 @@ import platform
 
 import numpy as np
 
+from ..io.mapped import usable_cores
+
 from .._version import __version__
 from ..progress import Progress
 
@@ -41,10 +43,7 @@ def machine_info() -> dict:
                     break
     except OSError:
         pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
+    usable = usable_cores()
     versions = {"python": platform.python_version(), "mitsuba": mi.__version__, "drjit": dr.__version__,
                 "numpy": np.__version__}
     for name in ("skimage", "matplotlib"):

@@ -1,7 +1,7 @@
 """Large scans: set-up time, memory and hit throughput of synthetic uint16 scans read from raw files.
 
 ``mitsuba-trilinear bench --perf --scale --out DIR [--sizes 512,1024]`` writes,
-for each size ``n``, a synthetic ``n^3`` uint16 scan (a few spheres of bone-like
+for each size ``n``, a synthetic ``n^3`` uint16 scan (120 spheres of bone-like
 values in soft tissue, smooth over a few voxels: the surface meets a few per
 cent of the bricks) to a temporary raw file, slab by slab, and measures in a
 fresh process per size:
@@ -48,7 +48,7 @@ ROUNDS = 5
 def spheres(n: int) -> list[tuple[np.ndarray, float]]:
     """The synthetic scan's spheres: ``(centre, radius)`` in voxels, fixed for every ``n``."""
     rng = np.random.default_rng(7)
-    return [(rng.uniform(0.25, 0.75, 3) * (n - 1), float(r) * n) for r in rng.uniform(0.05, 0.12, 6)]
+    return [(rng.uniform(0.15, 0.85, 3) * (n - 1), float(r) * n) for r in rng.uniform(0.04, 0.09, 120)]
 
 
 def write_scan(path: Path, n: int) -> None:
@@ -106,13 +106,14 @@ def measure(path: str, n: int, rounds: int = ROUNDS) -> dict:
 
     import mitsuba_trilinear as mt
     from .rays import camera
+    from .run import MethodRunner
 
     # kernels into drjit's cache first: a small scan of the same type and layout
     small = Path(path).with_suffix(".small.raw")
     write_scan(small, 48)
     warm = mt.Isosurface(mt.load_volume(small, dims=(48,) * 3, dtype="uint16"), ISO)
     o, d, lo, hi = camera(_Box(warm.volume), 64 * 64, np.random.default_rng(0))
-    warm.intersect_kernel(mi.Point3f(o.T), mi.Vector3f(d.T), mi.Float(lo), mi.Float(hi), frozen=True)
+    warm.intersect_kernel(*MethodRunner.prepare(warm.volume, o, d, lo, hi), frozen=True)
     del warm
     small.unlink()
     gc.collect()
@@ -130,7 +131,7 @@ def measure(path: str, n: int, rounds: int = ROUNDS) -> dict:
     steady = _vm("VmRSS")
 
     o, d, lo, hi = camera(_Box(vol), CAMERA_SIDE**2, np.random.default_rng(1))
-    args = (mi.Point3f(o.T), mi.Vector3f(d.T), mi.Float(lo), mi.Float(hi))
+    args = MethodRunner.prepare(vol, o, d, lo, hi)
     times, hits = [], 0
     for k in range(rounds + 2):
         t0 = time.perf_counter()
@@ -217,8 +218,8 @@ def scale_markdown(results: dict) -> str:
     m = results["machine"]
     lines = [f"Large uint16 scans from raw files ({m['cpu']}, {m['usable_cores']} cores, {m['variant']}); "
              f"memory in GiB, throughput on {CAMERA_SIDE}^2 camera rays:", "",
-             "| scan | file | set-up s | peak growth | x file | steady growth | stored bricks | bytes/voxel | Mrays/s |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| scan | file | set-up s | peak growth | x file | steady growth | stored bricks | bytes/voxel | Mrays/s | rays hitting |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     def ratio(r):
         return "-" if r["rss_peak_growth"] is None else f"{r['rss_peak_growth'] / r['file_bytes']:.2f}"
 
@@ -226,9 +227,9 @@ def scale_markdown(results: dict) -> str:
         share = f"{r['stored_bricks']} of {r['bricks']} ({100 * r['stored_bricks'] / r['bricks']:.1f} %)"
         lines.append(f"| {r['n']}^3 | {_gib(r['file_bytes'])} | {r['setup_s']:.2f} | {_gib(r['rss_peak_growth'])} | "
                      f"{ratio(r)} | {_gib(r['rss_steady_growth'])} | {share} | "
-                     f"{r['bytes_per_voxel']:.3f} | {r['mrays_per_s']:.2f} |")
+                     f"{r['bytes_per_voxel']:.3f} | {r['mrays_per_s']:.2f} | {100 * r['hits'] / r['rays']:.0f} % |")
     e = results["extrapolated"]
     lines.append(f"| {e['n']}^3 (from {e['from_n']}^3) | {_gib(e['file_bytes'])} | {e['setup_s']:.1f} | "
                  f"{_gib(e['rss_peak_growth'])} | {ratio(e)} | {_gib(e['rss_steady_growth'])} | - | "
-                 f"{e['bytes_per_voxel']:.3f} | - |")
+                 f"{e['bytes_per_voxel']:.3f} | - | - |")
     return "\n".join(lines)

@@ -42,19 +42,33 @@ def brick_shape(res: tuple[int, int, int], size: int) -> tuple[int, int, int]:
 
 
 def _windows(a: np.ndarray, axis: int, size: int, count: int, ufunc) -> np.ndarray:
-    """``ufunc.reduce`` over windows ``[b*size, b*size + size]`` (``size + 1`` samples) of
-    ``axis``, ``b < count``; the axis is padded with its last sample to ``count*size + 1``."""
-    need = count * size + 1 - a.shape[axis]
-    if need > 0:
-        pad = [(0, 0)] * a.ndim
-        pad[axis] = (0, need)
-        a = np.pad(a, pad, mode="edge")  # repeats a sample of the last window: no new values
-    head = np.take(a, np.arange(count * size), axis=axis)
-    shape = list(head.shape)
-    shape[axis:axis + 1] = [count, size]
-    blocks = ufunc.reduce(head.reshape(shape), axis=axis + 1)
-    tails = np.take(a, np.arange(1, count + 1) * size, axis=axis)  # each window's last sample
-    return ufunc(blocks, tails)
+    """``ufunc`` over the windows ``[b*size, b*size + size]`` (``size + 1`` samples, the
+    last one shared with the next window) along ``axis``, ``b < count``; the last window
+    may be cut short by the end of the axis."""
+    n = a.shape[axis]
+    full = min(count, (n - 1) // size)  # windows with all their samples
+
+    def along(start, stop, step=1):
+        index = [slice(None)] * a.ndim
+        index[axis] = slice(start, stop, step)
+        return a[tuple(index)]
+
+    # the window's k-th samples, for every window at once: strided views, no copies
+    out = along(0, full * size, size)
+    for k in range(1, size + 1):
+        out = ufunc(out, along(k, k + full * size, size))
+    if full < count:  # the last window, short
+        out = np.concatenate([out, ufunc.reduce(along(full * size, n), axis=axis, keepdims=True)], axis=axis)
+    return out
+
+
+def range_dtype(dtype: np.dtype) -> np.dtype:
+    """The type of the brick ranges of samples of ``dtype``: float data keep theirs (NaN
+    marks a brick without finite samples), 8- and 16-bit integers take float32 (exact)."""
+    dtype = np.dtype(dtype)
+    if np.issubdtype(dtype, np.floating):
+        return dtype
+    return np.dtype(np.float32) if dtype.itemsize <= 2 else np.dtype(np.float64)
 
 
 def brick_ranges(values: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -62,27 +76,33 @@ def brick_ranges(values: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]
 
     Brick ``b`` holds cells ``b*size .. b*size + size - 1`` on each axis and so
     the samples ``b*size .. (b+1)*size`` (the last one shared with the next
-    brick). Computed on the host a slab of bricks at a time
-    (:func:`mitsuba_trilinear.io.mapped.slabs`: a memory-mapped scan is never
-    read whole), in the samples' own type. Non-finite samples are ignored:
-    cells touching them are excluded per cell instead. A brick with no finite
-    sample gets NaN bounds (in float64 for integer data, which has none).
+    brick). Computed on the host a slab of bricks at a time, a thread per core
+    (:func:`mitsuba_trilinear.io.mapped.for_each_slab`: a memory-mapped scan is
+    never read whole), in the samples' own type and then :func:`range_dtype`.
+    Non-finite samples are ignored: cells touching them are excluded per cell
+    instead. A brick with no finite sample gets NaN bounds.
     """
-    from ..io.mapped import slabs
+    from ..io.mapped import for_each_slab
 
     nz, ny, nx = values.shape
     nbx, nby, nbz = brick_shape((nx, ny, nz), size)
     floating = np.issubdtype(values.dtype, np.floating)
-    out = np.float64 if not floating else values.dtype
-    lo = np.empty((nbz, nby, nbx), out)
-    hi = np.empty((nbz, nby, nbx), out)
-    for z0, slab in slabs(values, size + 1, size):
+    lo = np.empty((nbz, nby, nbx), range_dtype(values.dtype))
+    hi = np.empty_like(lo)
+    # fmin/fmax skip NaN; integers have none, and min/max are faster
+    ops = ((lo, np.fmin), (hi, np.fmax)) if floating else ((lo, np.minimum), (hi, np.maximum))
+
+    def slab_ranges(z0: int, slab: np.ndarray) -> None:
         if floating:
-            slab = np.where(np.isfinite(slab), slab, np.nan)  # fmin/fmax skip NaN
-        for result, ufunc in ((lo, np.fmin), (hi, np.fmax)):
+            infinite = np.isinf(slab)
+            if infinite.any():
+                slab = np.where(infinite, np.nan, slab)
+        for result, ufunc in ops:
             plane = ufunc.reduce(slab, axis=0)
             rows = _windows(plane, 0, size, nby, ufunc)
             result[z0 // size] = _windows(rows, 1, size, nbx, ufunc)
+
+    for_each_slab(values, size + 1, size, slab_ranges)
     return lo, hi
 
 

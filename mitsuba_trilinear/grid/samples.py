@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..cache import SharedCache
-from ..io.mapped import slabs
+from ..io.mapped import for_each_slab
 from ..volume import Volume
 from . import accel, layout
 
@@ -73,10 +73,9 @@ class SharedSamples:
         # brick ranges by brick size, and the gradients: made on first use, kept
         self._derived: SharedCache[object, object] = SharedCache(weak=False)
         lo, hi = self.ranges(accel.DEFAULT_BRICK)
-        finite = np.isfinite(lo)
-        if not finite.any():
+        if np.issubdtype(lo.dtype, np.floating) and np.isnan(lo).all():  # NaN: a brick without finite samples
             raise ValueError(f"{volume.source}: no finite samples (all NaN or infinite)")
-        self.finite_range = (float(lo[finite].min()), float(hi[finite].max()))
+        self.finite_range = (float(np.nanmin(lo)), float(np.nanmax(hi)))
         self.centre = float(0.5 * (self.finite_range[0] + self.finite_range[1])) if self._centred else 0.0
         self._lock = threading.Lock()
         self._pools: dict[int, Pool] = {}
@@ -90,7 +89,7 @@ class SharedSamples:
         if self._centred:
             dt = self.source_dtype.type
             return (np.asarray(x, dtype=self.source_dtype) - dt(self.centre)).astype(np.float32)
-        return np.asarray(x, dtype=np.float32)
+        return np.asarray(x).astype(np.float32, copy=False)
 
     def _stored(self, slab: np.ndarray) -> np.ndarray:
         if self._centred:
@@ -105,9 +104,7 @@ class SharedSamples:
     def kernel_ranges(self, brick: int) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`ranges` in kernel units (NaN where a brick has no finite sample)."""
         def make():
-            lo, hi = self.ranges(brick)
-            return tuple(np.where(np.isfinite(r), self.kernel_value(np.nan_to_num(r)), np.nan).astype(np.float32)
-                         for r in (lo, hi))
+            return tuple(self.kernel_value(r) for r in self.ranges(brick))  # NaN stays NaN
         return self._derived.get_or_make(("kernel ranges", brick), make)
 
     def pool(self, brick: int, interval, user=None) -> Pool:
@@ -154,7 +151,8 @@ class SharedSamples:
         side, stride = layout.record_side(size), layout.record_stride(size)
         records = np.zeros((max(flat.size, 1), stride), self.dtype)  # drjit cannot gather from nothing
         layers = np.flatnonzero(stored.reshape(nbz, -1).any(axis=1))
-        for z0, slab in slabs(values, side, size, only=layers):
+
+        def layer_records(z0: int, slab: np.ndarray) -> None:  # one layer of bricks; its own rows
             bz = z0 // size
             slab = self._stored(slab)
             # zeros beyond the grid: never a corner of a valid cell
@@ -165,6 +163,8 @@ class SharedSamples:
                                                    (size * sy, size * sx, sz, sy, sx), writeable=False)
             by, bx = np.nonzero(stored[bz])
             records[slot_of[(bz * nby + by) * nbx + bx], :side**3] = view[by, bx].reshape(by.size, side**3)
+
+        for_each_slab(values, side, size, layer_records, only=layers)
         return records, slot_of
 
     def gradients(self):

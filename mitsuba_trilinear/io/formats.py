@@ -199,7 +199,7 @@ def load_nifti(path: Path, volume: int | None = None) -> Volume:
     except ImportError:
         raise VolumeFileError(f"{path}: reading NIfTI needs nibabel: pip install \"mitsuba-trilinear[nifti]\"") from None
     try:
-        img = nibabel.load(str(path), mmap=_mapped(path))
+        img = nibabel.load(str(path), mmap="r" if _mapped(path) else False)  # read-only: pages may be dropped (io.mapped)
     except Exception as exc:  # noqa: BLE001 (nibabel raises many kinds on bad files)
         raise VolumeFileError(f"{path}: not a readable NIfTI file ({exc})") from None
     shape = tuple(img.shape)

@@ -2,15 +2,18 @@
 
 A loader hands a memory-mapped array over as the Volume's samples (raw files,
 ``.npy``, uncompressed NIfTI); whoever walks them in order (brick ranges, the
-bricks the device stores) reads a copy of a few z rows at a time with
-:func:`slabs`, and the pages read are dropped from the process afterwards: the
-file stays in the page cache, but the resident set only grows by one slab.
+bricks the device stores) reads a few z rows at a time with
+:func:`for_each_slab`, and the pages read are dropped from the process
+afterwards: the file stays in the page cache, but the resident set only grows
+by a slab per thread.
 """
 
 from __future__ import annotations
 
 import mmap
-from typing import Iterator
+import os
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
 
 import numpy as np
 
@@ -38,18 +41,40 @@ def release(values: np.ndarray) -> None:
             pass
 
 
-def slabs(values: np.ndarray, rows: int, step: int | None = None,
-          only=None) -> Iterator[tuple[int, np.ndarray]]:
-    """``(z0, values[z0:z0 + rows])`` as copies, for ``z0 = 0, step, 2 step, ...`` while
-    ``z0 < nz - 1`` (consecutive slabs overlap by ``rows - step`` rows; ``step``
-    defaults to ``rows``), or only the slabs numbered in ``only``. Mapped pages are
-    released after every slab."""
-    step = rows if step is None else step
-    nz = values.shape[0]
+def usable_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _starts(nz: int, step: int, only) -> list[int]:
+    return list(range(0, max(nz - 1, 1), step)) if only is None else [int(k) * step for k in only]
+
+
+def for_each_slab(values: np.ndarray, rows: int, step: int, work: Callable[[int, np.ndarray], None],
+                  only=None) -> None:
+    """``work(z0, values[z0:z0 + rows])`` for ``z0 = 0, step, 2 step, ...`` while ``z0 < nz - 1``
+    (consecutive slabs overlap by ``rows - step`` rows), or for the slabs numbered in
+    ``only``, on a thread per
+    core (numpy's reductions release the GIL), the slab a view rather than a copy:
+    ``work`` reads it and writes its own part of the results. Mapped pages are released
+    after every slab (a page another thread still reads is read again from the page
+    cache: the maps are read-only)."""
+    starts = _starts(values.shape[0], step, only)
     mapped = mapping(values) is not None
-    starts = range(0, max(nz - 1, 1), step) if only is None else (int(k) * step for k in only)
-    for z0 in starts:
-        slab = np.array(values[z0:z0 + rows])
+
+    def run(z0: int) -> None:
+        work(z0, values[z0:z0 + rows])
         if mapped:
             release(values)
-        yield z0, slab
+
+    threads = min(usable_cores(), len(starts))
+    if threads <= 1:
+        for z0 in starts:
+            run(z0)
+        return
+    with ThreadPoolExecutor(threads) as pool:
+        for done in pool.map(run, starts):  # re-raises the first failure
+            pass
