@@ -45,6 +45,9 @@ def test_outputs_and_schema(tiny):
         assert r["hit_fraction"]["secondary"]["ours"] < 0.9  # bounces leave the surface, most escape
         change = r["iso_change"]
         assert change["isos"] == [perf.BLOB_ISO, perf.BLOB_NEW_ISO] and change["ours_s"] > 0 and change["mesh_s"] > 0
+        assert change["changes"] >= 3 and change["vs_steady"] == pytest.approx(change["ours_s"] / change["steady_s"])
+        public = r["public_intersect"]
+        assert public["kernel_s"] > 0 and public["ratio"] == pytest.approx(public["public_s"] / public["kernel_s"])
         assert 0 < r["bits_per_cell"] < 4 and r["triangles"] > 100
         assert 0 < r["occupied_bricks"] <= r["bricks"]
     assert data["records"][-1]["occupied_bricks"] < data["records"][-1]["bricks"]
@@ -52,7 +55,8 @@ def test_outputs_and_schema(tiny):
     assert data["compile"]["first_s"] > 0 and data["compile"]["cache_files"] > 0
     assert data["render"] is None
     md = (out / "perf.md").read_text()
-    for needle in ("| blobs_32 | secondary |", "A new iso value", "bits / cell", "JIT:", data["machine"]["cpu"]):
+    for needle in ("| blobs_32 | secondary |", "A new iso value", "ours / steady", "public numpy `intersect`",
+                   "bits / cell", "JIT:", data["machine"]["cpu"]):
         assert needle in md, needle
     assert "bench: " in progress and "blobs_32: iso change" in progress
 

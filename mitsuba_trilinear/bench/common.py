@@ -35,14 +35,16 @@ def machine_info() -> dict:
     import mitsuba as mi
 
     cpu = platform.processor() or platform.machine()
+    fields: dict = {}
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as f:
             for line in f:
-                if line.lower().startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
+                key, _, value = line.partition(":")
+                fields.setdefault(key.strip().lower(), value.strip())  # the first CPU's
     except OSError:
         pass
+    cpu = fields.get("model name", cpu)
+    flags = set(fields.get("flags", "").split())
     usable = usable_cores()
     versions = {"python": platform.python_version(), "mitsuba": mi.__version__, "drjit": dr.__version__,
                 "numpy": np.__version__}
@@ -54,6 +56,7 @@ def machine_info() -> dict:
     versions["mitsuba_trilinear"] = __version__
     info = {
         "cpu": cpu,
+        "vector": vector_width(flags),
         "cores": os.cpu_count(),
         "usable_cores": usable,
         "platform": platform.platform(),
@@ -63,6 +66,21 @@ def machine_info() -> dict:
     }
     info["drjit_threads"] = int(dr.thread_count())
     return info
+
+
+def vector_width(flags: set) -> str:
+    """The widest x86 vector extension in ``flags`` (``/proc/cpuinfo``) and the float32
+    lanes LLVM packs with it, e.g. ``"AVX-512 (16 lanes)"``; ``"unknown"`` without flags."""
+    for flag, name, lanes in (("avx512f", "AVX-512", 16), ("avx2", "AVX2", 8), ("avx", "AVX", 8),
+                              ("sse4_2", "SSE4.2", 4)):
+        if flag in flags:
+            return f"{name} ({lanes} lanes)"
+    return "unknown"
+
+
+def machine_label(m: dict) -> str:
+    """CPU and vector width of a :func:`machine_info`, as the figures name them."""
+    return f"{m['cpu']}, {m.get('vector', 'vector width not recorded')}"
 
 
 def progress_display(total: int, enabled: bool, stream=None) -> Progress:

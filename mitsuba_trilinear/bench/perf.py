@@ -41,7 +41,7 @@ from . import baselines as _baselines
 from . import rays as _rays
 from . import volumes as _volumes
 from ..checks import as_int
-from .common import BenchError, json_bytes, machine_info, progress_display, sync
+from .common import BenchError, json_bytes, machine_info, machine_label, progress_display, sync
 from .run import BaselineRunner, Config, MethodRunner
 
 #: Samples per axis of the blob volumes (full run, --quick).
@@ -123,6 +123,24 @@ def _round_robin(runners: dict, args: dict, rounds: int) -> dict:
     return {name: statistics.median(v) for name, v in times.items()}
 
 
+def _public_cost(runner, kernel_args, rays, rounds: int) -> dict:
+    """Median seconds of the public ``Isosurface.intersect`` (numpy rays in, hits with
+    normals out) and of the kernel call it wraps, on the same rays, interleaved."""
+    surf = runner.surf
+    sync(runner.trace(kernel_args)[1])
+    surf.intersect(*rays)
+    kernel, public = [], []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        sync(runner.trace(kernel_args)[1])
+        kernel.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        surf.intersect(*rays)
+        public.append(time.perf_counter() - start)
+    k, p = statistics.median(kernel), statistics.median(public)
+    return {"kernel_s": k, "public_s": p, "ratio": p / k}
+
+
 def _hit_t(runners: dict, args: dict) -> dict:
     """Each runner's hit parameters on its prepared rays (inf on a miss), in ray units:
     that the timed methods find the same surface on the same rays is checkable."""
@@ -146,18 +164,28 @@ def _build(name: str, vol):
 
 
 def _iso_change(vol, surf, ours_args, mesh_args, iso_pair, rounds: int) -> dict:
-    """Seconds from a new iso value to finished first hits: ours vs marching cubes + BVH + hits."""
+    """Seconds from a new iso value to finished first hits: ours (``rounds`` distinct values
+    from the first of ``iso_pair`` to the second, each with its own occupancy sizes) vs
+    marching cubes + BVH + hits (alternating the pair), and our steady call at one iso."""
     import drjit as dr
 
-    ours, mesh = [], []
-    for k in range(rounds):
-        iso = iso_pair[(k + 1) % 2]  # alternate, so each round is a real change
-        start = time.perf_counter()
-        surf.set_iso(iso)
+    def hits():
         hit = surf.intersect_kernel(*ours_args, frozen=True)
         sync((hit.t, hit.cell, hit.local))
+
+    ours, mesh, steady = [], [], []
+    for iso in np.linspace(iso_pair[0], iso_pair[1], rounds + 1)[1:]:
+        start = time.perf_counter()
+        surf.set_iso(float(iso))
+        hits()
         ours.append(time.perf_counter() - start)
-        changed = _volumes.BenchVolume(vol.name, vol.values, vol.spacing, vol.offset, iso, vol.description)
+    for _ in range(rounds):
+        start = time.perf_counter()
+        hits()
+        steady.append(time.perf_counter() - start)
+    for k in range(rounds):
+        changed = _volumes.BenchVolume(vol.name, vol.values, vol.spacing, vol.offset, iso_pair[(k + 1) % 2],
+                                       vol.description)
         start = time.perf_counter()
         base = _baselines.mesh(changed)
         pi = base.scene.ray_intersect_preliminary(mesh_args[0])
@@ -166,8 +194,9 @@ def _iso_change(vol, surf, ours_args, mesh_args, iso_pair, rounds: int) -> dict:
         del base
     surf.set_iso(iso_pair[0])
     dr.sync_thread()
-    return {"ours_s": statistics.median(ours), "mesh_s": statistics.median(mesh),
-            "ratio": statistics.median(ours) / statistics.median(mesh), "isos": list(iso_pair)}
+    o, m, st = (statistics.median(v) for v in (ours, mesh, steady))
+    return {"ours_s": o, "mesh_s": m, "steady_s": st, "ratio": o / m, "vs_steady": o / st, "isos": list(iso_pair),
+            "changes": rounds}
 
 
 def _render_times(res: int, spp: int, n: int, rounds: int) -> dict:
@@ -288,6 +317,7 @@ def run_perf(out=None, quick: bool = False, sizes=None, rounds: int | None = Non
             bar.step(f"{vol.name}: {family} rays")
             if family == "primary":
                 primary_args = args
+                public = _public_cost(built["ours"], args["ours"], ray_set, rounds)
         iso_change = _iso_change(vol, surf, primary_args["ours"], primary_args["mesh"], (vol.iso, new_iso),
                                  max(3, rounds // 2))
         bar.step(f"{vol.name}: iso change")
@@ -309,6 +339,7 @@ def run_perf(out=None, quick: bool = False, sizes=None, rounds: int | None = Non
             "bricks": int(np.prod(surf.grid.brick_res)),
             "triangles": built["mesh"].info.get("triangles"),
             "iso_change": iso_change,
+            "public_intersect": public,
         })
         del built, surf
     rend = None
@@ -367,7 +398,7 @@ def perf_markdown(results: dict) -> str:
     m = results["machine"]
     lines = [
         "# Speed: ours vs Mitsuba's sdfgrid vs a marching-cubes mesh (Embree)", "",
-        f"Machine: {m['cpu']}, {m.get('drjit_threads', m['usable_cores'])} threads, variant `{m['variant']}`, "
+        f"Machine: {machine_label(m)}, {m.get('drjit_threads', m['usable_cores'])} threads, variant `{m['variant']}`, "
         f"Mitsuba {m['versions']['mitsuba']}, Dr.Jit {m['versions']['drjit']}; {m['date']}. "
         f"Medians of {results['settings']['rounds']} round-robin rounds; "
         f"{results['settings']['camera_side']}^2 rays per set.", "",
@@ -380,11 +411,19 @@ def perf_markdown(results: dict) -> str:
             rate, ratio = r["mrays_per_s"][fam], r["ratios"][fam]
             lines.append(f"| {r['volume']} | {fam} | {rate['ours']:.2f} | {rate['sdfgrid']:.2f} | {rate['mesh']:.2f} "
                          f"| {ratio['vs_mesh']:.2f} | {ratio['vs_sdfgrid']:.2f} |")
+    lines += ["", "## The public numpy `intersect` (hits with normals) vs the kernel it wraps, primary rays", "",
+              "| volume | kernel | `Isosurface.intersect` | ratio |", "|---|---|---|---|"]
+    for r in results["records"]:
+        c = r.get("public_intersect")
+        if c:
+            lines.append(f"| {r['volume']} | {c['kernel_s'] * 1e3:.1f} ms | {c['public_s'] * 1e3:.1f} ms | {c['ratio']:.2f} |")
     lines += ["", "## A new iso value to the first finished hits", "",
-              "| volume | iso | ours: set_iso + hits | mesh: marching cubes + BVH + hits | ratio |", "|---|---|---|---|---|"]
+              "| volume | iso | ours: set_iso + hits | our steady call | ours / steady | mesh: marching cubes + BVH + hits "
+              "| ours / mesh |", "|---|---|---|---|---|---|---|"]
     for r in results["records"]:
         c = r["iso_change"]
-        lines.append(f"| {r['volume']} | {c['isos'][0]:g} -> {c['isos'][1]:g} | {c['ours_s'] * 1e3:.1f} ms "
+        lines.append(f"| {r['volume']} | {c['isos'][0]:g} -> {c['isos'][1]:g} ({c['changes']} values) "
+                     f"| {c['ours_s'] * 1e3:.1f} ms | {c['steady_s'] * 1e3:.1f} ms | {c['vs_steady']:.2f} "
                      f"| {c['mesh_s'] * 1e3:.0f} ms | {c['ratio']:.3f} |")
     lines += ["", "## Set-up and memory", "",
               "| volume | cells | ours set-up | ours extra memory | bits / cell | occupied bricks | sdfgrid set-up "

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import BenchError, json_bytes, machine_info
+from .common import BenchError, json_bytes, machine_info, machine_label
 
 #: Scan sizes (samples per axis), full and ``--quick``.
 SIZES = (512, 1024)
@@ -216,7 +216,7 @@ def _gib(v) -> str:
 
 def scale_markdown(results: dict) -> str:
     m = results["machine"]
-    lines = [f"Large uint16 scans from raw files ({m['cpu']}, {m['usable_cores']} cores, {m['variant']}); "
+    lines = [f"Large uint16 scans from raw files ({machine_label(m)}, {m['usable_cores']} cores, {m['variant']}); "
              f"memory in GiB, throughput on {CAMERA_SIDE}^2 camera rays:", "",
              "| scan | file | set-up s | peak growth | x file | steady growth | stored bricks | bytes/voxel | Mrays/s | rays hitting |",
              "|---|---|---|---|---|---|---|---|---|---|"]

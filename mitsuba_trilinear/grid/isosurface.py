@@ -16,7 +16,7 @@ import numpy as np
 from . import accel, kernel, layout, solvers
 from .. import clipping
 from ..checks import as_int
-from ..hits import Hits, validated_normals, validated_rays
+from ..hits import Hits, device_hits, device_rays, hits_from_device, kernel_rays, validated_normals, validated_rays
 from . import samples as _samples
 from .samples import shared_samples
 from ..volume import Volume, as_volume, validate_iso, warn_if_empty
@@ -231,29 +231,16 @@ class Isosurface:
         ``origins``/``directions`` are (N, 3) arrays; ``tmin``/``tmax`` numbers
         or (N,) arrays. Computation is in float32.
         """
-        o, d, lo, hi = validated_rays(origins, directions, tmin, tmax)
+        o, d, lo, hi = validated_rays(origins, directions, tmin, tmax, keep_float32=True)
         if o.shape[0] == 0:
             return Hits.empty()
 
         # World -> grid: x_grid = L^-1 (x - offset); normals take L^-T (gradients are covectors).
         inv_linear = np.linalg.inv(self.volume.linear)
-        og = ((o - np.array(self.volume.offset)) @ inv_linear.T).astype(np.float32)
-        dg = (d @ inv_linear.T).astype(np.float32)
-        o_mi = mi.Point3f(*(mi.Float(og[:, a]) for a in range(3)))
-        d_mi = mi.Vector3f(*(mi.Float(dg[:, a]) for a in range(3)))
-        hit, normal = _frozen_hits_and_normals(
-            self.grid, self.clip, (self.clip.has_plane, self.clip.has_box), o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)),
-            mi.Matrix3f(inv_linear.T.astype(np.float32)), self.solver, self.normals,
-        )
-
-        t = np.array(hit.t)
-        valid_np = np.isfinite(t)
-        return Hits(
-            t=t,
-            normal=np.nan_to_num(np.array(normal).T.astype(np.float32)),
-            cell=np.where(valid_np, np.array(hit.cell).astype(np.int64), -1),
-            local=np.array(hit.local).T.astype(np.float32),
-        )
+        return hits_from_device(*_frozen_world_hits(
+            self.grid, self.clip, (self.clip.has_plane, self.clip.has_box), *device_rays(o, d, lo, hi),
+            mi.Matrix3d(inv_linear), mi.Point3d(*(float(v) for v in self.volume.offset)), mi.Matrix3f(inv_linear.T.astype(np.float32)),
+            self.solver, self.normals))
 
 
 def _iso_range(value):
@@ -300,12 +287,13 @@ def _frozen_hits(grid, clip, cuts, o, d, tmin, tmax, active, solver, any_hit):
 
 
 @frozen_kernel(limit=16, warn_after=_NO_WARNING)
-def _frozen_hits_and_normals(grid, clip, cuts, o, d, tmin, tmax, normal_matrix, solver, normals):
+def _frozen_world_hits(grid, clip, cuts, o, d, tmin, tmax, to_grid, offset, normal_matrix, solver, normals):
+    o, d = kernel_rays(o, d, to_grid, offset)
     hit = _clipped_hits(grid, clip, o, d, tmin, tmax, mi.Bool(True), solver, False)
     valid = hit.is_valid()
     # World gradient: f_world(x) = f_grid(L^-1 (x - offset)), so grad_world = L^-T grad_grid.
     grad_world = normal_matrix @ _grid_gradient(grid, hit, valid, normals)
-    return hit, dr.select(valid, -dr.normalize(grad_world), 0.0)
+    return device_hits(hit.t, -dr.normalize(grad_world), hit.cell, hit.local, valid)
 
 
 def intersect_rays(

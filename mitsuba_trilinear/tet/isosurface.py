@@ -13,7 +13,7 @@ import numpy as np
 
 from . import kernel as tet_kernel
 from .. import clipping
-from ..hits import Hits, validated_normals, validated_rays
+from ..hits import Hits, device_hits, device_rays, hits_from_device, kernel_rays, validated_normals, validated_rays
 from .mesh import TetMesh, tet_mesh
 from ..volume import validate_iso, warn_if_empty
 from ..frozen import frozen_kernel
@@ -187,27 +187,18 @@ class TetIsosurface:
         Returns :class:`~mitsuba_trilinear.hits.Hits` with ``cell`` the
         hit tetrahedron and ``local`` its barycentric coordinates 1..3.
         """
-        o, d, lo, hi = validated_rays(origins, directions, tmin, tmax)
+        o, d, lo, hi = validated_rays(origins, directions, tmin, tmax, keep_float32=True)
         if o.shape[0] == 0:
             return Hits.empty()
-        local = (o - self.origin).astype(np.float32)  # in float64 first
-        o_mi = mi.Point3f(*(mi.Float(local[:, a]) for a in range(3)))
-        d_mi = mi.Vector3f(*(mi.Float(d[:, a].astype(np.float32)) for a in range(3)))
-        hit = self.intersect_kernel(o_mi, d_mi, mi.Float(lo.astype(np.float32)), mi.Float(hi.astype(np.float32)))
+        o_flat, d_flat, lo, hi = device_rays(o, d, lo, hi)
+        o_mi, d_mi = kernel_rays(o_flat, d_flat, mi.Matrix3d(1.0), mi.Point3d(*(float(v) for v in self.origin)))
+        hit = self.intersect_kernel(o_mi, d_mi, lo, hi)
         valid = hit.is_valid()
         g = self.gradient_kernel(o_mi, d_mi, hit, valid)
-        normal = dr.select(valid, -dr.normalize(g), 0.0)
         bary = tet_kernel.barycentric(self.data, o_mi + hit.t * d_mi, hit.tet, valid)
-        dr.eval(hit, normal, bary)
-        t = np.array(hit.t)
-        ok = np.isfinite(t)
-        local = np.stack([np.array(b) for b in bary[1:]], axis=1).astype(np.float32)
-        return Hits(
-            t=t,
-            normal=np.nan_to_num(np.array(normal).T.astype(np.float32)),
-            cell=np.where(ok, np.array(hit.tet).astype(np.int64), -1),
-            local=np.where(ok[:, None], local, 0.0).astype(np.float32),
-        )
+        out = device_hits(hit.t, -dr.normalize(g), hit.tet, mi.Vector3f(bary[1], bary[2], bary[3]), valid)
+        dr.eval(out)
+        return hits_from_device(*out)
 
 
 def _clipped_hits(data, clip, o, d, tmin, tmax, active, any_hit):
