@@ -103,6 +103,9 @@ def test_cli_perf(tmp_path, capsys):
     (["bench", "--out", "{out}", "--sizes", "17"], "--sizes: only with --perf"),
     (["bench", "--out", "{out}", "--perf", "--sizes", "2"], "expected grid sizes >= 3"),
     (["bench", "--out", "{out}", "--perf", "--methods", "march"], "--methods: not used with --perf"),
+    (["bench", "--out", "{out}", "--scale"], "--scale: only with --perf"),
+    (["bench", "--out", "{out}", "--perf", "--scale", "--no-ct"], "--no-ct: not used with --scale"),
+    (["bench", "--out", "{out}", "--perf", "--scale", "--sizes", "4"], "sizes: expected an integer >= 16, got 4"),
 ])
 def test_cli_perf_bad_arguments(tmp_path, capsys, argv, expect):
     out = tmp_path / "out"
@@ -116,6 +119,44 @@ def test_perf_times_frozen_replays_and_the_accuracy_bench_does_not():
     from mitsuba_trilinear.bench import run as bench_run
 
     vol = perf.blob_volume(16)
-    runner, _ = perf._build("ours", vol)
-    assert runner.frozen
+    runner, _ = perf._build("ours", vol, perf.BLOB_NEW_ISO)
+    assert runner.frozen and runner.surf.options["iso_range"] == (perf.BLOB_ISO, perf.BLOB_NEW_ISO)
     assert not bench_run.MethodRunner(bench_run.Config("interval", {}, "method"), vol).frozen
+
+
+def test_scale_bench_measures_scans_read_from_raw_files(tmp_path, capsys):
+    from mitsuba_trilinear.bench import scale
+
+    out = tmp_path / "scale"
+    argv = ["bench", "--perf", "--scale", "--out", str(out), "--sizes", "40,56", "--rounds", "1"]
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    assert "| 56^3 |" in capsys.readouterr().out
+    data = json.loads((out / "scale.json").read_text())
+    assert [r["n"] for r in data["records"]] == [40, 56]
+    for r in data["records"]:
+        assert r["file_bytes"] == 2 * r["n"] ** 3  # uint16, nothing else in the file
+        assert 0 < r["stored_bricks"] <= r["bricks"] and r["occupied_bricks"] <= r["stored_bricks"]
+        assert r["sample_bytes"] > 0 and r["bytes_per_voxel"] == pytest.approx(
+            (r["sample_bytes"] + r["accel_bytes"]) / r["voxels"])
+        assert r["rays"] == scale.CAMERA_SIDE ** 2 and 0 < r["hits"] < r["rays"] and r["mrays_per_s"] > 0
+        assert r["setup_s"] > 0 and r["rss_steady_growth"] is not None
+    e = data["extrapolated"]
+    assert e["n"] == 2048 and e["from_n"] == 56
+    assert e["file_bytes"] == pytest.approx(data["records"][-1]["file_bytes"] * (2048 / 56) ** 3)
+    md = (out / "scale.md").read_text()
+    assert "| 2048^3 (from 56^3) |" in md and data["machine"]["cpu"] in md and data["machine"]["vector"] in md
+    assert not list(tmp_path.glob("**/*.raw"))  # the scans are removed
+
+
+def test_synthetic_scan_is_written_slab_by_slab(tmp_path):
+    from mitsuba_trilinear.bench import scale
+
+    path = tmp_path / "scan.raw"
+    scale.write_scan(path, 40)
+    values = np.fromfile(path, "<u2").reshape(40, 40, 40)
+    assert values.min() == scale.TISSUE and values.max() == scale.BONE
+    # the spheres, as described: bone inside each centre, tissue far from all of them
+    for centre, radius in scale.spheres(40):
+        k, j, i = np.round(centre[::-1]).astype(int)
+        if radius > 3:
+            assert values[k, j, i] == scale.BONE

@@ -59,6 +59,16 @@ def test_readme_perf_tables_are_the_generated_ones():
     assert machine in text
 
 
+def test_readme_scale_table_is_the_generated_one():
+    """The README's large-scan table is copied from the committed ``bench --perf --scale`` output."""
+    md = (README.parent / "docs" / "scale" / "scale.md").read_text()
+    (table,) = [block for block in md.split("\n\n") if block.startswith("| ")]
+    assert "| 1024^3 |" in table and "2048^3 (from 1024^3)" in table
+    assert table.strip() in README.read_text()
+    header = md.split("\n\n")[0]
+    assert header in README.read_text()
+
+
 def test_readme_tet_table_is_the_generated_one():
     """The README's tetrahedral table is copied from the committed ``bench --tet`` output."""
     table = (README.parent / "docs" / "tet" / "tet.md").read_text().split("\n\n")[0].strip()

@@ -176,3 +176,33 @@ def test_a_failing_slab_is_raised(monkeypatch):
 def test_bad_iso_range(blobs, value, message):
     with pytest.raises(ValueError, match=message):
         mt.Isosurface(blobs, 0.25, iso_range=value)
+
+
+@pytest.mark.parametrize("given, options", [
+    ("0.2, 0.5", (0.2, 0.5)), ("0.2 0.5", (0.2, 0.5)), ("iso", "iso"), ("all", "all"),
+])
+def test_shape_iso_range_property(given, options):
+    import mitsuba as mi
+
+    values = mt.data.blobs("cube", 16).values
+    shape = mi.load_dict({"type": "trilinear", "data": mi.TensorXf(values), "iso": 0.3, "iso_range": given})
+    assert shape.isosurface.options["iso_range"] == options
+    pool = shape.isosurface._pool
+    shape.set_iso(0.45)  # in the range (or every brick stored): nothing is stored again
+    assert (shape.isosurface._pool is pool) == (options != "iso")
+    # "iso": the new value's bricks are stored (here the same ones: their records are kept)
+    assert shape.isosurface._pool.samples is pool.samples
+
+
+@pytest.mark.parametrize("given, message", [
+    ("0.5, 0.2", r"trilinear shape 'blob': iso_range: expected finite lo <= hi, got \(0\.5, 0\.2\)"),
+    ("some", r"trilinear shape 'blob': iso_range: expected \(lo, hi\), 'iso' or 'all', got 'some'"),
+    ("0.1, 0.2, 0.3", r"trilinear shape 'blob': iso_range: expected \(lo, hi\), 'iso' or 'all', got \(0\.1, 0\.2, 0\.3\)"),
+])
+def test_bad_shape_iso_range_property(given, message):
+    import mitsuba as mi
+
+    values = mt.data.blobs("cube", 16).values
+    with pytest.raises(Exception, match=message):  # Mitsuba's loader carries the shape's message
+        mi.load_dict({"type": "scene", "blob": {"type": "trilinear", "data": mi.TensorXf(values), "iso": 0.3,
+                                                "iso_range": given}})

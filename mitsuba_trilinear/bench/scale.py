@@ -9,6 +9,8 @@ fresh process per size:
 * **set-up**: ``load_volume(path, dims, dtype="uint16")`` (memory-mapped) and
   ``Isosurface(volume, iso)`` until its acceleration data are evaluated, with
   the kernels already in drjit's cache (a small scan of the same type first);
+  the median of :data:`PROCESSES` fresh processes (the scan is read from the
+  page cache: it was just written);
 * **memory**: the growth of the resident set over the set-up, at its peak
   (``VmHWM`` after resetting it) and afterwards, against the file's size; the
   isosurface's own bytes (stored bricks' samples plus acceleration data) per voxel;
@@ -33,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import as_int
 from .common import BenchError, json_bytes, machine_info, machine_label
 
 #: Scan sizes (samples per axis), full and ``--quick``.
@@ -43,6 +46,8 @@ TISSUE, BONE, ISO = 1000, 3000, 2000.5
 #: Camera rays per side; timed rounds.
 CAMERA_SIDE = 512
 ROUNDS = 5
+#: Fresh processes per scan (set-up and memory: the run of the median set-up).
+PROCESSES = 3
 
 
 def spheres(n: int) -> list[tuple[np.ndarray, float]]:
@@ -165,8 +170,11 @@ class _Box:
 def run_scale(out: Path | None = None, quick: bool = False, sizes=None, rounds: int | None = None) -> dict:
     """Write each scan, measure it in a fresh process, extrapolate to 2048^3; write ``scale.json`` and
     ``scale.md`` into ``out`` (if given)."""
-    sizes = list(sizes or (QUICK_SIZES if quick else SIZES))
-    rounds = rounds or ROUNDS
+    try:
+        sizes = [as_int(n, "sizes", minimum=16) for n in (sizes or (QUICK_SIZES if quick else SIZES))]
+        rounds = as_int(rounds, "rounds", minimum=1) if rounds is not None else ROUNDS
+    except ValueError as exc:
+        raise BenchError(str(exc)) from None
     started = time.perf_counter()
     records = []
     with tempfile.TemporaryDirectory(prefix="mitsuba_trilinear_scale_") as tmp:
@@ -178,21 +186,31 @@ def run_scale(out: Path | None = None, quick: bool = False, sizes=None, rounds: 
             code = (f"import json, mitsuba as mi; mi.set_variant({_variant()!r}); "
                     f"from mitsuba_trilinear.bench.scale import measure; "
                     f"print('RESULT', json.dumps(measure({str(path)!r}, {n}, {rounds})))")
-            done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+            runs = []
+            for _ in range(PROCESSES):  # set-up and memory once per fresh process
+                done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+                lines = [line for line in done.stdout.splitlines() if line.startswith("RESULT ")]
+                if done.returncode != 0 or not lines:
+                    path.unlink()
+                    raise BenchError(f"bench --scale: the {n}^3 measurement failed: "
+                                     f"{(done.stderr.strip().splitlines() or ['no output'])[-1]}")
+                runs.append(json.loads(lines[-1][len("RESULT "):]))
             path.unlink()
-            lines = [line for line in done.stdout.splitlines() if line.startswith("RESULT ")]
-            if done.returncode != 0 or not lines:
-                raise BenchError(f"bench --scale: the {n}^3 measurement failed: "
-                                 f"{(done.stderr.strip().splitlines() or ['no output'])[-1]}")
-            record = json.loads(lines[-1][len("RESULT "):])
+            # the run of the median set-up, with every run's set-up and peak alongside
+            record = sorted(runs, key=lambda r: r["setup_s"])[len(runs) // 2]
+            record["setup_runs_s"] = [r["setup_s"] for r in runs]
+            record["peak_runs"] = [r["rss_peak_growth"] for r in runs]
             record["write_s"] = written
             records.append(record)
     results = {"machine": machine_info(), "records": records, "extrapolated": extrapolate(records[-1], 2048),
                "settings": {"sizes": sizes, "rounds": rounds, "elapsed_s": time.perf_counter() - started}}
     if out is not None:
+        from ..io.atomic import atomic_write_bytes
+
         out = Path(out)
-        (out / "scale.json").write_bytes(json_bytes(results))
-        (out / "scale.md").write_text(scale_markdown(results) + "\n", encoding="utf-8")
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out / "scale.json", json_bytes(results))
+        atomic_write_bytes(out / "scale.md", (scale_markdown(results) + "\n").encode())
     return results
 
 
@@ -217,7 +235,8 @@ def _gib(v) -> str:
 def scale_markdown(results: dict) -> str:
     m = results["machine"]
     lines = [f"Large uint16 scans from raw files ({machine_label(m)}, {m['usable_cores']} cores, {m['variant']}); "
-             f"memory in GiB, throughput on {CAMERA_SIDE}^2 camera rays:", "",
+             f"memory in GiB (growth of the resident set); set-up and memory of the run with the median "
+             f"set-up of {PROCESSES} fresh processes; throughput on {CAMERA_SIDE}^2 camera rays:", "",
              "| scan | file | set-up s | peak growth | x file | steady growth | stored bricks | bytes/voxel | Mrays/s | rays hitting |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     def ratio(r):

@@ -118,7 +118,7 @@ class SharedSamples:
             if current is not None and current.covered(interval):
                 return current
             covers = (interval,) if current is None else current.covers + (interval,)
-        made = self._make_pool(brick, covers)  # outside the lock: it reads the samples
+        made = self._make_pool(brick, covers, current)  # outside the lock: it reads the samples
         with self._lock:
             current = self._pools.get(brick)
             if current is not None and current.covered(interval) and set(covers) <= set(current.covers):
@@ -129,7 +129,7 @@ class SharedSamples:
             other._pool_changed()
         return made
 
-    def _make_pool(self, brick: int, covers: tuple) -> Pool:
+    def _make_pool(self, brick: int, covers: tuple, current: Pool | None = None) -> Pool:
         lo, hi = self.kernel_ranges(brick)
         finite = np.isfinite(lo)
         if ALL in covers:
@@ -138,6 +138,9 @@ class SharedSamples:
             stored = np.zeros(lo.shape, bool)
             for a, b in covers:
                 stored |= finite & (lo <= b) & (hi >= a)
+        if current is not None and np.array_equal(stored.ravel(), current.slot_of >= 0):
+            # the same bricks: keep their records (nothing is read again)
+            return Pool(current.samples, current.dtype, current.slot_of, current.count, tuple(covers))
         records, slot_of = self._records(brick, stored)
         return Pool(layout.upload(records), self.dtype, slot_of, int(records.shape[0]), tuple(covers))
 

@@ -28,6 +28,20 @@ _GOLDEN_STEPS = 40
 #: How close (cells) to a plane a silhouette point is held on it.
 _PLANE_TOL = 1e-3
 
+
+def _iso_range_prop(value):
+    """The ``iso_range`` property: ``"iso"``, ``"all"`` or two numbers ``"lo, hi"`` (checked by
+    :class:`Isosurface`, whose message names what was given)."""
+    text = str(value).strip()
+    if text in ("iso", "all"):
+        return text
+    parts = text.replace(",", " ").split()
+    try:
+        return tuple(float(v) for v in parts)
+    except ValueError:
+        return text
+
+
 def _param_error(shape_id: str, message: str) -> ValueError:
     return ValueError(f"trilinear shape {shape_id!r}: {message}")
 
@@ -110,6 +124,12 @@ class TrilinearShape(IsosurfaceShape):
          - |float|, |int| ``march``: step in cells (0.5), bisection steps (10).
        * - macrocell
          - |int| Brick side in cells for empty-space skipping (4).
+       * - iso_range
+         - |string| Which bricks' samples the device stores: ``"lo, hi"``
+           (those later ``iso`` values in that range need, so changing it
+           there reads no samples again), ``iso`` (only those the iso value
+           needs) or ``all``. Default: ``all`` up to 2^24 samples, else
+           ``iso`` (see :class:`Isosurface`).
        * - (nested bsdf)
          - |bsdf| Material of the surface.
 
@@ -180,6 +200,8 @@ class TrilinearShape(IsosurfaceShape):
         for name in sorted({opt for defaults in METHODS.values() for opt in defaults} | {"macrocell"}):
             if name in props:
                 options[name] = props[name]
+        if "iso_range" in props:
+            options["iso_range"] = _iso_range_prop(props["iso_range"])
         to_world = props.get("to_world", mi.ScalarTransform4f())
         method = str(props.get("method", "interval"))
 

@@ -5,8 +5,8 @@ that equal the same pixels of the whole render.
 Mitsuba's C++ ``SamplingIntegrator.render`` splats each sample into the film with atomic
 additions from every thread. With a filter wider than a pixel (the default gaussian) a
 pixel receives samples from several threads, whose order of addition changes from run to
-run, and so do the last bits of a few per cent of the pixels. Here the film sums are
-block reductions and gathers in a fixed order (:func:`_accumulate`), so a render
+run, and so do the last bits of a few per cent of the pixels. Here each pixel gathers
+its samples in a fixed order (:func:`_accumulate`), so a render
 depends only on its scene, seed and sample count, whatever the threads.
 
 A sample's random numbers come from the sensor's sampler as in Mitsuba. For the
@@ -182,6 +182,7 @@ def _opaque_point(p) -> mi.Point2f:
     return mi.Point2f(dr.opaque(mi.Float, float(p[0])), dr.opaque(mi.Float, float(p[1])))
 
 
+@dr.syntax
 def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, r: int,
                 lanes: Window, spp: int) -> mi.Float:
     """Channel-interleaved sums over the ``out`` pixels of filter weight x sample channels.
@@ -190,12 +191,11 @@ def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, 
     lanes per pixel, row by row. Each reaches the pixels within ``r`` of its own whose
     centres lie within the filter's radius, with Mitsuba's image-block weights (the
     filter at the pixel centre minus the sample position; weight 1 at its own pixel
-    for the box filter). For every offset ``d`` the weighted samples of each pixel are
-    summed by a block reduction, whose order of additions is fixed whatever the
-    threads, and each output pixel then adds the sums of its neighbours ``q - d`` in
-    one fixed order: so every bit of a pixel depends on its samples only, and a window
-    sums exactly as the whole film does. A zero weight adds nothing (a NaN sample does
-    not reach pixels its filter does not).
+    for the box filter). Each output pixel gathers the samples of its neighbours
+    ``q - d`` (offsets row by row, each pixel's samples in order) in one kernel: so
+    every bit of a pixel depends on its samples only, whatever the threads, and a
+    window sums exactly as the whole film does. A zero weight adds nothing (a NaN
+    sample does not reach pixels its filter does not).
     """
     n_channels, count = len(channels), dr.width(put_at)
     crop_offset = mi.ScalarPoint2f(film.crop_offset())
@@ -205,42 +205,42 @@ def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, 
     # the sample's own pixel centre in film coordinates
     centre = (mi.Point2f(mi.Float(pixel % width), mi.Float(pixel // width))
               + _opaque_point(crop_offset + mi.ScalarVector2f(lanes.x + 0.5, lanes.y + 0.5)))
+    weights_x, weights_y = [], []  # per offset: each sample's weight along the axis
     if r > 0:
         rfilter, radius = film.rfilter(), film.rfilter().radius()
-        weights_x, weights_y = [], []
         for i in range(-r, r + 1):
             for weights, rel in ((weights_x, centre.x + float(i) - put_at.x), (weights_y, centre.y + float(i) - put_at.y)):
                 weights.append(dr.select(dr.abs(rel) <= radius, rfilter.eval(rel), 0.0))
-    dr.eval(channels)
+    dr.eval(channels, weights_x, weights_y)  # read by gathers below
 
-    # sizes as opaque values, so that another window or film reuses the compiled kernels
-    channel_stride, pixels = dr.opaque(mi.UInt32, count), dr.opaque(mi.UInt32, lanes.width * lanes.height)
-    sums = []  # per offset (row by row): channel-major sums over each sampled pixel's samples
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            weighted = dr.zeros(mi.Float, n_channels * count)
-            weight = mi.Float(1.0) if r == 0 else weights_x[dx + r] * weights_y[dy + r]
-            for k, value in enumerate(channels):
-                dr.scatter(weighted, dr.select(weight != 0.0, weight * value, 0.0), lane + k * channel_stride)
-            sums.append(dr.block_reduce(dr.ReduceOp.Add, weighted, spp, mode="evaluated"))
-
+    # sizes as opaque values, so that another window, film or sample count reuses the kernel
     q = dr.arange(mi.UInt32, out.width * out.height)
     qx = mi.Int32(q % dr.opaque(mi.UInt32, out.width)) + dr.opaque(mi.Int32, out.x - lanes.x)
     qy = mi.Int32(q // dr.opaque(mi.UInt32, out.width)) + dr.opaque(mi.Int32, out.y - lanes.y)
     lw, lh = dr.opaque(mi.Int32, lanes.width), dr.opaque(mi.Int32, lanes.height)
+    per_pixel = dr.opaque(mi.UInt32, spp)
     totals = [mi.Float(0.0) for _ in range(n_channels)]
-    index = 0
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
             sx, sy = qx - dx, qy - dy  # the source pixel, in the lanes' grid
             inside = (sx >= 0) & (sx < lw) & (sy >= 0) & (sy < lh)
-            source = mi.UInt32(sy) * mi.UInt32(lw) + mi.UInt32(sx)
-            for k in range(n_channels):
-                totals[k] += dr.gather(mi.Float, sums[index], source + k * pixels, inside)
-            index += 1
+            first = (mi.UInt32(sy) * mi.UInt32(lw) + mi.UInt32(sx)) * per_pixel
+            sums = list(totals)
+            k = mi.UInt32(0)
+            while inside & (k < per_pixel):
+                sample = first + k
+                weight = mi.Float(1.0)
+                if dr.hint(r > 0, mode="scalar"):
+                    weight = (dr.gather(mi.Float, weights_x[dx + r], sample)
+                              * dr.gather(mi.Float, weights_y[dy + r], sample))
+                for c in range(n_channels):
+                    value = channels[c] if dr.width(channels[c]) == 1 else dr.gather(mi.Float, channels[c], sample)
+                    sums[c] += dr.select(weight != 0.0, weight * value, 0.0)
+                k += 1
+            totals = sums
     interleaved = dr.zeros(mi.Float, out.width * out.height * n_channels)
-    for k, total in enumerate(totals):
-        dr.scatter(interleaved, total, q * n_channels + k)
+    for c, total in enumerate(totals):
+        dr.scatter(interleaved, total, q * n_channels + c)
     return interleaved
 
 
