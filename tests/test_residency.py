@@ -9,6 +9,7 @@ import pytest
 import mitsuba_trilinear as mt
 from mitsuba_trilinear.grid import accel, layout
 from mitsuba_trilinear.io import formats, mapped
+from mitsuba_trilinear.plugins.base import iso_shapes
 
 
 def _rays(rng, n=3000):
@@ -206,3 +207,20 @@ def test_bad_shape_iso_range_property(given, message):
     with pytest.raises(Exception, match=message):  # Mitsuba's loader carries the shape's message
         mi.load_dict({"type": "scene", "blob": {"type": "trilinear", "data": mi.TensorXf(values), "iso": 0.3,
                                                 "iso_range": given}})
+
+
+def test_large_volumes_do_not_offer_their_samples_as_a_parameter(monkeypatch):
+    import mitsuba as mi
+
+    from mitsuba_trilinear.plugins import trilinear
+
+    values = mt.data.blobs("cube", 16).values
+    scene = mt.load_dict({"type": "scene", "blob": {"type": "trilinear", "data": mi.TensorXf(values), "iso": 0.3}})
+    assert "blob.data" in mi.traverse(scene)
+    monkeypatch.setattr(trilinear, "DATA_PARAM_SAMPLES", values.size - 1)
+    scene = mt.load_dict({"type": "scene", "blob": {"type": "trilinear", "data": mi.TensorXf(values), "iso": 0.3}})
+    params = mi.traverse(scene)
+    assert "blob.data" not in params and "blob.iso" in params  # no float32 copy of a large scan
+    params["blob.iso"] = 0.4
+    params.update()
+    assert iso_shapes(scene)[0].iso == pytest.approx(0.4)

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..grid import kernel
 from ..grid.isosurface import METHODS, Isosurface
+from ..grid.samples import ALL_BRICKS_SAMPLES
 from ..io.series import VolumeSeries, frame_index
 from ..volume import Volume
 from .base import IsosurfaceShape, SilhouettePoint, clip_props, held_plane, refuse_emitter, surface_props, transform_matrix
@@ -27,6 +28,9 @@ PreliminaryHit = kernel.GridHit
 _GOLDEN_STEPS = 40
 #: How close (cells) to a plane a silhouette point is held on it.
 _PLANE_TOL = 1e-3
+#: Volumes of more samples do not offer the scene parameter ``data`` (a float32 copy of
+#: every sample, on the host and on the device: 8 GiB for a 1024^3 scan).
+DATA_PARAM_SAMPLES = ALL_BRICKS_SAMPLES
 
 
 def _iso_range_prop(value):
@@ -157,7 +161,9 @@ class TrilinearShape(IsosurfaceShape):
          - ``mi.TensorXf`` ``[nz, ny, nx]``: the samples, float32 (a copy,
            made on the first traversal; those of the frame shown). A tensor
            of the same shape replaces them for this shape only and rebuilds
-           its acceleration data (until another frame is shown).
+           its acceleration data (until another frame is shown). Offered for
+           volumes of at most 2^24 samples: a larger scan is not copied
+           whole (give the shape a new volume instead).
        * - frame
          - ``mi.Int32`` of one value, not differentiable: the frame of a
            series shown, applied as ``set_frame`` (0 for one volume). Given
@@ -216,6 +222,12 @@ class TrilinearShape(IsosurfaceShape):
         self.placement = placement
         self.series = series  # the VolumeSeries shown, or None
         self._frame = frame
+
+    def _param_names(self) -> tuple[str, ...]:
+        names = super()._param_names()
+        if self.isosurface.volume.values.size > DATA_PARAM_SAMPLES:
+            return tuple(name for name in names if name != "data")
+        return names
 
     # -- frames of a series (see IsosurfaceShape.set_frame) -------------------
     @property
