@@ -35,7 +35,7 @@ def files(tmp_path):
 
 
 CASES = {
-    "truncated": ('<string name="filename" value="trunc.npy"/>', 0.5, r"trunc.npy: not a readable .npy file"),
+    "truncated": ('<string name="filename" value="trunc.npy"/>', 0.5, r"trunc.npy: truncated: its header claims shape \(8, 8, 8\)"),
     "raw dims": ('<string name="filename" value="v.raw"/><string name="dims" value="9, 8, 8"/>'
                  '<string name="dtype" value="float32"/>', 0.5, r"v.raw: 2048 bytes, expected 2304 for 9x8x8 float32"),
     "all NaN": ('<string name="filename" value="nan.npy"/>', 0.5, r"nan.npy: no finite samples"),

@@ -233,7 +233,7 @@ def test_npz_archives(tmp_path):
         mt.load_volume(two, key="c")
     pickled = tmp_path / "objects.npz"
     np.savez(pickled, v=np.array([{"x": 1}], dtype=object))
-    with pytest.raises(VolumeFileError, match="objects.npz: array 'v' holds Python objects"):
+    with pytest.raises(VolumeFileError, match="objects.npz: array 'v': holds Python objects"):
         mt.load_volume(pickled)
     single = tmp_path / "single.npz"
     np.save(tmp_path / "single.npy", values)

@@ -6,4 +6,8 @@ from __future__ import annotations
 
 
 class VolumeFileError(ValueError):
-    """A volume file is missing, unreadable, truncated or not supported."""
+    """A volume file is missing, unreadable, truncated or not supported. The message is one
+    line (the readers' own multi-line messages are joined), naming the file first."""
+
+    def __init__(self, message: str = "") -> None:
+        super().__init__(" ".join(str(message).split()))

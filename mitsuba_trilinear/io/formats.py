@@ -11,8 +11,11 @@ validation) gets the file's name from :func:`.volumes.load`, which calls these.
 
 from __future__ import annotations
 
+import gzip
 import os
 import struct
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +23,7 @@ import numpy as np
 
 from ..checks import as_int
 from ..volume import Volume
+from . import npyfile
 from .atomic import atomic_write_bytes
 from .errors import VolumeFileError
 
@@ -42,52 +46,29 @@ def _mapped(path: Path) -> bool:
 
 def load_npy(path: Path, spacing=None, offset=None) -> Volume:
     """A NumPy ``.npy`` array ``[z, y, x]`` (memory-mapped from :data:`MAP_BYTES` on); pickled
-    objects are refused."""
-    try:
-        values = None
-        if _mapped(path):
-            try:
-                values = np.load(path, mmap_mode="r", allow_pickle=False)
-            except ValueError:
-                values = None  # e.g. an object array, which the plain read below names
-        if values is None:
-            values = np.load(path, allow_pickle=False)
-    except ValueError as exc:
-        # numpy reports object arrays as "allow_pickle=False"; say what it means
-        if "pickle" in str(exc):
-            raise VolumeFileError(f"{path}: holds Python objects (pickled data), which are never loaded") from None
-        raise VolumeFileError(f"{path}: not a readable .npy file ({exc})") from None
-    if isinstance(values, np.lib.npyio.NpzFile):  # np.load sniffs zip archives
-        values.close()
+    objects are refused, and the header is checked against the file (:mod:`.npyfile`)."""
+    if zipfile.is_zipfile(path):  # np.save never writes one; np.savez does
         raise VolumeFileError(f"{path}: is an .npz archive, expected a single .npy array")
+    values = npyfile.load_npy_array(path, _mapped(path))
     return Volume(values, source=str(path), **_given(spacing, offset))
 
 
 def load_npz(path: Path, key: str | None = None, spacing=None, offset=None) -> Volume:
     """The only array of a NumPy ``.npz`` archive, or the one named ``key``."""
-    try:
-        archive = np.load(path, allow_pickle=False)
-    except ValueError as exc:
-        raise VolumeFileError(f"{path}: not a readable .npz archive ({exc})") from None
-    if not isinstance(archive, np.lib.npyio.NpzFile):
-        raise VolumeFileError(f"{path}: is a single .npy array, not an .npz archive")
-    with archive:
-        names = list(archive.files)
-        if key is None:
-            if len(names) != 1:
-                raise VolumeFileError(f"{path}: holds {len(names)} arrays ({', '.join(names) or 'none'}); "
-                                      "choose one with key=")
-            key = names[0]
-        if key not in names:
-            raise VolumeFileError(f"{path}: no array {key!r}; it holds {', '.join(names) or 'none'}")
-        try:
-            values = archive[key]
-        except ValueError as exc:
-            if "pickle" in str(exc):
-                raise VolumeFileError(f"{path}: array {key!r} holds Python objects (pickled data), "
-                                      "which are never loaded") from None
-            raise
-    return Volume(values, source=f"{path}[{key}]", **_given(spacing, offset))
+    if not zipfile.is_zipfile(path):
+        with open(path, "rb") as fp:
+            is_npy = fp.read(6) == b"\x93NUMPY"
+        raise VolumeFileError(f"{path}: is a single .npy array, not an .npz archive" if is_npy else
+                              f"{path}: not a readable .npz archive (not a zip file)")
+    names = npyfile.npz_names(path)
+    if key is None:
+        if len(names) != 1:
+            raise VolumeFileError(f"{path}: holds {len(names)} arrays ({', '.join(names) or 'none'}); "
+                                  "choose one with key=")
+        key = names[0]
+    if key not in names:
+        raise VolumeFileError(f"{path}: no array {key!r}; it holds {', '.join(names) or 'none'}")
+    return Volume(npyfile.load_npz_array(path, key), source=f"{path}[{key}]", **_given(spacing, offset))
 
 
 def parse_dims(text: str) -> tuple[int, int, int]:
@@ -215,12 +196,46 @@ def load_nifti(path: Path, volume: int | None = None) -> Volume:
     elif volume is not None:
         raise VolumeFileError(f"{path}: volume={volume!r} given, but the file holds a single 3-D volume")
     try:
+        claimed = int(img.header.get_data_offset()) + int(np.prod(img.shape, dtype=object)) * img.get_data_dtype().itemsize
+    except Exception as exc:  # noqa: BLE001 (a damaged header's fields)
+        raise VolumeFileError(f"{path}: not a readable NIfTI file ({exc})") from None
+    held, damage = _nifti_bytes(path, claimed)
+    if damage:
+        raise VolumeFileError(f"{path}: damaged compressed data ({damage})")
+    if held < claimed:  # refused before nibabel allocates what the header claims
+        raise VolumeFileError(f"{path}: truncated: its header claims {claimed} bytes (shape {tuple(img.shape)} of "
+                              f"{img.get_data_dtype()}), the file holds {held}")
+    try:
         data = np.asarray(img.dataobj[..., volume] if len(shape) == 4 else img.dataobj).reshape(shape[:3])
     except Exception as exc:  # noqa: BLE001 (truncated or compressed-stream errors)
         raise VolumeFileError(f"{path}: cannot read the data ({exc})") from None
     # nibabel's array proxy has applied scl_slope / scl_inter already; unscaled samples of an
     # uncompressed file stay memory-mapped, in their own type (see Volume)
     return from_affine(path, data, np.asarray(img.affine, dtype=np.float64))
+
+
+def _nifti_bytes(path: Path, claimed: int) -> tuple[int, str]:
+    """Bytes of the NIfTI file ``path`` once decompressed, counted up to ``claimed`` (memory:
+    one chunk), and what is wrong with a damaged compressed stream ("" if nothing). A gzip
+    file whose trailer records ``claimed`` (modulo 2^32) is taken at its word."""
+    if not path.name.lower().endswith(".gz"):
+        return path.stat().st_size, ""
+    with open(path, "rb") as f:
+        f.seek(max(path.stat().st_size - 4, 0))
+        trailer = f.read(4)
+    if len(trailer) == 4 and int.from_bytes(trailer, "little") == claimed % (1 << 32):
+        return claimed, ""
+    held = 0
+    try:
+        with gzip.open(path, "rb") as stream:
+            while held < claimed:
+                chunk = stream.read(min(1 << 20, claimed - held))
+                if not chunk:
+                    break
+                held += len(chunk)
+    except (OSError, EOFError, zlib.error) as exc:
+        return held, str(exc) or type(exc).__name__
+    return held, ""
 
 
 _VOL_HEADER = struct.Struct("<3sB i 3i i 6f")

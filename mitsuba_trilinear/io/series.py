@@ -34,6 +34,7 @@ import numpy as np
 from ..cache import SharedCache, file_identity
 from ..checks import as_int, as_triple
 from ..volume import Volume
+from . import npyfile
 from .errors import VolumeFileError
 
 #: Characters that make a file name a glob pattern.
@@ -290,11 +291,9 @@ def _frame_info(path: Path, options: dict) -> FrameInfo:
         layout = affine_layout(path, shape, np.asarray(image.affine, dtype=np.float64))
         return FrameInfo(layout.shape, layout.spacing, layout.offset, _axes(layout.orientation), True)
     if name.endswith(".npy") and path.is_file() and set(options) <= {"spacing", "offset"}:
-        try:
-            header = np.load(path, mmap_mode="r", allow_pickle=False)
-        except ValueError:
-            return FrameInfo.of(_read_file(path, options))  # the loader's own message
-        if header.ndim == 3 and min(header.shape) >= 2:
+        with open(path, "rb") as fp:  # the header only, checked against the file (VolumeFileError)
+            header = npyfile.read_header(fp, str(path), path.stat().st_size)
+        if len(header.shape) == 3 and min(header.shape) >= 2:
             spacing, offset = options.get("spacing"), options.get("offset")
             return FrameInfo(tuple(int(n) for n in header.shape),
                              as_triple(1 if spacing is None else spacing, "spacing", True),

@@ -1,0 +1,178 @@
+"""Damaged volume files: every loader gives a right Volume or a VolumeFileError naming the file.
+
+Valid files are written by the test, then cut short, bytes flipped, 4-byte fields
+overwritten with lies (lengths, dimensions), or the magic changed; whatever the
+damage, ``mt.load_volume`` returns a Volume (of the shape the bytes still say) or
+raises :class:`VolumeFileError` (a ``ValueError``) whose message names the file --
+never another exception, and never memory in proportion to a lied-about size.
+Hypothesis draws the damage (derandomized: the same cases on every run; set
+``HYPOTHESIS_PROFILE=fuzz`` for many more).
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import os
+import resource
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import mitsuba_trilinear as mt
+from mitsuba_trilinear.io import formats
+from mitsuba_trilinear.io.errors import VolumeFileError
+
+settings.register_profile("ci", max_examples=60, deadline=None, derandomize=True,
+                          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+settings.register_profile("fuzz", max_examples=3000, deadline=None,
+                          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+VALUES = (np.arange(5 * 6 * 7, dtype=np.float32).reshape(5, 6, 7) % 11) / 10.0
+
+
+def _npy() -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, VALUES)
+    return buf.getvalue()
+
+
+def _npz(compressed: bool) -> bytes:
+    buf = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buf, scan=VALUES)
+    return buf.getvalue()
+
+
+def _vol(tmp_path) -> bytes:
+    path = tmp_path / "valid.vol"
+    formats.write_vol(path, mt.Volume(VALUES, spacing=0.5))
+    return path.read_bytes()
+
+
+def _nifti(tmp_path, compressed: bool) -> bytes:
+    nibabel = pytest.importorskip("nibabel")
+    img = nibabel.Nifti1Image(np.asfortranarray(VALUES.transpose(2, 1, 0)), np.diag([0.5, 0.5, 0.5, 1.0]))
+    path = tmp_path / ("valid.nii.gz" if compressed else "valid.nii")
+    nibabel.save(img, str(path))
+    return path.read_bytes()
+
+
+FORMATS = {
+    ".npy": (lambda tmp: _npy(), {}),
+    ".npz": (lambda tmp: _npz(False), {}),
+    ".npz (deflated)": (lambda tmp: _npz(True), {}),
+    ".raw": (lambda tmp: VALUES.astype("<f4").tobytes(), {"dims": (7, 6, 5), "dtype": "float32"}),
+    ".vol": (_vol, {}),
+    ".nii": (lambda tmp: _nifti(tmp, False), {}),
+    ".nii.gz": (lambda tmp: _nifti(tmp, True), {}),
+}
+
+
+def _suffix(name: str) -> str:
+    return name.split(" ")[0]
+
+
+def _damage(data: bytes, kind: str, where: float, value: int) -> bytes:
+    """``data`` damaged: cut at, one byte changed at, or a 4-byte field overwritten at
+    ``where`` (a fraction of the length, biased to the header), or the first bytes changed."""
+    n = len(data)
+    at = min(int(where * n), n - 1)
+    if kind == "cut":
+        return data[:at]
+    if kind == "flip":
+        return data[:at] + bytes([data[at] ^ (value & 0xFF or 1)]) + data[at + 1:]
+    if kind == "lie":
+        at = min(at, n - 4)
+        return data[:at] + struct.pack("<I", value & 0xFFFFFFFF) + data[at + 4:]
+    if kind == "magic":
+        return bytes([value & 0xFF]) + data[1:]
+    raise AssertionError(kind)
+
+
+def _load_damaged(tmp_path, name: str, data: bytes):
+    suffix = _suffix(name)
+    path = tmp_path / f"damaged{suffix}"
+    path.write_bytes(data)
+    options = FORMATS[name][1]
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    try:
+        volume = mt.load_volume(path, **options)
+    except VolumeFileError as exc:
+        assert str(path) in str(exc), str(exc)  # names the file
+        assert "\n" not in str(exc).strip(), str(exc)  # one line
+        volume = None
+    grown = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024
+    assert grown < 256 << 20, f"{grown} bytes for a {len(data)}-byte file"
+    if volume is not None:
+        assert volume.values.ndim == 3 and min(volume.values.shape) >= 2
+    return volume
+
+
+@pytest.mark.parametrize("array", [np.asfortranarray(VALUES), VALUES.astype(">f4"), VALUES.astype("<u2"),
+                                   VALUES.astype("i1")], ids=["fortran", "big-endian", "uint16", "int8"])
+def test_npy_layouts_and_types_load(tmp_path, array):
+    path = tmp_path / "layout.npy"
+    np.save(path, array)
+    np.testing.assert_array_equal(mt.load_volume(path).values, array)
+    np.savez(tmp_path / "layout.npz", scan=array)
+    np.testing.assert_array_equal(mt.load_volume(tmp_path / "layout.npz").values, array)
+
+
+@pytest.mark.parametrize("array, message", [
+    (np.zeros((3, 3, 3), dtype=[("a", "<f4")]), "samples of type"),
+    (np.zeros((3, 3, 3), "complex64"), "samples of type complex64"),
+    (np.zeros((3, 3, 3), "U2"), "samples of type <U2"),
+])
+def test_npy_of_other_types_is_refused(tmp_path, array, message):
+    path = tmp_path / "other.npy"
+    np.save(path, array)
+    with pytest.raises(VolumeFileError, match=f"other.npy: {message}"):
+        mt.load_volume(path)
+
+
+@pytest.mark.parametrize("name", list(FORMATS))
+def test_valid_files_load(tmp_path, name):
+    volume = _load_damaged(tmp_path, name, FORMATS[name][0](tmp_path))
+    np.testing.assert_array_equal(np.asarray(volume.values, np.float32), VALUES)
+
+
+@pytest.mark.parametrize("name", list(FORMATS))
+@given(kind=st.sampled_from(["cut", "flip", "lie", "magic"]),
+       where=st.one_of(st.floats(0.0, 0.05), st.floats(0.0, 1.0)),
+       value=st.one_of(st.integers(0, 255), st.integers(0, 2**32 - 1), st.sampled_from([0, 1, 2**31 - 1, 2**32 - 1])))
+def test_damaged_files_load_right_or_fail_clearly(tmp_path, name, kind, where, value):
+    valid = FORMATS[name][0](tmp_path)
+    _load_damaged(tmp_path, name, _damage(valid, kind, where, value))
+
+
+@pytest.mark.parametrize("claim", [(10**6, 10**6, 10**6), (2**31, 2, 2), (3, 0, 3)])
+def test_npy_header_claiming_huge_shapes_is_refused_without_allocating(tmp_path, claim):
+    header = {"descr": "<f4", "fortran_order": False, "shape": claim}
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, header)
+    for suffix in (".npy", ".npz"):
+        path = tmp_path / f"liar{suffix}"
+        body = buf.getvalue() + VALUES.tobytes()
+        if suffix == ".npz":
+            import zipfile
+
+            with zipfile.ZipFile(path, "w") as z:
+                z.writestr("scan.npy", body)
+        else:
+            path.write_bytes(body)
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        with pytest.raises(VolumeFileError, match=r"liar\.np[yz].*: (truncated|extra bytes): its header claims shape"):
+            mt.load_volume(path)
+        assert (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024 < 64 << 20
+
+
+def test_gzip_stream_cut_short(tmp_path):
+    data = gzip.compress(_npy())
+    path = tmp_path / "cut.nii.gz"
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(VolumeFileError, match="cut.nii.gz"):
+        mt.load_volume(path)
