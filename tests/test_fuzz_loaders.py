@@ -176,3 +176,16 @@ def test_gzip_stream_cut_short(tmp_path):
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(VolumeFileError, match="cut.nii.gz"):
         mt.load_volume(path)
+
+
+@pytest.mark.parametrize("damage", ["cut", "flip"])
+def test_command_line_names_a_damaged_npz(tmp_path, capsys, damage):
+    """The reported case: a truncated or byte-flipped .npz once gave 'File is not a zip file'."""
+    from mitsuba_trilinear import cli
+
+    data = _npz(False)
+    path = tmp_path / "scan.npz"
+    path.write_bytes(data[: len(data) // 2] if damage == "cut" else _damage(data, "flip", 60 / len(data), 0xFF))
+    assert cli.main(["info", str(path)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"mitsuba-trilinear: error: {path}: "), err

@@ -57,9 +57,11 @@ def load_npz(path: Path, key: str | None = None, spacing=None, offset=None) -> V
     """The only array of a NumPy ``.npz`` archive, or the one named ``key``."""
     if not zipfile.is_zipfile(path):
         with open(path, "rb") as fp:
-            is_npy = fp.read(6) == b"\x93NUMPY"
-        raise VolumeFileError(f"{path}: is a single .npy array, not an .npz archive" if is_npy else
-                              f"{path}: not a readable .npz archive (not a zip file)")
+            start = fp.read(6)
+        if start == b"\x93NUMPY":
+            raise VolumeFileError(f"{path}: is a single .npy array, not an .npz archive")
+        raise VolumeFileError(f"{path}: not a readable .npz archive ("
+                              + ("truncated or damaged: no zip directory)" if start[:2] == b"PK" else "not a zip file)"))
     names = npyfile.npz_names(path)
     if key is None:
         if len(names) != 1:
