@@ -189,3 +189,57 @@ def test_command_line_names_a_damaged_npz(tmp_path, capsys, damage):
     assert cli.main(["info", str(path)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"mitsuba-trilinear: error: {path}: "), err
+
+
+# -- DICOM series and tetrahedral mesh files ---------------------------------------------
+
+
+def _dicom_series(folder) -> None:
+    from tests.helpers.dicom import ct_slice
+
+    folder.mkdir()
+    pixels = (VALUES[0] * 100).astype(np.int16)
+    for k in range(3):
+        ct_slice(folder / f"slice{k}.dcm", float(k), pixels + k)
+
+
+@given(slice_index=st.integers(0, 2), kind=st.sampled_from(["cut", "flip", "lie", "magic"]),
+       where=st.one_of(st.floats(0.0, 0.3), st.floats(0.0, 1.0)), value=st.integers(0, 2**32 - 1))
+@settings(max_examples=40)
+def test_damaged_dicom_series_load_right_or_fail_clearly(tmp_path_factory, slice_index, kind, where, value):
+    pytest.importorskip("pydicom")
+    folder = tmp_path_factory.mktemp("dicom") / "series"
+    _dicom_series(folder)
+    damaged = folder / f"slice{slice_index}.dcm"
+    damaged.write_bytes(_damage(damaged.read_bytes(), kind, where, value))
+    try:
+        volume = mt.load_volume(folder)
+    except VolumeFileError as exc:
+        assert str(folder) in str(exc) and "\n" not in str(exc), str(exc)
+    else:
+        assert volume.values.ndim == 3
+
+
+def _tet_file(tmp_path, suffix: str) -> bytes:
+    meshio = pytest.importorskip("meshio")
+    points = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], float)
+    tets = np.array([[0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]])
+    path = tmp_path / f"valid{suffix}"
+    meshio.write(str(path), meshio.Mesh(points, [("tetra", tets)], point_data={"f": points.sum(axis=1)}))
+    return path.read_bytes()
+
+
+@pytest.mark.parametrize("suffix", [".vtu", ".vtk", ".msh"])
+@given(kind=st.sampled_from(["cut", "flip", "lie", "magic"]),
+       where=st.one_of(st.floats(0.0, 0.2), st.floats(0.0, 1.0)), value=st.integers(0, 2**32 - 1))
+@settings(max_examples=40)
+def test_damaged_mesh_files_load_right_or_fail_clearly(tmp_path_factory, suffix, kind, where, value):
+    tmp = tmp_path_factory.mktemp("mesh")
+    path = tmp / f"damaged{suffix}"
+    path.write_bytes(_damage(_tet_file(tmp, suffix), kind, where, value))
+    try:
+        mesh = mt.load_tet_mesh(path)
+    except ValueError as exc:  # TetMeshFileError, or TetMeshError on what the file holds
+        assert str(path) in str(exc) and "\n" not in str(exc).strip(), f"{type(exc).__name__}: {exc}"
+    else:
+        assert mesh.tets.shape[1] == 4

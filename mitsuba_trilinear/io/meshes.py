@@ -33,11 +33,12 @@ def load_tet_mesh(path: str | os.PathLike, values=None) -> TetMesh:
         raise TetMeshFileError(f"{path}: reading meshes needs meshio: {_TET_EXTRA}") from None
     if not path.exists():
         raise TetMeshFileError(f"{path}: no such file")
+    file_format = _msh_format(path) if path.suffix.lower() == ".msh" else None
     # meshio prints its complaints and may call sys.exit: keep both inside this error
     chatter = io.StringIO()
     try:
         with contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
-            mesh = meshio.read(str(path))
+            mesh = meshio.read(str(path), file_format=file_format)
     except (Exception, SystemExit) as exc:  # noqa: BLE001 (meshio raises many kinds on bad files)
         said = " ".join(chatter.getvalue().split()) or f"{type(exc).__name__}: {exc}"
         raise TetMeshFileError(f"{path}: not a mesh file meshio can read ({said})") from None
@@ -69,3 +70,15 @@ def load_tet_mesh(path: str | os.PathLike, values=None) -> TetMesh:
     else:
         field_values = values
     return TetMesh(mesh.points, np.concatenate(blocks), field_values, source=str(path))
+
+
+def _msh_format(path: Path) -> str:
+    """``.msh`` is Gmsh's (``$MeshFormat`` first) or ANSYS's. meshio tries its ANSYS reader on
+    any ``.msh`` that Gmsh's refuses, and that reader loops forever on damaged input
+    (meshio 5.3), so only Gmsh files are read."""
+    with open(path, "rb") as f:
+        start = f.read(64).lstrip()
+    if start.startswith(b"$MeshFormat"):
+        return "gmsh"
+    raise TetMeshFileError(f"{path}: not a Gmsh .msh file (no $MeshFormat section at its start); "
+                           "ANSYS .msh files are not read")
