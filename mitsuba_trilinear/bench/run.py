@@ -35,7 +35,7 @@ import numpy as np
 from ..grid.reference import iso32, near_tangent, reference_crossings
 from . import baselines as _baselines
 from . import metrics, rays, volumes
-from .common import BenchError, json_bytes, machine_info, progress_display, sync
+from .common import BenchError, json_bytes, machine_info, machine_label, progress_display, sync
 
 #: Parameter swept per method: (option name, full sweep, quick sweep).
 SWEEPS = {
@@ -466,7 +466,7 @@ def markdown(results: dict) -> str:
     lines = [
         "# Speed against accuracy",
         "",
-        f"Machine: {m['cpu']}, {m['cores']} cores ({m.get('usable_cores')} usable, drjit threads "
+        f"Machine: {machine_label(m)}, {m['cores']} cores ({m.get('usable_cores')} usable, drjit threads "
         f"{m.get('drjit_threads', '?')}), {m['platform']}; variant `{m['variant']}`; "
         + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if v) + f"; {m['date']}.",
         "",
