@@ -37,7 +37,8 @@ class Hits:
         ``np.inf`` on a miss.
     normal : (N, 3) float32
         Unit world-space normal ``-grad f / |grad f|`` (pointing toward lower
-        values); zeros on a miss.
+        values); zeros on a miss, and where the gradient vanishes (a ray into a
+        cell whose samples all equal the iso value).
     cell : (N,) int64
         Grids: flat index ``(k*(ny-1) + j)*(nx-1) + i`` of the hit cell;
         tetrahedral meshes: the hit tetrahedron. -1 on a miss.

@@ -131,13 +131,16 @@ class SharedSamples:
 
     def _make_pool(self, brick: int, covers: tuple, current: Pool | None = None) -> Pool:
         lo, hi = self.kernel_ranges(brick)
-        finite = np.isfinite(lo)
+        # NaN: a brick without finite samples. An infinite bound is a finite sample beyond
+        # float32 after centring (data near float32's limits): such a brick is stored, and
+        # occupied when its bounds bracket the iso value, as brick_occupancy says.
+        valued = ~np.isnan(lo)
         if ALL in covers:
-            stored = finite
+            stored = valued
         else:
             stored = np.zeros(lo.shape, bool)
             for a, b in covers:
-                stored |= finite & (lo <= b) & (hi >= a)
+                stored |= valued & (lo <= b) & (hi >= a)
         if current is not None and np.array_equal(stored.ravel(), current.slot_of >= 0):
             # the same bricks: keep their records (nothing is read again)
             return Pool(current.samples, current.dtype, current.slot_of, current.count, tuple(covers))

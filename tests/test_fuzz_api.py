@@ -1,0 +1,127 @@
+"""Hostile calls to the public numpy API: a right answer or a clear ValueError/TypeError,
+and the object still usable (and unchanged) after a rejected call.
+
+Hypothesis draws dtypes, shapes, strides, byte orders and contents (NaN, inf, constant),
+iso values and rays (derandomized, as in ``test_fuzz_loaders``).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+import mitsuba_trilinear as mt
+
+import tests.test_fuzz_loaders  # noqa: F401  (registers and loads the hypothesis profiles)
+
+DTYPES = st.sampled_from(["<f4", ">f4", "<f8", ">f8", "<f2", "u1", "i1", "<u2", ">i2", "<i4", "<u8", "?"])
+SHAPES = st.one_of(hnp.array_shapes(min_dims=3, max_dims=3, min_side=0, max_side=7),
+                   hnp.array_shapes(min_dims=0, max_dims=4, min_side=1, max_side=4))
+
+
+def _rays(rng, n):
+    o = rng.normal(size=(n, 3)) * 3
+    return o, rng.uniform(-1, 1, (n, 3)) - o / 3
+
+
+@st.composite
+def arrays(draw):
+    dtype = np.dtype(draw(DTYPES))
+    shape = draw(SHAPES)
+    elements = None
+    if dtype.kind == "f":
+        elements = st.floats(allow_nan=True, allow_infinity=True, width=min(8 * dtype.itemsize, 64))
+    values = draw(hnp.arrays(dtype, shape, elements=elements))
+    if draw(st.booleans()) and values.ndim == 3 and min(values.shape) > 1:
+        values = values[::-1, :, ::2]  # strided, reversed views
+    return values
+
+
+def _safe_isosurface(values, iso):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # empty-surface warnings are part of the contract, not failures
+        try:
+            return mt.Isosurface(values, iso)
+        except (ValueError, TypeError) as exc:
+            assert str(exc) and "\n" not in str(exc).strip(), repr(exc)
+            return None
+
+
+@given(values=arrays(), iso=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-300, 300)))
+def test_isosurface_of_any_array_is_right_or_refused(values, iso):
+    surf = _safe_isosurface(values, iso)
+    if surf is None:
+        return
+    rng = np.random.default_rng(0)
+    o, d = _rays(rng, 64)
+    hits = surf.intersect(o, d)
+    assert hits.t.shape == (64,) and hits.normal.shape == (64, 3) and hits.cell.shape == (64,)
+    hit = np.isfinite(hits.t)
+    assert np.all(hits.t[hit] >= 0) and np.all(hits.cell[~hit] == -1)
+    length = np.linalg.norm(hits.normal[hit], axis=1)
+    assert np.all((np.abs(length - 1) < 1e-4) | (length == 0)), length  # unit, or zero where grad f = 0
+    assert np.all(hits.normal[~hit] == 0)
+
+
+def test_samples_beyond_float32_after_centring_do_not_break_the_store():
+    """Found by the test above: float64 data spanning float32's range made brick bounds
+    infinite in kernel units; those bricks were occupied but not stored (AssertionError)."""
+    values = np.full((2, 2, 2), 6.80564714e38)
+    values[0, 0, 0] = 0.0
+    surf = mt.Isosurface(values, 0.0)
+    assert surf.stored_bricks == 1
+    o, d = _rays(np.random.default_rng(3), 100)
+    hits = surf.intersect(o, d)
+    assert hits.t.shape == (100,)
+
+
+BAD_ISO = st.one_of(st.just(np.nan), st.just(np.inf), st.just(-np.inf), st.just("iso"), st.just(None),
+                    st.just([0.1, 0.2]), st.just(np.array([0.2, 0.3])))
+
+
+@given(iso=BAD_ISO)
+def test_bad_iso_changes_nothing(iso):
+    vol = mt.data.blobs("cube", 16)
+    surf = mt.Isosurface(vol.values, 0.25, spacing=vol.spacing, offset=vol.offset)
+    o, d = _rays(np.random.default_rng(1), 200)
+    before = surf.intersect(o, d)
+    try:
+        surf.set_iso(iso)
+    except (ValueError, TypeError) as exc:
+        assert str(exc) and "\n" not in str(exc).strip()
+    else:
+        pytest.fail(f"set_iso({iso!r}) was accepted")
+    after = surf.intersect(o, d)
+    np.testing.assert_array_equal(before.t, after.t)
+    assert surf.iso == 0.25
+
+
+RAY_ARRAYS = st.one_of(
+    hnp.arrays(np.float64, st.tuples(st.integers(0, 5), st.just(3)),
+               elements=st.floats(allow_nan=True, allow_infinity=True)),
+    hnp.arrays(np.float32, st.tuples(st.integers(0, 5), st.integers(1, 4))),
+    hnp.arrays(np.float64, st.integers(0, 6)),
+    st.just("rays"), st.just(None), st.just([[0, 0, 1]]),
+)
+BOUNDS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.none(),
+                   hnp.arrays(np.float64, st.integers(0, 6), elements=st.floats(allow_nan=True)))
+
+
+@given(origins=RAY_ARRAYS, directions=RAY_ARRAYS, tmin=BOUNDS, tmax=BOUNDS)
+def test_intersect_with_any_rays_is_right_or_refused(origins, directions, tmin, tmax):
+    vol = mt.data.blobs("cube", 16)
+    surf = mt.Isosurface(vol.values, 0.25, spacing=vol.spacing, offset=vol.offset)
+    try:
+        hits = surf.intersect(origins, directions, tmin, tmax)
+    except (ValueError, TypeError) as exc:
+        assert str(exc) and "\n" not in str(exc).strip(), repr(exc)
+    else:
+        n = hits.t.shape[0]
+        assert hits.normal.shape == (n, 3) and hits.cell.shape == (n,) and hits.local.shape == (n, 3)
+    o, d = _rays(np.random.default_rng(2), 50)
+    assert np.isfinite(surf.intersect(o, d).t).any()  # still usable
