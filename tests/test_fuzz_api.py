@@ -125,3 +125,49 @@ def test_intersect_with_any_rays_is_right_or_refused(origins, directions, tmin, 
         assert hits.normal.shape == (n, 3) and hits.cell.shape == (n,) and hits.local.shape == (n, 3)
     o, d = _rays(np.random.default_rng(2), 50)
     assert np.isfinite(surf.intersect(o, d).t).any()  # still usable
+
+
+# -- tetrahedral meshes -------------------------------------------------------------------
+
+CUBE_POINTS = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], float)
+CUBE_TETS = np.array([[0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]])
+
+
+@st.composite
+def meshes(draw):
+    """The cube's six tetrahedra, damaged: points, indices or values changed in type, shape
+    or content."""
+    points, tets, values = CUBE_POINTS.copy(), CUBE_TETS.copy(), CUBE_POINTS.sum(axis=1)
+    which = draw(st.sampled_from(["points", "tets", "values", "none"]))
+    if which == "points":
+        points = draw(st.one_of(
+            hnp.arrays(np.float64, (8, 3), elements=st.floats(-2, 2) | st.sampled_from([np.nan, np.inf])),
+            hnp.arrays(np.float64, st.tuples(st.integers(0, 9), st.integers(1, 4))),
+            st.just(points.astype(np.float32)), st.just(points[:, :2])))
+    elif which == "tets":
+        tets = draw(st.one_of(
+            hnp.arrays(np.int64, (6, 4), elements=st.integers(-2, 9)),
+            hnp.arrays(np.int32, st.tuples(st.integers(0, 7), st.integers(1, 5)), elements=st.integers(0, 7)),
+            st.just(tets.astype(np.float64) + 0.5), st.just(tets[:, :3])))
+    elif which == "values":
+        values = draw(st.one_of(
+            hnp.arrays(np.float64, st.integers(0, 10), elements=st.floats(allow_nan=True, allow_infinity=True)),
+            hnp.arrays(np.float64, 8, elements=st.floats(allow_nan=True, allow_infinity=True)),
+            st.just(values.astype(np.int16)), st.just(values[:, None])))
+    return points, tets, values
+
+
+@given(mesh=meshes(), iso=st.floats(allow_nan=True, allow_infinity=True))
+def test_tetrahedral_surfaces_of_any_mesh_are_right_or_refused(mesh, iso):
+    points, tets, values = mesh
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            surf = mt.TetIsosurface(mt.TetMesh(points, tets, values), iso)
+        except (ValueError, TypeError) as exc:
+            assert str(exc) and "\n" not in str(exc).strip(), repr(exc)
+            return
+    o, d = _rays(np.random.default_rng(4), 64)
+    hits = surf.intersect(o + 0.5, d)
+    hit = np.isfinite(hits.t)
+    assert np.all(hits.cell[~hit] == -1) and np.all((hits.cell[hit] >= 0) & (hits.cell[hit] < len(tets)))
