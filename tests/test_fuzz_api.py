@@ -171,3 +171,50 @@ def test_tetrahedral_surfaces_of_any_mesh_are_right_or_refused(mesh, iso):
     hits = surf.intersect(o + 0.5, d)
     hit = np.isfinite(hits.t)
     assert np.all(hits.cell[~hit] == -1) and np.all((hits.cell[hit] >= 0) & (hits.cell[hit] < len(tets)))
+
+
+# -- scene parameters of the trilinear shape ------------------------------------------------
+
+FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=32)
+
+
+@st.composite
+def updates(draw):
+    """One hostile ``params`` change of a trilinear shape ``blob``: key and value."""
+    import mitsuba as mi
+
+    key = draw(st.sampled_from(["iso", "data", "to_world", "clip_point", "clip_normal", "clip_min", "clip_max"]))
+    if key == "iso":
+        return key, mi.Float(draw(st.lists(FLOATS, min_size=0, max_size=3)))
+    if key == "data":
+        shape = draw(st.sampled_from([(16, 16, 16), (16, 16, 15), (3, 3), (16, 16, 16, 1), (0, 16, 16)]))
+        return key, mi.TensorXf(draw(hnp.arrays(np.float32, shape, elements=FLOATS)))
+    if key == "to_world":
+        matrix = draw(hnp.arrays(np.float32, (4, 4), elements=st.floats(-3, 3, width=32) | st.just(np.nan)))
+        return key, mi.Transform4f(matrix)
+    point = draw(st.lists(FLOATS, min_size=3, max_size=3))
+    return key, (mi.Vector3f if key == "clip_normal" else mi.Point3f)(*point)
+
+
+@given(change=updates())
+def test_hostile_parameter_updates_are_applied_or_refused_cleanly(change):
+    import mitsuba as mi
+
+    from tests.helpers.scenes import blob_scene
+
+    values = mt.data.blobs("cube", 16).values.astype(np.float32)
+    scene = blob_scene({"type": "trilinear", "data": mi.TensorXf(values), "iso": 0.4, "bsdf": {"type": "diffuse"}})
+    (shape,) = [s for s in scene.shapes() if s.id() == "blob"]
+    o, d = _rays(np.random.default_rng(5), 200)
+    before, bbox = shape.isosurface.intersect(o, d).t, scene.bbox()
+    key, value = change
+    params = mi.traverse(scene)
+    params[f"blob.{key}"] = value
+    try:
+        params.update()
+    except ValueError as exc:
+        assert str(exc).startswith("trilinear shape 'blob' parameter ") and "\n" not in str(exc), str(exc)
+        np.testing.assert_array_equal(shape.isosurface.intersect(o, d).t, before)
+        assert scene.bbox() == bbox
+    else:
+        shape.isosurface.intersect(o, d)  # usable in its new state
