@@ -243,3 +243,20 @@ def test_damaged_mesh_files_load_right_or_fail_clearly(tmp_path_factory, suffix,
         assert str(path) in str(exc) and "\n" not in str(exc).strip(), f"{type(exc).__name__}: {exc}"
     else:
         assert mesh.tets.shape[1] == 4
+
+
+@pytest.mark.parametrize("method", ["ZIP_BZIP2", "ZIP_LZMA"])
+def test_npz_members_compressed_otherwise_load_or_fail_clearly(tmp_path, method):
+    import zipfile
+
+    path = tmp_path / "other.npz"
+    with zipfile.ZipFile(path, "w", compression=getattr(zipfile, method)) as z:
+        z.writestr("scan.npy", _npy())
+    np.testing.assert_array_equal(mt.load_volume(path).values, VALUES)
+    data = path.read_bytes()
+    for at in range(40, len(data) - 30, 7):  # damage inside the compressed member
+        path.write_bytes(data[:at] + bytes([data[at] ^ 0x5A]) + data[at + 1:])
+        try:
+            mt.load_volume(path)
+        except VolumeFileError as exc:
+            assert str(path) in str(exc) and "\n" not in str(exc)
