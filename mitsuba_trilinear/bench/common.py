@@ -11,9 +11,8 @@ import platform
 
 import numpy as np
 
-from ..io.mapped import usable_cores
-
 from .._version import __version__
+from ..io.mapped import usable_cores
 from ..progress import Progress
 
 

@@ -163,7 +163,7 @@ class Isosurface:
     @property
     def stored_bricks(self) -> int:
         """Bricks whose samples are on the device (see ``iso_range``)."""
-        return self._pool.count if self._pool.count > 1 or self._pool.slot_of.max() >= 0 else 0
+        return self._pool.count
 
     @property
     def sample_bytes(self) -> int:
@@ -239,8 +239,8 @@ class Isosurface:
         inv_linear = np.linalg.inv(self.volume.linear)
         return hits_from_device(*_frozen_world_hits(
             self.grid, self.clip, (self.clip.has_plane, self.clip.has_box), *device_rays(o, d, lo, hi),
-            mi.Matrix3d(inv_linear), mi.Point3d(*(float(v) for v in self.volume.offset)), mi.Matrix3f(inv_linear.T.astype(np.float32)),
-            self.solver, self.normals))
+            mi.Matrix3d(inv_linear), mi.Point3d(*(float(v) for v in self.volume.offset)),
+            mi.Matrix3f(inv_linear.T.astype(np.float32)), self.solver, self.normals))
 
 
 def _iso_range(value):

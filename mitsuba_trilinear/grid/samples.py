@@ -33,8 +33,9 @@ ALL = "all"
 class Pool:
     """The stored bricks of one volume for one brick size.
 
-    ``samples``: the device records (:mod:`.layout`), ``dtype`` their storage type;
-    ``slot_of``: per brick (flat ``[z, y, x]``) its record, -1 if not stored;
+    ``samples``: the device records (:mod:`.layout`; one of zeros when no brick is
+    stored), ``dtype`` their storage type; ``slot_of``: per brick (flat ``[z, y, x]``)
+    its record, -1 if not stored; ``count``: the stored bricks;
     ``covers``: the value intervals (kernel units, or :data:`ALL`) it was made for.
     """
 
@@ -145,7 +146,7 @@ class SharedSamples:
             # the same bricks: keep their records (nothing is read again)
             return Pool(current.samples, current.dtype, current.slot_of, current.count, tuple(covers))
         records, slot_of = self._records(brick, stored)
-        return Pool(layout.upload(records), self.dtype, slot_of, int(records.shape[0]), tuple(covers))
+        return Pool(layout.upload(records), self.dtype, slot_of, int(np.count_nonzero(stored)), tuple(covers))
 
     def _records(self, size: int, stored: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The records of the ``stored`` bricks (flat order) and every brick's slot."""

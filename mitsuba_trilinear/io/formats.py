@@ -44,10 +44,16 @@ def _mapped(path: Path) -> bool:
     return path.stat().st_size >= MAP_BYTES
 
 
+def _start(path: Path, n: int) -> bytes:
+    """The first ``n`` bytes of ``path`` (its magic)."""
+    with open(path, "rb") as fp:
+        return fp.read(n)
+
+
 def load_npy(path: Path, spacing=None, offset=None) -> Volume:
     """A NumPy ``.npy`` array ``[z, y, x]`` (memory-mapped from :data:`MAP_BYTES` on); pickled
     objects are refused, and the header is checked against the file (:mod:`.npyfile`)."""
-    if zipfile.is_zipfile(path):  # np.save never writes one; np.savez does
+    if _start(path, 4) == b"PK\x03\x04":  # a zip archive's first entry (np.savez writes them)
         raise VolumeFileError(f"{path}: is an .npz archive, expected a single .npy array")
     values = npyfile.load_npy_array(path, _mapped(path))
     return Volume(values, source=str(path), **_given(spacing, offset))
@@ -56,8 +62,7 @@ def load_npy(path: Path, spacing=None, offset=None) -> Volume:
 def load_npz(path: Path, key: str | None = None, spacing=None, offset=None) -> Volume:
     """The only array of a NumPy ``.npz`` archive, or the one named ``key``."""
     if not zipfile.is_zipfile(path):
-        with open(path, "rb") as fp:
-            start = fp.read(6)
+        start = _start(path, 6)
         if start == b"\x93NUMPY":
             raise VolumeFileError(f"{path}: is a single .npy array, not an .npz archive")
         raise VolumeFileError(f"{path}: not a readable .npz archive ("
