@@ -278,13 +278,19 @@ BAD = {
 }
 
 
+#: Decided by the command line alone: usage errors, exit status 2 (the others need the scene, files or Ray: 1).
+USAGE = {"turntable 0", "turntable negative", "empty sweep", "reversed sweep", "one frame, two values", "sweep syntax",
+         "sweeps of two lengths", "frame outside", "negative frame", "no mode", "two modes", "seed too large",
+         "workers without ray", "no workers", "negative retries", "video suffix"}
+
+
 @pytest.mark.parametrize("case", list(BAD))
 def test_bad_input_is_one_line_and_writes_nothing(case, tmp_path, capsys):
     scene = copy_scene(tmp_path / "scene")
     extra, message = BAD[case]
     out = tmp_path / "frames"
     rc, stdout, err = run_cli(capsys, "animate", scene, "-o", out, *extra, *SMALL)
-    assert rc == 1, (stdout, err)
+    assert rc == (2 if case in USAGE else 1), (stdout, err)
     assert err.count("\n") == 1 and err.startswith("mitsuba-trilinear: error: "), err
     assert message in err, err
     assert not out.exists()

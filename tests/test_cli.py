@@ -154,19 +154,45 @@ FAILURES = {
 }
 
 
+#: The cases that the command line alone decides: usage errors, exit status 2 (the others: 1).
+USAGE_FAILURES = {"-D without =", "bad spp", "not exr", "no command", "unknown option", "bad --iso", "infinite --iso",
+                  "bad --res", "bad --res text", "unknown --aovs", "empty --aovs", "repeated --aovs", "negative seed"}
+
+
 @pytest.mark.parametrize("case", list(FAILURES))
 def test_failures_print_one_line_and_leave_no_file(case, scene_dir, tmp_path, capsys):
     args, expected = FAILURES[case]
     outdir = tmp_path / "out"
     fill = {"dir": scene_dir, "out": outdir / "x.exr", "outdir": outdir}
     rc, stdout, stderr = _run(capsys, *[a.format(**fill) for a in args])
-    assert rc == 1
+    assert rc == (2 if case in USAGE_FAILURES else 1)
     lines = stderr.splitlines()
     assert len(lines) == 1, stderr
     assert lines[0].startswith(PREFIX + "error: ")
     assert expected in lines[0]
     assert "Traceback" not in stderr
     assert _files(outdir) == []
+
+
+def _readme_status_rows() -> dict[int, str]:
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    return {int(m.group(1)): m.group(2) for m in re.finditer(r"^\| (\d+) \| (.*) \|$", text, flags=re.M)}
+
+
+def test_readme_exit_status_table_is_what_the_command_does(scene_dir, tmp_path, capsys):
+    from mitsuba_trilinear.cli.common import BAD_INPUT, INTERRUPTED, USAGE
+
+    rows = _readme_status_rows()
+    assert sorted(rows) == sorted({0, BAD_INPUT, USAGE, INTERRUPTED})
+    # the usage row's option examples, run: each is refused with status 2 before the scene loads
+    examples = re.findall(r"`(--[a-z]+ [^`]+)`", rows[USAGE])
+    assert len(examples) >= 4, examples
+    for example in examples:
+        rc, _, stderr = _run(capsys, "render", scene_dir / "blobs_cube.xml", "-o", tmp_path / "out" / "x.exr",
+                             *example.split())
+        assert rc == USAGE, (example, stderr)
+        assert stderr.startswith(PREFIX + "error: ") and stderr.count("\n") == 1, stderr
+    assert not (tmp_path / "out").exists()
 
 
 def test_failed_png_write_leaves_neither_file(scene_dir, tmp_path, capsys, monkeypatch):

@@ -58,14 +58,14 @@ def test_cli_info_text_json_and_raw(tmp_path, capsys):
     assert info["max"] == float(values.max()) and len(info["suggested_iso"]) == 2
 
 
-@pytest.mark.parametrize("argv, expect", [
-    (["info", "{dir}/missing.npy"], "missing.npy: no such file"),
-    (["info", "{dir}/scan.raw"], "scan.raw: raw data needs dims=(nx, ny, nz) and dtype="),
-    (["info", "{dir}/scan.raw", "--dims", "6,5"], "dims: expected three integers 'nx, ny, nz', got '6,5'"),
+@pytest.mark.parametrize("argv, expect, status", [
+    (["info", "{dir}/missing.npy"], "missing.npy: no such file", 1),
+    (["info", "{dir}/scan.raw"], "scan.raw: raw data needs dims=(nx, ny, nz) and dtype=", 1),
+    (["info", "{dir}/scan.raw", "--dims", "6,5"], "dims: expected three integers 'nx, ny, nz', got '6,5'", 2),
 ])
-def test_cli_info_errors_are_one_line(tmp_path, capsys, argv, expect):
+def test_cli_info_errors_are_one_line(tmp_path, capsys, argv, expect, status):
     (tmp_path / "scan.raw").write_bytes(bytes(240))
-    assert cli.main([a.format(dir=tmp_path) for a in argv]) == 1
+    assert cli.main([a.format(dir=tmp_path) for a in argv]) == status
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and expect in err[0], err
 

@@ -31,10 +31,13 @@ def test_quick_run_recovers_and_writes_its_outputs(tmp_path, capsys):
 
 
 def test_bad_options_are_one_line_errors(tmp_path, capsys):
-    assert main(["inverse", "--out", str(tmp_path), "--problems", "shape"]) == 1
+    # usage errors: exit status 2
+    assert main(["inverse", "--out", str(tmp_path), "--problems", "shape"]) == 2
     assert "--problems: expected iso and/or data" in capsys.readouterr().err
-    assert main(["inverse", "--out", str(tmp_path), "--integrator", "path"]) == 1
+    assert main(["inverse", "--out", str(tmp_path), "--integrator", "path"]) == 2
     assert "--integrator: expected iso_prb or iso_prb_projective" in capsys.readouterr().err
+    assert main(["inverse", "--out", str(tmp_path), "--variant", "llvm_rgb"]) == 2
+    assert "--variant: inverse rendering needs an AD variant" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
 
 

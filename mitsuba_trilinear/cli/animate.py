@@ -17,13 +17,12 @@ from typing import Any
 
 from ..io.images import Image, read_exr, read_exr_header, read_png
 from ..plugins import register
-from ..plugins.integrators.aovs import parse_aovs
 from ..progress import Progress, duration
-from ..scene.animation import Animator, Frame, Plan, Sweep, iso_sweep_plan, render_frame, series_length, \
+from ..scene.animation import MAX_SEED, Animator, Frame, Plan, Sweep, iso_sweep_plan, render_frame, series_length, \
     time_series_plan, turntable_plan
 from ..volume import EmptySurfaceWarning
-from .common import INTERRUPTED, CliError, add_ray_options, check_counts, check_ray_options, output_folder, \
-    ray_address, say
+from .common import INTERRUPTED, CliError, UsageError, add_ray_options, check_aovs, check_counts, check_ray_options, \
+    output_folder, ray_address, say
 from .scene_options import held_warnings, load_scene, parse_define, parse_iso_override, parse_resolution
 
 _MODES = {"turntable": "--turntable", "iso_sweep": "--iso-sweep", "time_series": "--time-series"}
@@ -102,15 +101,18 @@ def _plan(args: argparse.Namespace, scene) -> tuple[Plan, str]:
         return time_series_plan(series_length(scene), args.seed), option
     except ValueError as exc:  # the library's messages start with what they are about
         head, _, rest = str(exc).partition(": ")
-        raise CliError(f"{_OPTIONS.get(head, option)}: {rest}") from None
+        # turntable and sweep plans come from the command line alone; a series needs the scene
+        error = CliError if mode == "time_series" else UsageError
+        raise error(f"{_OPTIONS.get(head, option)}: {rest}") from None
 
 
 def _chosen(args: argparse.Namespace, plan: Plan) -> list[Frame]:
     if not args.frame:
         return list(plan.frames)
+    error = CliError if plan.mode == "time-series" else UsageError  # a series' length is the scene's
     for k in args.frame:
         if not 0 <= k < len(plan):
-            raise CliError(f"--frame {k}: expected a frame index in [0, {len(plan) - 1}] "
+            raise error(f"--frame {k}: expected a frame index in [0, {len(plan) - 1}] "
                            f"(the {plan.mode} has {len(plan)} frames)")
     return [plan.frames[k] for k in sorted(set(args.frame))]
 
@@ -184,25 +186,27 @@ def _write_video(args: argparse.Namespace, out: Path, plan: Plan) -> Path:
 
 
 def _check_options(args: argparse.Namespace) -> tuple[Path, Path]:
+    # usage errors first: the command line alone decides them
     check_counts(args, "spp", "turntable")
+    check_counts(args, "seed", minimum=0, maximum=MAX_SEED)
+    check_aovs(args)
+    if args.video is not None:
+        if Path(args.video).suffix.lower() != ".mp4":
+            raise UsageError(f"--video {args.video}: expected an .mp4 file")
+        if not args.fps > 0:
+            raise UsageError(f"--fps: expected a positive number, got {args.fps:g}")
+    check_ray_options(args)  # its usage checks, then whether Ray is there
     scene_path = Path(args.scene)
     out = output_folder(args.output)
     if not scene_path.is_file():
         raise CliError(f"{scene_path}: no such scene file")
-    if args.aovs is not None:
-        parse_aovs(args.aovs, "--aovs", required=True)
     if args.video is not None:
         from ..io.video import import_ffmpeg
 
-        if Path(args.video).suffix.lower() != ".mp4":
-            raise CliError(f"--video {args.video}: expected an .mp4 file")
-        if not args.fps > 0:
-            raise CliError(f"--fps: expected a positive number, got {args.fps:g}")
         try:
             import_ffmpeg()
         except ImportError as exc:
             raise CliError(str(exc)) from None
-    check_ray_options(args)
     return scene_path, out
 
 

@@ -10,6 +10,12 @@ from ..checks import as_int
 
 PROG = "mitsuba-trilinear"
 
+#: Exit status of bad input: a file, scene or output path that does not work.
+BAD_INPUT = 1
+
+#: Exit status of a usage error: a command line wrong in itself.
+USAGE = 2
+
 #: Exit status after Ctrl-C (128 + SIGINT, as shells report it).
 INTERRUPTED = 130
 
@@ -17,9 +23,24 @@ INTERRUPTED = 130
 class CliError(Exception):
     """A failure reported to the user as one line; ``status`` is the exit status."""
 
-    def __init__(self, message: str, status: int = 1) -> None:
+    def __init__(self, message: str, status: int = BAD_INPUT) -> None:
         super().__init__(message)
         self.status = status
+
+
+class UsageError(CliError):
+    """A command line that is wrong in itself (exit status 2).
+
+    The rule: an error is a usage error when the command line alone decides it,
+    before any file is read -- an unknown command or option, a value that does
+    not parse, a count out of range, options that do not go together. An error
+    that needs a file, a scene or the machine to decide (a missing file, an
+    ``--iso NAME=`` naming no shape of the scene, an unwritable output) is bad
+    input (status 1).
+    """
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message, USAGE)
 
 
 def say(kind: str, text: str) -> None:
@@ -27,12 +48,28 @@ def say(kind: str, text: str) -> None:
     print(f"{PROG}: {kind}: {' '.join(str(text).split())}", file=sys.stderr)
 
 
-def check_counts(args: argparse.Namespace, *dests: str) -> None:
-    """Check that the integer options ``dests`` that were given are >= 1 (messages name the option)."""
+def check_counts(args: argparse.Namespace, *dests: str, minimum: int = 1, maximum: int | None = None) -> None:
+    """Check that the integer options ``dests`` that were given are in ``[minimum, maximum]``
+    (a :class:`UsageError` naming the option)."""
     for dest in dests:
         value = getattr(args, dest)
         if value is not None:
-            as_int(value, "--" + dest.replace("_", "-"), minimum=1)
+            try:
+                as_int(value, "--" + dest.replace("_", "-"), minimum=minimum, maximum=maximum)
+            except ValueError as exc:
+                raise UsageError(str(exc)) from None
+
+
+def check_aovs(args: argparse.Namespace) -> None:
+    """Check ``--aovs`` before the scene loads (a :class:`UsageError` naming the entry)."""
+    if args.aovs is None:
+        return
+    from ..plugins.integrators.aovs import parse_aovs
+
+    try:
+        parse_aovs(args.aovs, "--aovs", required=True)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def output_folder(text: str) -> Path:
@@ -61,11 +98,10 @@ def check_ray_options(args: argparse.Namespace) -> None:
     """The Ray options of :func:`add_ray_options`: counts, Ray installed, the address reachable
     (a short TCP connect, before anything is loaded, so a wrong address fails in seconds)."""
     check_counts(args, "workers")
-    if args.retries < 0:
-        raise CliError(f"--retries: expected an integer >= 0, got {args.retries}")
+    check_counts(args, "retries", minimum=0)
     if args.ray is None:
         if args.workers is not None:
-            raise CliError("--workers: needs --ray")
+            raise UsageError("--workers: needs --ray")
         return
     from ..distributed.cluster import ClusterError, check_reachable, import_ray
 

@@ -6,7 +6,7 @@ import argparse
 
 from ..examples import inverse
 from ..plugins import register
-from .common import output_folder
+from .common import CliError, UsageError, output_folder
 
 
 def add_parser(sub) -> None:
@@ -27,12 +27,15 @@ def run(args: argparse.Namespace) -> int:
     problems = tuple(p.strip() for p in args.problems.split(",") if p.strip())
     unknown = sorted(set(problems) - {"iso", "data"})
     if unknown or not problems:
-        raise ValueError(f"--problems: expected iso and/or data, got {args.problems!r}")
+        raise UsageError(f"--problems: expected iso and/or data, got {args.problems!r}")
     if args.integrator not in ("iso_prb", "iso_prb_projective"):
-        raise ValueError(f"--integrator: expected iso_prb or iso_prb_projective, got {args.integrator!r}")
+        raise UsageError(f"--integrator: expected iso_prb or iso_prb_projective, got {args.integrator!r}")
+    needs_ad = "--variant: inverse rendering needs an AD variant (e.g. llvm_ad_rgb), got {!r}"
+    if args.variant is not None and "_ad_" not in args.variant:
+        raise UsageError(needs_ad.format(args.variant))
     variant = register(args.variant)
-    if "_ad_" not in variant:
-        raise ValueError(f"--variant: inverse rendering needs an AD variant (e.g. llvm_ad_rgb), got {variant!r}")
+    if "_ad_" not in variant:  # the machine's default
+        raise CliError(needs_ad.format(variant))
     settings = inverse.Settings.quick(args.integrator) if args.quick else inverse.Settings(integrator=args.integrator)
     out = output_folder(args.out)
     for path in inverse.run_inverse(out, settings, problems, report=lambda line: print(line, flush=True)):

@@ -55,8 +55,9 @@ Each command lives in its own module (:mod:`.render`, :mod:`.animate`, :mod:`.de
     iso_views.png / data_views.png (target, start, result) and inverse.json into DIR.
 
 Every failure prints one line ``mitsuba-trilinear: error: ...`` to stderr and
-exits with status 1 (130 when interrupted), leaving no output file;
-``--debug`` shows the traceback. Notices (e.g. an integrator replaced by its
+exits with status 1 for bad input (a file, scene, output or the machine), 2 for
+a usage error (what the command line alone decides, see :class:`.common.UsageError`)
+and 130 when interrupted, leaving no output file; ``--debug`` shows the traceback. Notices (e.g. an integrator replaced by its
 isosurface-aware version) are printed as ``mitsuba-trilinear: note: ...``.
 """
 
@@ -71,14 +72,14 @@ import warnings
 from typing import Iterator, Sequence
 
 from . import animate, bench, demo, info, inverse, render
-from .common import INTERRUPTED, PROG, CliError, say
+from .common import INTERRUPTED, PROG, CliError, UsageError, say
 
 _SOURCE_TAG = re.compile(r"\[[A-Za-z0-9_]+\.(?:cpp|h|py):\d+\] ")
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # argparse would print usage and exit 2
-        raise CliError(f"{message} (see '{self.prog} --help')")
+        raise UsageError(f"{message} (see '{self.prog} --help')")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -132,7 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         debug = debug or args.debug
         if args.command is None:
-            raise CliError(f"missing command: render, animate, demo, bench, info or inverse (see '{PROG} --help')")
+            raise UsageError(f"missing command: render, animate, demo, bench, info or inverse (see '{PROG} --help')")
         with _notices():
             return args.run(args)
     except KeyboardInterrupt:

@@ -10,9 +10,10 @@ from typing import Iterator
 import mitsuba as mi
 
 from ..plugins import register
-from ..plugins.integrators.aovs import parse_aovs
 from ..scene import RenderBar, render_image
-from .common import INTERRUPTED, CliError, add_ray_options, check_counts, check_ray_options, ray_address, say
+from ..scene.animation import MAX_SEED
+from .common import INTERRUPTED, CliError, UsageError, add_ray_options, check_aovs, check_counts, check_ray_options, \
+    ray_address, say
 from .scene_options import load_scene, parse_define, parse_iso_override, parse_resolution
 
 
@@ -56,11 +57,6 @@ def add_parser(sub) -> None:
     render.set_defaults(run=run)
 
 
-def _check_output(path: Path) -> None:
-    if path.suffix.lower() != ".exr":
-        raise CliError(f"{path}: the output must be an .exr file")
-    if path.is_dir():
-        raise CliError(f"{path}: is a directory")
 
 
 def _worker_scene(options: dict) -> mi.Scene:
@@ -110,17 +106,21 @@ def _tiles(args: argparse.Namespace, scene: mi.Scene, scene_path: Path) -> Itera
 
 def run(args: argparse.Namespace) -> int:
     """Render ``args.scene`` to ``args.output`` (EXR + PNG); 130 when Ctrl-C cut it short."""
+    # usage errors first: the command line alone decides them
     check_counts(args, "spp", "tiles")
-    check_ray_options(args)
+    check_counts(args, "seed", minimum=0, maximum=MAX_SEED)
     if args.ray is not None and args.tiles is None:
-        raise CliError("--ray: render needs --tiles N (the bands the workers render)")
+        raise UsageError("--ray: render needs --tiles N (the bands the workers render)")
     scene_path = Path(args.scene)
     out = Path(args.output)
-    _check_output(out)
+    if out.suffix.lower() != ".exr":
+        raise UsageError(f"{out}: the output must be an .exr file")
+    check_aovs(args)
+    check_ray_options(args)
+    if out.is_dir():
+        raise CliError(f"{out}: is a directory")
     if not scene_path.is_file():
         raise CliError(f"{scene_path}: no such scene file")
-    if args.aovs is not None:
-        parse_aovs(args.aovs, "--aovs", required=True)  # a bad list fails before the scene loads
     register(args.variant)
 
     params = dict(args.defines)
