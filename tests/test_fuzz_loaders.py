@@ -260,3 +260,65 @@ def test_npz_members_compressed_otherwise_load_or_fail_clearly(tmp_path, method)
             mt.load_volume(path)
         except VolumeFileError as exc:
             assert str(path) in str(exc) and "\n" not in str(exc)
+
+
+# -- NIfTI 4-D series ----------------------------------------------------------------------
+
+SERIES = np.stack([VALUES + k for k in range(3)])  # (t, z, y, x)
+
+
+def _nifti_series(tmp_path, compressed: bool) -> bytes:
+    nibabel = pytest.importorskip("nibabel")
+    img = nibabel.Nifti1Image(np.asfortranarray(SERIES.transpose(3, 2, 1, 0)), np.diag([0.5, 0.5, 0.5, 1.0]))
+    path = tmp_path / ("series.nii.gz" if compressed else "series.nii")
+    nibabel.save(img, str(path))
+    return path.read_bytes()
+
+
+def _load_damaged_series(tmp_path, suffix: str, data: bytes):
+    """Every frame of a damaged 4-D NIfTI file (frames are read lazily, so each is read), and
+    one volume through ``load_volume(..., volume=1)``: right, or VolumeFileError naming the file."""
+    path = tmp_path / f"damaged{suffix}"
+    path.write_bytes(data)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    frames = one = None
+    try:
+        frames = [frame.values for frame in mt.load_series(path)]
+    except VolumeFileError as exc:
+        assert str(path) in str(exc) and "\n" not in str(exc).strip(), str(exc)
+    try:
+        one = mt.load_volume(path, volume=1).values
+    except VolumeFileError as exc:
+        assert str(path) in str(exc) and "\n" not in str(exc).strip(), str(exc)
+    grown = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024
+    assert grown < 256 << 20, f"{grown} bytes for a {len(data)}-byte file"
+    if frames is not None:
+        assert len(frames) >= 2 and all(f.ndim == 3 and f.shape == frames[0].shape for f in frames)
+    return frames, one
+
+
+@pytest.mark.parametrize("suffix", [".nii", ".nii.gz"])
+def test_valid_nifti_series_loads(tmp_path, suffix):
+    frames, one = _load_damaged_series(tmp_path, suffix, _nifti_series(tmp_path, suffix == ".nii.gz"))
+    np.testing.assert_array_equal(np.asarray(frames, np.float32), SERIES)
+    np.testing.assert_array_equal(np.asarray(one, np.float32), SERIES[1])
+
+
+@pytest.mark.parametrize("suffix", [".nii", ".nii.gz"])
+@given(kind=st.sampled_from(["cut", "flip", "lie", "magic"]),
+       where=st.one_of(st.floats(0.0, 0.05), st.floats(0.0, 1.0)),
+       value=st.one_of(st.integers(0, 255), st.integers(0, 2**32 - 1), st.sampled_from([0, 1, 2**31 - 1, 2**32 - 1])))
+def test_damaged_nifti_series_load_right_or_fail_clearly(tmp_path, suffix, kind, where, value):
+    valid = _nifti_series(tmp_path, suffix == ".nii.gz")
+    _load_damaged_series(tmp_path, suffix, _damage(valid, kind, where, value))
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3, 4])
+def test_nifti_series_header_with_an_empty_axis_is_refused(tmp_path, dim):
+    # found by the fuzz profile: dim[k] = 0 made the first frame raise a bare ValueError
+    data = bytearray(_nifti_series(tmp_path, False))
+    struct.pack_into("<h", data, 40 + 2 * dim, 0)  # the header's dim[1..4] are int16 at offsets 42..48
+    path = tmp_path / "empty_axis.nii"
+    path.write_bytes(bytes(data))
+    with pytest.raises(VolumeFileError, match="empty_axis.nii"):
+        list(mt.load_series(path))

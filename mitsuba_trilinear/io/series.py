@@ -271,6 +271,8 @@ def _nifti_series(path: Path) -> VolumeSeries:
     shape = _squeezed(image.shape)
     if len(shape) != 4:
         raise VolumeFileError(f"{path}: {len(shape)}-D data of shape {shape}; a series file holds 4-D data")
+    if min(shape[:3]) < 2 or shape[3] < 1:  # a damaged header, refused before any frame is read
+        raise VolumeFileError(f"{path}: 4-D data of shape {shape}; expected at least 2 samples per axis and 1 volume")
     layout = affine_layout(path, shape[:3], np.asarray(image.affine, dtype=np.float64))
     info = FrameInfo(layout.shape, layout.spacing, layout.offset, _axes(layout.orientation), True)
     readers = [lambda k=k: _read_nifti_frame(image, layout, path, k) for k in range(shape[3])]
