@@ -62,6 +62,7 @@ def test_renders_match_the_committed_reference_within_the_cross_cpu_tolerance(re
     assert fresh.shape == committed.shape and committed.mean() > 0.05
     off = np.abs(fresh - committed) > PIXEL_RTOL * (1 + np.abs(committed))
     print(f"[{name}] pixels beyond {PIXEL_RTOL:g}: {off.mean():.4%}, max |d| {np.abs(fresh - committed).max():.3g}")
+    print(f"[{name}] reference made on: {reference['machine']}")
     assert off.mean() <= PIXEL_FRACTION
 
 

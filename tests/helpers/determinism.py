@@ -54,8 +54,11 @@ def hits() -> tuple[np.ndarray, np.ndarray]:
 
 
 def make() -> dict[str, np.ndarray]:
+    from mitsuba_trilinear.bench.common import machine_info, machine_label
+
     t, cell = hits()
-    return {**{f"render_{name}": render(name) for name in RENDERS}, "hit_t": t, "hit_cell": cell}
+    return {**{f"render_{name}": render(name) for name in RENDERS}, "hit_t": t, "hit_cell": cell,
+            "machine": np.array(machine_label(machine_info()))}  # a str array: no pickle to load
 
 
 if __name__ == "__main__":
