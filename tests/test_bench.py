@@ -212,23 +212,36 @@ def test_near_tangent_is_the_accuracy_tests_definition(mt):
     assert seen.min() > 500, seen
 
 
-@pytest.mark.parametrize("argv,expect", [
-    (["bench"], "required: --out"),
-    (["bench", "--out", "{out}", "--methods", "nonsense"], "unknown method 'nonsense'"),
-    (["bench", "--out", "{out}", "--methods", "march:stride=2"], "no option stride"),
-    (["bench", "--out", "{out}", "--methods", "march:step=-1"], "step"),
-    (["bench", "--out", "{out}", "--volumes", "nowhere"], "unknown volume 'nowhere'"),
-    (["bench", "--out", "{out}", "--families", "sideways"], "unknown ray family 'sideways'"),
-    (["bench", "--out", "{out}", "--baselines", "povray"], "unknown baseline 'povray'"),
-    (["bench", "--out", "{out}", "--rays", "0"], "--rays: expected an integer >= 1, got 0"),
-    (["bench", "--out", "{file}"], "exists and is not a directory"),
+@pytest.mark.parametrize("argv,status,expect", [
+    # usage errors (status 2): the command line alone decides them
+    (["bench"], 2, "required: --out"),
+    (["bench", "--out", "{out}", "--methods", "nonsense"], 2, "unknown method 'nonsense'"),
+    (["bench", "--out", "{out}", "--methods", "march:stride=2"], 2, "no option stride"),
+    (["bench", "--out", "{out}", "--methods", "march:step=-1"], 2, "step"),
+    (["bench", "--out", "{out}", "--volumes", "nowhere"], 2, "unknown volume 'nowhere'"),
+    (["bench", "--out", "{out}", "--families", "sideways"], 2, "unknown ray family 'sideways'"),
+    (["bench", "--out", "{out}", "--baselines", "povray"], 2, "unknown baseline 'povray'"),
+    (["bench", "--out", "{out}", "--rays", "0"], 2, "--rays: expected an integer >= 1, got 0"),
+    (["bench", "--out", "{out}", "--seed", "-1"], 2, "--seed: expected an integer >= 0, got -1"),
+    (["bench", "--out", "{out}", "--sizes", "64"], 2, "--sizes: only with --perf"),
+    (["bench", "--out", "{out}", "--integrator", "prb"], 2, "--integrator: only with --gradient"),
+    (["bench", "--out", "{out}", "--gradient", "--integrator", "prb"], 2, "--integrator: expected one of"),
+    (["bench", "--out", "{out}", "--perf", "--scale", "--sizes", "8"], 2, "--sizes: expected an integer >= 16, got 8"),
+    (["bench", "--out", "{out}", "--soak", "0"], 2, "--soak: expected an integer >= 1, got 0"),
+    (["bench", "--out", "{out}", "--soak", "many"], 2, "--soak: invalid int value"),
+    (["bench", "--out", "{out}", "--soak", "10", "--perf"], 2, "--perf, --tet, --gradient and --soak: choose one"),
+    (["bench", "--out", "{out}", "--soak", "10", "--volumes", "random8"], 2, "--volumes: not used with --soak"),
+    (["bench", "--out", "{out}", "--soak", "10", "--quick"], 2, "--quick: not used with --soak N"),
+    # bad input (status 1): a file decides it
+    (["bench", "--out", "{file}"], 1, "exists and is not a directory"),
+    (["bench", "--out", "{file}", "--soak", "10"], 1, "exists and is not a directory"),
 ])
-def test_cli_bad_arguments(tmp_path, capsys, argv, expect):
+def test_cli_bad_arguments(tmp_path, capsys, argv, status, expect):
     out = tmp_path / "out"
     afile = tmp_path / "afile"
     afile.write_text("x")
     argv = [a.format(out=out, file=afile) for a in argv]
-    assert cli.main(argv) == 1
+    assert cli.main(argv) == status
     captured = capsys.readouterr()
     lines = captured.err.strip().splitlines()
     assert len(lines) == 1, captured.err

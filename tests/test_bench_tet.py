@@ -29,5 +29,7 @@ def test_bench_tet_quick_writes_tables_and_both_methods_agree_with_the_reference
 
 
 def test_bench_tet_refuses_perf_options(tmp_path, capsys):
-    assert cli.main(["bench", "--tet", "--perf", "--out", str(tmp_path)]) == 1
-    assert "--perf, --tet and --gradient: choose one" in capsys.readouterr().err
+    assert cli.main(["bench", "--tet", "--perf", "--out", str(tmp_path)]) == 2  # a usage error
+    assert "--perf, --tet, --gradient and --soak: choose one" in capsys.readouterr().err
+    assert cli.main(["bench", "--tet", "--sizes", "64", "--out", str(tmp_path)]) == 2
+    assert "--sizes: not used with --tet" in capsys.readouterr().err

@@ -33,5 +33,5 @@ def test_gradient_bench_refuses_unknown_integrator():
 
 
 def test_gradient_bench_options_only_with_gradient(tmp_path, capsys):
-    assert main(["bench", "--perf", "--integrator", "iso_prb", "--out", str(tmp_path)]) == 1
+    assert main(["bench", "--perf", "--integrator", "iso_prb", "--out", str(tmp_path)]) == 2  # a usage error
     assert "--integrator: only with --gradient" in capsys.readouterr().err

@@ -109,7 +109,7 @@ def test_cli_perf(tmp_path, capsys):
 ])
 def test_cli_perf_bad_arguments(tmp_path, capsys, argv, expect):
     out = tmp_path / "out"
-    assert cli.main([a.format(out=out) for a in argv]) == 1
+    assert cli.main([a.format(out=out) for a in argv]) == 2  # usage errors: the command line alone decides
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and expect in err[0], err
     assert not out.exists()

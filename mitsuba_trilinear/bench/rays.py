@@ -186,16 +186,17 @@ def _newton_tangent(vol, n, rng, rounds: int = 5):
         e[rays] = ref.ext_f[best]
         t[rays] = ref.ext_t[best]
         g_grid = ref.origins_grid + t[:, None] * ref.directions_grid
-        grad = trilinear_gradient(vol.values, g_grid, spacing=vol.spacing)  # world units
-        grad -= np.sum(grad * d, axis=1, keepdims=True) * d  # sideways only
-        g2 = np.sum(grad * grad, axis=1)
+        with np.errstate(invalid="ignore"):  # NaN (not finite) next to non-finite samples: not ok below
+            grad = trilinear_gradient(vol.values, g_grid, spacing=vol.spacing)  # world units
+            grad -= np.sum(grad * d, axis=1, keepdims=True) * d  # sideways only
+            g2 = np.sum(grad * grad, axis=1)
         ok = keep & (g2 > 0)
         step = np.where(ok, -e / np.where(ok, g2, 1.0), 0.0)
         # never jump more than a cell per round
         limit = float(np.min(sp))
         glen = np.sqrt(np.where(ok, g2, 1.0))
         step = np.clip(step * glen, -limit, limit) / glen
-        o = o + step[:, None] * grad
+        o = o + step[:, None] * np.where(ok[:, None], grad, 0.0)  # NaN gradients next to NaN samples
         keep &= ok
     ref = reference_crossings(vol.values, iso, o, d, vol.spacing, vol.offset)
     fin = vol.values[np.isfinite(vol.values)]
