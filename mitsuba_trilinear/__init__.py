@@ -28,6 +28,7 @@ from .tet.isosurface import TetIsosurface  # noqa: E402
 from .io.meshes import TetMeshFileError, load_tet_mesh  # noqa: E402
 from .plugins.base import iso_shapes  # noqa: E402
 from .scene import load_dict, load_file, load_string, render, render_image  # noqa: E402
+from .topo import Topology, topology  # noqa: E402
 
 __all__ = [
     "EmptySurfaceWarning",
@@ -37,6 +38,7 @@ __all__ = [
     "TetMesh",
     "TetMeshError",
     "TetMeshFileError",
+    "Topology",
     "Volume",
     "VolumeFileError",
     "VolumeSeries",
@@ -57,4 +59,5 @@ __all__ = [
     "render",
     "render_image",
     "tet_mesh",
+    "topology",
 ]

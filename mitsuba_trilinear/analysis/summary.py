@@ -64,8 +64,22 @@ def suggest_iso_values(values, classes: int = 3, bins: int = BINS) -> list[float
     return [float(edges[a[ia, ib]]), float(edges[b[ia, ib]])]
 
 
-def describe(volume: Volume) -> dict:
-    """Shape, placement and value statistics of ``volume``, with suggested iso values."""
+#: Volumes up to this many samples get topology-based suggestions by default (a few seconds).
+TOPOLOGY_SAMPLES = 2**24
+
+
+def stable_suggestions(topo, count: int = 3) -> list[dict]:
+    """The middles of the ``count`` longest intervals of iso values over which the isosurface's
+    topology stays the same (and the surface is not empty), longest first."""
+    spans = [(b - a, a, b, betti) for a, b, betti in topo.intervals() if betti[0] > 0]
+    spans.sort(key=lambda s: -s[0])
+    return [{"iso": 0.5 * (a + b), "from": a, "to": b, "betti": list(betti)} for _, a, b, betti in spans[:count]]
+
+
+def describe(volume: Volume, topology: bool | None = None) -> dict:
+    """Shape, placement and value statistics of ``volume``, with suggested iso values: Otsu
+    thresholds, and with ``topology`` (default: for volumes of at most :data:`TOPOLOGY_SAMPLES`
+    finite samples) the middles of the longest intervals of stable topology."""
     v = volume.values
     finite = np.isfinite(v)
     vals = v[finite]
@@ -92,6 +106,18 @@ def describe(volume: Volume) -> dict:
     for iso in suggest_iso_values(vals, classes=3) if vals.size else []:
         suggestions.append({"iso": iso, "above_fraction": float((vals > iso).mean())})
     out["suggested_iso"] = suggestions
+    if topology is None:
+        topology = v.size <= TOPOLOGY_SAMPLES
+    out["topology"] = None
+    if topology and vals.size == v.size and vals.size and vals.min() < vals.max():
+        from ..topo import topology as compute
+
+        try:
+            topo = compute(volume)
+        except ImportError:  # scipy: the topology extra
+            pass
+        else:
+            out["topology"] = {"changes": len(topo.changes), "stable_iso": stable_suggestions(topo)}
     return out
 
 
@@ -131,4 +157,22 @@ def format_description(info: dict) -> str:
             f"iso {s['iso']:g} ({100 * s['above_fraction']:.1f} % of samples above)" for s in info["suggested_iso"]))
     else:
         lines.append("suggested   none: " + ("the volume is constant" if "min" in info else "no finite samples"))
+    topo = info.get("topology")
+    if topo:
+        lines.append(f"topology    {topo['changes']} changes; stable around " + "; ".join(
+            f"iso {s['iso']:g} ({s['from']:g} .. {s['to']:g}: {describe_betti(s['betti'])})" for s in topo["stable_iso"]))
+    elif "min" in info and info["non_finite"] == 0 and info["min"] < info["max"]:
+        lines.append("topology    not computed (by default for at most 2^24 samples, and with scipy): "
+                     "mitsuba-trilinear topology FILE")
     return "\n".join(lines)
+
+
+def describe_betti(betti) -> str:
+    """``(b0, b1, b2)`` of an isosurface in words: ``"2 pieces, 1 closed, 3 tunnels"``."""
+    b0, b1, b2 = betti
+    words = [f"{b0} piece{'s' if b0 != 1 else ''}"]
+    if b2:
+        words.append(f"{b2} closed")
+    if b1:
+        words.append(f"{b1} loop{'s' if b1 != 1 else ''}")
+    return ", ".join(words)

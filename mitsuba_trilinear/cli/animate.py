@@ -17,9 +17,10 @@ from typing import Any
 
 from ..io.images import Image, read_exr, read_exr_header, read_png
 from ..plugins import register
+from ..plugins.base import iso_shapes
 from ..progress import Progress, duration
 from ..scene.animation import MAX_SEED, Animator, Frame, Plan, Sweep, iso_sweep_plan, render_frame, series_length, \
-    time_series_plan, turntable_plan
+    time_series_plan, topology_sweep_plan, turntable_plan
 from ..volume import EmptySurfaceWarning
 from .common import INTERRUPTED, CliError, UsageError, add_ray_options, check_aovs, check_counts, check_ray_options, \
     output_folder, ray_address, say
@@ -63,6 +64,9 @@ def add_parser(sub) -> None:
                       help="N iso values from START to STOP (inclusive), for every isosurface shape or shape NAME; "
                            "repeatable (one N)")
     mode.add_argument("--time-series", action="store_true", help="one frame per volume of the shapes' time series")
+    p.add_argument("--at-changes", action="store_true",
+                   help="with one --iso-sweep of one trilinear shape: frames just before and after each value "
+                        "in START:STOP where its isosurface changes topology (N caps the frames)")
     p.add_argument("--frame", type=int, action="append", metavar="K",
                    help="render only frame K (repeatable); it equals frame K of the full run")
     p.add_argument("--resume", action="store_true", help="skip frames already complete in OUTDIR")
@@ -97,19 +101,37 @@ def _plan(args: argparse.Namespace, scene) -> tuple[Plan, str]:
         if mode == "turntable":
             return turntable_plan(args.turntable, args.seed), option
         if mode == "iso_sweep":
+            if args.at_changes:
+                return topology_sweep_plan(args.iso_sweep[0], _changes(scene, args.iso_sweep[0]), args.seed), option
             return iso_sweep_plan(args.iso_sweep, args.seed), option
         return time_series_plan(series_length(scene), args.seed), option
     except ValueError as exc:  # the library's messages start with what they are about
         head, _, rest = str(exc).partition(": ")
-        # turntable and sweep plans come from the command line alone; a series needs the scene
-        error = CliError if mode == "time_series" else UsageError
+        # turntable and sweep plans come from the command line alone; a series and the
+        # topology changes need the scene
+        error = CliError if mode == "time_series" or args.at_changes else UsageError
         raise error(f"{_OPTIONS.get(head, option)}: {rest}") from None
+
+
+def _changes(scene, sweep: Sweep) -> list:
+    """Where the isosurface of the sweep's trilinear shape changes topology."""
+    from ..grid.isosurface import Isosurface
+    from ..topo import topology
+
+    shapes = [s for s in iso_shapes(scene) if sweep.shape in (None, s.shape_id)
+              and isinstance(getattr(s, "isosurface", None), Isosurface)]
+    if len(shapes) != 1:
+        found = ", ".join(s.shape_id for s in shapes) or "none"
+        raise ValueError(f"iso sweep: --at-changes needs one trilinear shape to follow, got {found}; "
+                         "name it: --iso-sweep NAME=START:STOP:N")
+    return topology(shapes[0].isosurface.volume).changes
 
 
 def _chosen(args: argparse.Namespace, plan: Plan) -> list[Frame]:
     if not args.frame:
         return list(plan.frames)
-    error = CliError if plan.mode == "time-series" else UsageError  # a series' length is the scene's
+    # a series' length, and the stops at topology changes, are the scene's
+    error = CliError if plan.mode == "time-series" or plan.description.endswith("at-changes") else UsageError
     for k in args.frame:
         if not 0 <= k < len(plan):
             raise error(f"--frame {k}: expected a frame index in [0, {len(plan) - 1}] "
@@ -195,6 +217,8 @@ def _check_options(args: argparse.Namespace) -> tuple[Path, Path]:
             raise UsageError(f"--video {args.video}: expected an .mp4 file")
         if not args.fps > 0:
             raise UsageError(f"--fps: expected a positive number, got {args.fps:g}")
+    if args.at_changes and (not args.iso_sweep or len(args.iso_sweep) != 1):
+        raise UsageError("--at-changes: needs exactly one --iso-sweep")
     check_ray_options(args)  # its usage checks, then whether Ray is there
     scene_path = Path(args.scene)
     out = output_folder(args.output)

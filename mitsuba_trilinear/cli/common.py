@@ -72,6 +72,36 @@ def check_aovs(args: argparse.Namespace) -> None:
         raise UsageError(str(exc)) from None
 
 
+def _dims(text: str) -> tuple[int, int, int]:
+    from ..io.formats import parse_dims
+
+    try:
+        return parse_dims(text)  # the scene XML's parser too
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+#: The loader options of :func:`add_volume_options`, as ``load_volume`` names them.
+VOLUME_OPTIONS = ("key", "volume", "dims", "dtype", "byte_order", "header_bytes")
+
+
+def add_volume_options(parser: argparse.ArgumentParser) -> None:
+    """``FILE`` and the options that say how to read it (those of ``load_volume``)."""
+    parser.add_argument("file", metavar="FILE", help="volume file (.npy, .npz, .raw, .vol, .nii, .nii.gz, .dcm) or "
+                        "DICOM folder; a 4-D NIfTI or a quoted glob pattern ('frames/*.npy') is a time series")
+    parser.add_argument("--key", help=".npz: which array")
+    parser.add_argument("--volume", type=int, metavar="N", help="4-D NIfTI: which volume (default: the series)")
+    parser.add_argument("--dims", type=_dims, metavar="NX,NY,NZ", help=".raw: samples per axis")
+    parser.add_argument("--dtype", help=".raw: sample type, e.g. uint16")
+    parser.add_argument("--byte-order", choices=("little", "big"), help=".raw: byte order (default little)")
+    parser.add_argument("--header-bytes", type=int, metavar="N", help=".raw: bytes to skip")
+
+
+def volume_options(args: argparse.Namespace) -> dict:
+    """The loader options given on the command line, for ``load_volume``."""
+    return {name: getattr(args, name) for name in VOLUME_OPTIONS if getattr(args, name) is not None}
+
+
 def output_folder(text: str) -> Path:
     """An ``--out DIR`` folder: absent (it is made) or a directory."""
     out = Path(text)

@@ -49,6 +49,11 @@ Each command lives in its own module (:mod:`.render`, :mod:`.animate`, :mod:`.de
 ``mitsuba-trilinear info FILE [--json]``
     Size, placement, value statistics and suggested iso values of a volume file.
 
+``mitsuba-trilinear topology FILE [--range LO:HI] [--json]`` and info's loader options
+    The critical values where the isosurface's topology changes (components, loops, closed
+    surfaces within the grid box), the stable intervals between them, and iso values in the
+    middle of the longest ones (:mod:`mitsuba_trilinear.topo`).
+
 ``mitsuba-trilinear inverse --out DIR [--quick] [--problems iso,data] [--integrator NAME]``
     The inverse-rendering example (:mod:`mitsuba_trilinear.examples.inverse`): recover the
     iso value, then the samples, of the blobs from a ring of views; writes loss.png,
@@ -71,7 +76,7 @@ import traceback
 import warnings
 from typing import Iterator, Sequence
 
-from . import animate, bench, demo, info, inverse, render
+from . import animate, bench, demo, info, inverse, render, topology
 from .common import INTERRUPTED, PROG, CliError, UsageError, say
 
 _SOURCE_TAG = re.compile(r"\[[A-Za-z0-9_]+\.(?:cpp|h|py):\d+\] ")
@@ -90,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for command in (render, animate, demo, info, bench, inverse):
+    for command in (render, animate, demo, info, topology, bench, inverse):
         command.add_parser(sub)
     for subparser in sub.choices.values():  # --debug also after the command
         subparser.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
@@ -133,7 +138,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         debug = debug or args.debug
         if args.command is None:
-            raise UsageError(f"missing command: render, animate, demo, bench, info or inverse (see '{PROG} --help')")
+            raise UsageError(f"missing command: render, animate, demo, bench, info, topology or inverse "
+                             f"(see '{PROG} --help')")
         with _notices():
             return args.run(args)
     except KeyboardInterrupt:

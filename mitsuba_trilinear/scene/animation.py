@@ -141,6 +141,39 @@ def iso_sweep_plan(sweeps: Sequence[Sweep], seed: int = 0) -> Plan:
     return Plan("iso-sweep", "iso-sweep " + " ".join(s.text() for s in ordered), frames)
 
 
+def change_stops(sweep: Sweep, changes) -> list[float]:
+    """Iso values just before and just after each topology change inside the sweep's range
+    (:class:`mitsuba_trilinear.topo.Change` records: ``value``, and ``below`` / ``above``, the
+    nearest float32 values on either side): halfway to the neighbouring change (or end) or
+    1/1000 of the range if nearer, as float32 values (the kernel's iso values are), never
+    past the neighbours."""
+    inside = sorted((c for c in changes if sweep.start < c.value < sweep.stop), key=lambda c: c.value)
+    span = sweep.stop - sweep.start
+    values: list[float] = []
+    for k, c in enumerate(inside):
+        lo = inside[k - 1].above if k else sweep.start
+        hi = inside[k + 1].below if k + 1 < len(inside) else sweep.stop
+        before = float(np.float32(c.value - min((c.value - lo) / 2, 1e-3 * span)))
+        after = float(np.float32(c.value + min((hi - c.value) / 2, 1e-3 * span)))
+        values += [min(max(before, lo), c.below), max(min(after, hi), c.above)]
+    return values
+
+
+def topology_sweep_plan(sweep: Sweep, changes, seed: int = 0) -> Plan:
+    """An iso sweep that stops just before and after each of ``changes`` (where the shape's
+    isosurface changes topology: :attr:`mitsuba_trilinear.topo.Topology.changes`) within
+    ``sweep``'s range; ``sweep.count`` caps the frames."""
+    values = change_stops(sweep, changes)
+    if not values:
+        raise ValueError(f"iso sweep: the topology does not change between {sweep.start:g} and {sweep.stop:g}")
+    if len(values) > sweep.count:
+        raise ValueError(f"iso sweep: {len(values) // 2} topology changes between {sweep.start:g} and "
+                         f"{sweep.stop:g} need {len(values)} frames, more than N = {sweep.count}; narrow the range "
+                         "or raise N")
+    frames = tuple(Frame(k, s, iso=((sweep.shape, v),)) for k, (s, v) in enumerate(zip(_seeds(len(values), seed), values)))
+    return Plan("iso-sweep", f"iso-sweep {sweep.text()} at-changes", frames)
+
+
 def series_length(scene: mi.Scene) -> int:
     """The number of volumes of the scene's time series: shapes with more than one volume
     (``shape.frame_count``) must agree; ``ValueError`` when there are none or they differ."""

@@ -1,0 +1,176 @@
+"""Topology of the isosurfaces of the piecewise-trilinear field that the renderer draws:
+its critical points, and the Betti numbers of ``{f = iso}`` for every iso value.
+
+>>> topo = topology(volume)                       # or a [z, y, x] array, spacing=, offset=
+>>> topo.critical_points["value"], topo.critical_points["kind"]
+>>> topo.betti(0.3)                               # (components, tunnels x 2, closed surfaces)
+>>> topo.changes                                  # the values where they change
+
+How: :mod:`.field` (the samples, ties broken), :mod:`.critical` (vertex, face and body
+critical points and what each does to the level sets), :mod:`.sweep` (the step functions).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from ..volume import Volume, as_volume
+from .critical import critical_set
+from .field import perturbed
+from .sweep import steps
+
+class TopologyWarning(UserWarning):
+    """The critical points could not all be placed in float64 (see :attr:`Topology.resolved`)."""
+
+
+#: The fields of :attr:`Topology.critical_points`.
+POINT_FIELDS = [("position", np.float64, (3,)), ("value", np.float64), ("kind", "<U7"), ("index", np.int8),
+                ("location", "<U6"), ("boundary", bool)]
+
+@dataclass(frozen=True)
+class Change:
+    """At ``value`` the Betti numbers of ``{f = iso}`` go from ``before`` (iso just below) to
+    ``after`` (just above); ``text`` says what happens, in words. ``below`` and ``above`` are
+    the float32 values nearest the change on either side: ``betti(below) == before`` and
+    ``betti(above) == after``."""
+
+    value: float
+    before: tuple[int, int, int]
+    after: tuple[int, int, int]
+    text: str
+    below: float
+    above: float
+
+
+def _plural(n: int, one: str, many: str) -> str:
+    return one if n == 1 else f"{n} {many}"
+
+
+def _describe(before, after, kinds: set[str]) -> str:
+    """What happens to ``{f = iso}`` as iso rises through a change, in words."""
+    d0, d1, d2 = (a - b for a, b in zip(after, before))
+    words = []
+    if d0 > 0:
+        words.append(_plural(d0, "a piece splits in two", "pieces split off") if "upper merge" in kinds
+                     else _plural(d0, "a new piece appears", "new pieces appear"))
+    elif d0 < 0:
+        words.append(_plural(-d0, "two pieces join", "pieces join") if "lower merge" in kinds
+                     else _plural(-d0, "a piece shrinks away", "pieces shrink away"))
+    if d1:
+        tunnels, holes = divmod(abs(d1), 2)
+        verb = "open" if d1 > 0 else "close"
+        if tunnels:
+            words.append(_plural(tunnels, f"a tunnel {verb}s", f"tunnels {verb}"))
+        if holes:
+            words.append(f"a hole {verb}s at the box boundary")
+    if d2 != d0 and d2:
+        words.append(_plural(abs(d2), "a piece " + ("closes off from" if d2 > 0 else "opens onto") + " the box boundary",
+                             "pieces " + ("close off from" if d2 > 0 else "open onto") + " the box boundary"))
+    return "; ".join(words) or "the surface changes"
+
+
+class Topology:
+    """Critical points of a volume's trilinear field and the topology of its isosurfaces.
+
+    Built by :func:`topology`. Values are those of the samples as the kernel draws them
+    (rounded to float32), with equal samples ordered by index (:mod:`.field`). ``resolved``
+    is False (with a :class:`TopologyWarning`) where float64 could not place every critical
+    point: the changes of the Euler characteristic they make do not add up to the box's.
+    """
+
+    def __init__(self, volume: Volume) -> None:
+        self.volume = volume
+        f = perturbed(volume.values)
+        cs = critical_set(f)
+        # the changes of chi over all critical points must add up to chi(box) = 1; in float64
+        # they may not where neighbouring samples differ by far more than the tie-break's steps
+        self.resolved = bool(cs.upper_change.sum() == 1 and cs.lower_change.sum() == 1)
+        if not self.resolved:
+            warnings.warn(f"{volume.source}: the topology is not resolved in float64 (samples beside a plateau of "
+                          "equal values differ from it by over about 1e12 times the plateau's gap to its next "
+                          "value); Betti numbers may be off", TopologyWarning, stacklevel=3)
+        self._steps = steps(f, cs)
+        world = volume.grid_to_world
+        points = np.zeros(len(cs.value), dtype=POINT_FIELDS)
+        points["position"] = cs.position @ world[:3, :3].T + world[:3, 3]
+        for name in ("value", "kind", "index", "location", "boundary"):
+            points[name] = getattr(cs, name)
+        self.critical_points = points[np.argsort(cs.value, kind="stable")]
+        self._range = (float(f.min()), float(f.max()))
+
+    @property
+    def value_range(self) -> tuple[float, float]:
+        """Smallest and largest sample."""
+        return self._range
+
+    def betti(self, iso: float) -> tuple[int, int, int]:
+        """``(b0, b1, b2)`` of the surface ``{f = iso}`` within the grid box: its components,
+        independent loops (twice the genus for closed surfaces), and closed components (those
+        that do not meet the box's boundary). A sphere gives (1, 0, 1), a torus (1, 2, 1), two
+        spheres (2, 0, 2), a disk cut off by the box (1, 0, 0). Samples equal to ``iso``
+        count as above it."""
+        iso = float(iso)
+        if not np.isfinite(iso):
+            raise ValueError(f"iso: expected a finite number, got {iso}")
+        return self._steps.at(iso)
+
+    @property
+    def changes(self) -> list[Change]:
+        """The values where the Betti numbers change, in increasing order, with what changes.
+
+        Changes with no float32 value between them (the kernel's samples and iso value are
+        float32), such as those of a plateau of equal samples ordered by the tie-break, are one
+        change, at the first one's value."""
+        s = self._steps
+        differ = np.flatnonzero(np.any(s.betti[1:] != s.betti[:-1], axis=1))
+        out: list[Change] = []
+        rounded = s.levels[differ].astype(np.float32)
+        start = 0
+        while start < len(differ):
+            stop = start
+            while stop + 1 < len(differ) and rounded[stop + 1] <= np.nextafter(rounded[stop], np.float32(np.inf)):
+                stop += 1
+            before = tuple(int(v) for v in s.betti[differ[start]])
+            after = tuple(int(v) for v in s.betti[differ[stop] + 1])
+            if before != after:
+                kinds = set().union(*(s.kinds(s.levels[j]) for j in differ[start:stop + 1]))
+                below = np.nextafter(rounded[start], np.float32(-np.inf))
+                above = np.nextafter(rounded[stop], np.float32(np.inf))
+                out.append(Change(float(rounded[start]), before, after, _describe(before, after, kinds),
+                                  float(below), float(above)))
+            start = stop + 1
+        return out
+
+    def intervals(self, lo: float = -np.inf, hi: float = np.inf) -> list[tuple[float, float, tuple[int, int, int]]]:
+        """The stable intervals ``(start, stop, betti)`` between consecutive changes that meet
+        ``[lo, hi]``, clipped to the sample range."""
+        cuts = [c.value for c in self.changes]
+        edges = [self._range[0], *cuts, self._range[1]]
+        out = []
+        for start, stop in zip(edges[:-1], edges[1:]):
+            if stop < lo or start > hi or stop <= start:
+                continue
+            out.append((start, stop, self.betti(0.5 * (start + stop))))
+        return out
+
+
+def topology(data, spacing: Sequence[float] | float = (1, 1, 1), offset: Sequence[float] = (0, 0, 0)) -> Topology:
+    """The :class:`Topology` of ``data``: a :class:`~mitsuba_trilinear.Volume` or a ``[z, y, x]``
+    array with ``spacing`` and ``offset`` (world units, as for ``Isosurface``)."""
+    if isinstance(data, Volume) and (np.any(np.asarray(spacing) != 1) or np.any(np.asarray(offset) != 0)):
+        raise ValueError("spacing/offset: a Volume carries its own; do not pass them as well")
+    try:
+        import scipy.sparse.csgraph  # noqa: F401  (the merges: Kruskal's algorithm)
+    except ImportError:
+        raise ImportError('topology needs scipy: pip install "mitsuba-trilinear[topology]"') from None
+    volume = as_volume(data, spacing, offset)
+    if not np.all(np.isfinite(volume.values)):
+        raise ValueError(f"{volume.source}: topology needs finite samples (NaN or inf found)")
+    return Topology(volume)
+
+
+__all__ = ["Change", "Topology", "TopologyWarning", "topology"]
