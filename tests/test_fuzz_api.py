@@ -173,22 +173,27 @@ def test_tetrahedral_surfaces_of_any_mesh_are_right_or_refused(mesh, iso):
     assert np.all(hits.cell[~hit] == -1) and np.all((hits.cell[hit] >= 0) & (hits.cell[hit] < len(tets)))
 
 
-# -- scene parameters of the trilinear shape ------------------------------------------------
+# -- scene parameters of the trilinear and tetrahedral shapes ------------------------------
 
 FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=32)
+TET_MESH = mt.TetMesh(CUBE_POINTS, CUBE_TETS, CUBE_POINTS.sum(axis=1) / 3)
 
 
 @st.composite
-def updates(draw):
-    """One hostile ``params`` change of a trilinear shape ``blob``: key and value."""
+def updates(draw, kind: str):
+    """One hostile ``params`` change of a ``kind`` shape ``blob``: key and value."""
     import mitsuba as mi
 
-    key = draw(st.sampled_from(["iso", "data", "to_world", "clip_point", "clip_normal", "clip_min", "clip_max"]))
+    samples = "data" if kind == "trilinear" else "values"
+    key = draw(st.sampled_from(["iso", samples, "to_world", "clip_point", "clip_normal", "clip_min", "clip_max"]))
     if key == "iso":
         return key, mi.Float(draw(st.lists(FLOATS, min_size=0, max_size=3)))
     if key == "data":
         shape = draw(st.sampled_from([(16, 16, 16), (16, 16, 15), (3, 3), (16, 16, 16, 1), (0, 16, 16)]))
         return key, mi.TensorXf(draw(hnp.arrays(np.float32, shape, elements=FLOATS)))
+    if key == "values":
+        count = draw(st.sampled_from([len(CUBE_POINTS), len(CUBE_POINTS) - 1, 0, 1, 2 * len(CUBE_POINTS)]))
+        return key, mi.Float(draw(hnp.arrays(np.float32, count, elements=FLOATS)))
     if key == "to_world":
         matrix = draw(hnp.arrays(np.float32, (4, 4), elements=st.floats(-3, 3, width=32) | st.just(np.nan)))
         return key, mi.Transform4f(matrix)
@@ -196,16 +201,27 @@ def updates(draw):
     return key, (mi.Vector3f if key == "clip_normal" else mi.Point3f)(*point)
 
 
-@given(change=updates())
-def test_hostile_parameter_updates_are_applied_or_refused_cleanly(change):
+def _shape_scene(kind: str):
     import mitsuba as mi
 
     from tests.helpers.scenes import blob_scene
 
-    values = mt.data.blobs("cube", 16).values.astype(np.float32)
-    scene = blob_scene({"type": "trilinear", "data": mi.TensorXf(values), "iso": 0.4, "bsdf": {"type": "diffuse"}})
+    if kind == "trilinear":
+        values = mt.data.blobs("cube", 16).values.astype(np.float32)
+        shape = {"type": "trilinear", "data": mi.TensorXf(values), "iso": 0.4}
+    else:
+        shape = {"type": "tetrahedral", "mesh": TET_MESH, "iso": 0.5}
+    return blob_scene({**shape, "bsdf": {"type": "diffuse"}})
+
+
+def _check_update(kind: str, change) -> None:
+    import mitsuba as mi
+
+    scene = _shape_scene(kind)
     (shape,) = [s for s in scene.shapes() if s.id() == "blob"]
-    o, d = _rays(np.random.default_rng(5), 200)
+    rng = np.random.default_rng(5)
+    o = rng.normal(size=(200, 3)) * 3
+    d = rng.uniform(0.1, 0.9, (200, 3)) - o  # at points of the unit cube, which both shapes fill
     before, bbox = shape.isosurface.intersect(o, d).t, scene.bbox()
     key, value = change
     params = mi.traverse(scene)
@@ -213,8 +229,72 @@ def test_hostile_parameter_updates_are_applied_or_refused_cleanly(change):
     try:
         params.update()
     except ValueError as exc:
-        assert str(exc).startswith("trilinear shape 'blob' parameter ") and "\n" not in str(exc), str(exc)
+        assert str(exc).startswith(f"{kind} shape 'blob' parameter ") and "\n" not in str(exc), str(exc)
         np.testing.assert_array_equal(shape.isosurface.intersect(o, d).t, before)
         assert scene.bbox() == bbox
     else:
-        shape.isosurface.intersect(o, d)  # usable in its new state
+        hits = shape.isosurface.intersect(o, d)  # usable in its new state
+        assert np.all(np.isinf(hits.t) == (hits.cell == -1))
+
+
+@given(change=updates("trilinear"))
+def test_hostile_parameter_updates_are_applied_or_refused_cleanly(change):
+    _check_update("trilinear", change)
+
+
+@given(change=updates("tetrahedral"))
+def test_hostile_tetrahedral_parameter_updates_are_applied_or_refused_cleanly(change):
+    _check_update("tetrahedral", change)
+
+
+# -- the one-shot intersect_rays -------------------------------------------------------------
+
+TRIPLES = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-2, 2),
+                    st.lists(st.floats(-3, 3) | st.just(np.nan), min_size=0, max_size=4))
+
+
+@given(spacing=TRIPLES, offset=TRIPLES,
+       method=st.sampled_from(["interval", "march", "nope", 3]),
+       extra=st.sampled_from([{}, {"depth": 8}, {"depth": -1}, {"bogus": 1}]))
+def test_intersect_rays_with_any_placement_and_method_is_right_or_refused(spacing, offset, method, extra):
+    values = mt.data.blobs("cube", 12).values
+    o, d = _rays(np.random.default_rng(6), 64)
+    try:
+        hits = mt.intersect_rays(values, 0.4, o, d, spacing=spacing, offset=offset, method=method, **extra)
+    except (ValueError, TypeError) as exc:
+        assert str(exc) and "\n" not in str(exc).strip(), repr(exc)
+        return
+    hit = np.isfinite(hits.t)
+    assert np.all(hits.t[hit] >= 0) and np.all(hits.cell[~hit] == -1)
+    if method == "interval" and not extra:  # accepted placements are placed right: the float64 reference
+        from mitsuba_trilinear.grid.reference import reference_crossings
+        from tests.helpers.accuracy import compare
+
+        ref = reference_crossings(values, 0.4, o, d, spacing=spacing, offset=offset)
+        cmp = compare("intersect_rays", hits, ref, values, 0.4, o, d)
+        assert not (cmp.fn.any() or cmp.fp.any() or cmp.wrong.any()), cmp.report()
+
+
+@pytest.mark.parametrize("spacing", [2.764878000799215e37, 1e-13, (1, 1, 1e13)])
+def test_cell_sizes_beyond_the_kernels_float32_range_are_refused(spacing):
+    # found by the fuzz profile: at a spacing of 2.8e37 the grid-space directions fell
+    # below float32's normal range and a hit of the float64 reference was missed
+    with pytest.raises(ValueError, match=r"spacing: expected cell sizes within \[1e-12, 1e\+12\]"):
+        mt.intersect_rays(mt.data.blobs("cube", 12).values, 0.4, [[0, 0, -5.0]], [[0, 0, 1.0]], spacing=spacing)
+
+
+@pytest.mark.parametrize("spacing", [1e-12, 1e12, (1e-12, 1, 1e12)])
+def test_cell_sizes_at_the_kernels_limits_are_right(spacing):
+    from mitsuba_trilinear.grid.reference import reference_crossings
+    from tests.helpers.accuracy import compare
+
+    values = mt.data.blobs("cube", 12).values
+    size = np.broadcast_to(np.asarray(spacing, float), 3) * 11
+    rng = np.random.default_rng(8)
+    o = (rng.normal(size=(400, 3)) * 2 + 0.5) * size
+    d = (rng.uniform(0.2, 0.8, (400, 3)) * size - o)
+    hits = mt.intersect_rays(values, 0.4, o, d, spacing=spacing)
+    ref = reference_crossings(values, 0.4, o, d, spacing=spacing)
+    cmp = compare("limits", hits, ref, values, 0.4, o, d)
+    assert np.isfinite(ref.t_first).sum() > 50
+    assert not (cmp.fn.any() or cmp.fp.any() or cmp.wrong.any()), cmp.report()

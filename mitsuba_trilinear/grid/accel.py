@@ -247,6 +247,9 @@ def occupied_cell_bits(pool, dtype, res: tuple[int, int, int], size: int, occupi
         (z0, y0, x0), (_, cy, cx) = ((dr.opaque(mi.UInt32, v, 1) for v in t) for t in (crop_lo, crop_shape))
         in_crop = ((bz - z0) * cy + (by - y0)) * cx + (bx - x0)
         dr.scatter_reduce(dr.ReduceOp.Or, bricks, mi.UInt32(1) << sub, in_crop, on, mode=dr.ReduceMode.Local)
+    # A pending scatter belongs to this thread's drjit state: another thread reading
+    # ``bits`` or ``bricks`` before it runs fails ("remains dirty"). Run it now.
+    dr.eval(bits, bricks)
     return bits
 
 

@@ -7,7 +7,9 @@ are a thin wrapper that converts arrays and world coordinates.
 
 from __future__ import annotations
 
-from typing import Sequence
+import contextlib
+import threading
+from typing import Iterator, Sequence
 
 import drjit as dr
 import mitsuba as mi
@@ -20,7 +22,7 @@ from ..hits import Hits, device_hits, device_rays, hits_from_device, kernel_rays
 from . import samples as _samples
 from .samples import shared_samples
 from ..volume import Volume, as_volume, validate_iso, warn_if_empty
-from ..frozen import frozen_kernel
+from ..frozen import frozen_kernel, package_call
 
 #: Macrocell (brick) side in cells for empty-space skipping.
 DEFAULT_MACROCELL = accel.DEFAULT_BRICK
@@ -70,6 +72,12 @@ class Isosurface:
 
     The drjit-level methods work in kernel space: grid coordinates, sample
     ``[k, j, i]`` at ``(i, j, k)``.
+
+    Threads may share an isosurface: :meth:`set_iso`, :meth:`set_clip` and the
+    refresh after another isosurface of the volume stored other bricks each
+    replace the kernel's data as a whole, and each :meth:`intersect` /
+    :meth:`intersect_kernel` sees the data of one iso value and one cut (the
+    one set before it or after it, never parts of both).
     """
 
     def __init__(
@@ -86,6 +94,7 @@ class Isosurface:
         ):
             raise ValueError("spacing/offset: a Volume carries its own; do not pass them as well")
         self.volume = as_volume(values, spacing, offset)
+        _check_kernel_scale(self.volume)
         normals = validated_normals(options.pop("normals", "analytic"))
         brick = as_int(options.pop("macrocell", DEFAULT_MACROCELL), "macrocell", minimum=1)
         iso_range = _iso_range(options.pop("iso_range", None))
@@ -94,21 +103,26 @@ class Isosurface:
         self.solver = solvers.make_solver(method, **options)
         self.options = {**self.solver.options, "normals": normals, "macrocell": brick, "iso_range": iso_range}
         self._iso = validate_iso(iso)
-        shared = self._shared = shared_samples(self.volume)
-        self._finite_range = shared.finite_range
-        if iso_range is None:
-            iso_range = _samples.ALL if self.volume.values.size <= _samples.ALL_BRICKS_SAMPLES else "iso"
-        self._iso_range = iso_range
-        gradients = shared.gradients() if normals == "smooth" else None
-        self.grid = kernel.GridData(res=self.volume.resolution, values=mi.Float(0.0),
-                                    iso=dr.opaque(mi.Float, self._kernel_iso(self._iso), 1), brick=brick,
-                                    bricks=mi.UInt32(0), bits=mi.UInt32(0), gradients=gradients,
-                                    dtype=str(shared.dtype))
-        self._brick_min, self._brick_max = shared.kernel_ranges(brick)
-        self._pool = None
-        self.clip = clipping.ClipData()
-        self._warn_if_empty()
-        self._update_acceleration()
+        with package_call():  # device data from here on (see frozen.package_call)
+            shared = self._shared = shared_samples(self.volume)
+            self._finite_range = shared.finite_range
+            if iso_range is None:
+                iso_range = _samples.ALL if self.volume.values.size <= _samples.ALL_BRICKS_SAMPLES else "iso"
+            self._iso_range = iso_range
+            gradients = shared.gradients() if normals == "smooth" else None
+            self.grid = kernel.GridData(res=self.volume.resolution, values=mi.Float(0.0),
+                                        iso=dr.opaque(mi.Float, self._kernel_iso(self._iso), 1), brick=brick,
+                                        bricks=mi.UInt32(0), bits=mi.UInt32(0), gradients=gradients,
+                                        dtype=str(shared.dtype))
+            self._brick_min, self._brick_max = shared.kernel_ranges(brick)
+            self._pool = None
+            self.clip = clipping.ClipData()
+            # Held while the kernel's data are replaced or read (see the class docstring).
+            self._lock = threading.Lock()
+            self._stale = False  # another isosurface of the volume stored other bricks meanwhile
+            self._warn_if_empty()
+            with self._changing():
+                self._update_acceleration()
 
     # -- iso value ---------------------------------------------------------
     @property
@@ -117,10 +131,11 @@ class Isosurface:
 
     def set_iso(self, iso: float) -> None:
         """Change the iso value; only the per-iso acceleration words are recomputed."""
-        self._iso = validate_iso(iso)
-        self.grid.iso = dr.opaque(mi.Float, self._kernel_iso(self._iso), 1)
+        iso = validate_iso(iso)
+        with package_call(), self._changing():  # no decorator: the warning names the caller's line
+            self._iso = iso
+            self._update_acceleration()
         self._warn_if_empty()
-        self._update_acceleration()
 
     def _warn_if_empty(self) -> None:
         warn_if_empty(self.volume.source, self._finite_range, self._iso, stacklevel=3)
@@ -139,26 +154,56 @@ class Isosurface:
         lo, hi = (self._kernel_iso(v) for v in self._iso_range)
         return (min(lo, k), max(hi, k))
 
+    @contextlib.contextmanager
+    def _changing(self) -> Iterator[None]:
+        """Hold :attr:`_lock`; before letting go, and after, take up stored bricks that
+        another isosurface of the volume made meanwhile (:meth:`_pool_changed`)."""
+        with self._lock:
+            yield
+            while self._stale:
+                self._update_acceleration()
+        self._refresh_if_stale()
+
     def _update_acceleration(self) -> None:
         """Stored bricks (if the iso value needs others), brick words and occupied-brick
-        cell bits for the current iso value."""
+        cell bits for the current iso value (with :attr:`_lock` held)."""
+        self._stale = False
         pool = self._pool = self._shared.pool(self.grid.brick, self._needed(), user=self)
+        iso = dr.opaque(mi.Float, self._kernel_iso(self._iso), 1)
         occupied = accel.brick_occupancy(self._brick_min, self._brick_max, self._kernel_iso(self._iso))
         words, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick, pool.slot_of)
         self.occupied_bricks = int(flat.size)
         bricks = mi.UInt32(words)
         self.grid.bits = accel.occupied_cell_bits(pool.samples, pool.dtype, self.grid.res, self.grid.brick, flat,
-                                                  pool.slot_of[flat], pool.count, self.grid.iso, bricks,
+                                                  pool.slot_of[flat], pool.count, iso, bricks,
                                                   crop_lo, crop_shape)
+        self.grid.iso = iso
         self.grid.values = pool.samples
         self.grid.bricks = bricks
         if self.solver.uses_field:
             self.grid.slots = mi.UInt32(pool.slot_of.astype(np.uint32))  # -1 -> kernel.NOT_STORED
         self.grid.set_crop(crop_lo[::-1], crop_shape[::-1])
 
+    @package_call()
     def _pool_changed(self) -> None:
-        """Another isosurface of the volume made the stored bricks change: use the new ones."""
-        self._update_acceleration()
+        """Another isosurface of the volume made the stored bricks change: use the new ones.
+
+        Called from whichever thread stored them, which may hold another isosurface's
+        lock: waiting for this one's could deadlock, so a busy isosurface is left to the
+        thread that holds it (:meth:`_refresh_if_stale`); the bricks it uses until then
+        stay valid."""
+        self._stale = True
+        self._refresh_if_stale()
+
+    def _refresh_if_stale(self) -> None:
+        """Take up new stored bricks, unless another thread holds :attr:`_lock`: that one
+        does it when it lets go (it checks after releasing, so none is missed)."""
+        while self._stale and self._lock.acquire(blocking=False):
+            try:
+                while self._stale:
+                    self._update_acceleration()
+            finally:
+                self._lock.release()
 
     @property
     def stored_bricks(self) -> int:
@@ -171,6 +216,7 @@ class Isosurface:
         return self._pool.nbytes
 
     # -- cut regions -------------------------------------------------------
+    @package_call()
     def set_clip(self, plane: tuple | None = None, box: tuple | None = None,
                  kernel_to_space: np.ndarray | None = None) -> None:
         """Cut regions away from the surface (rays see what lies beyond); ``None`` for none.
@@ -181,9 +227,12 @@ class Isosurface:
         that ``kernel_to_space`` (4x4, from grid coordinates) leads to.
         """
         m = self.volume.grid_to_world if kernel_to_space is None else kernel_to_space
-        self.clip = clipping.cut_regions(plane, box, m)
+        clip = clipping.cut_regions(plane, box, m)
+        with self._changing():
+            self.clip = clip
 
     @property
+    @package_call()
     def memory_bytes(self) -> int:
         """Bytes held beyond the stored samples (:attr:`sample_bytes`): brick ranges, brick
         words, cell bits of the stored bricks, the bricks' record slots (for solvers
@@ -197,6 +246,7 @@ class Isosurface:
         return extra
 
     # -- drjit level (shared with the renderer) ----------------------------
+    @package_call()
     def intersect_kernel(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True,
                          any_hit: bool = False, frozen: bool = False) -> kernel.GridHit:
         """Kernel call on rays in kernel space, here grid coordinates (see
@@ -210,11 +260,13 @@ class Isosurface:
         a render.
         """
         args = (mi.Point3f(o), mi.Vector3f(d), mi.Float(tmin), mi.Float(tmax), mi.Bool(active))
-        cuts = (self.clip.has_plane, self.clip.has_box)
-        if frozen:
-            return _frozen_hits(self.grid, self.clip, cuts, *args, self.solver, any_hit)
-        return _clipped_hits(self.grid, self.clip, *args, self.solver, any_hit)
+        with self._changing():  # traced (or replayed) on the data of one iso value and cut
+            clip = self.clip
+            if frozen:
+                return _frozen_hits(self.grid, clip, (clip.has_plane, clip.has_box), *args, self.solver, any_hit)
+            return _clipped_hits(self.grid, clip, *args, self.solver, any_hit)
 
+    @package_call()
     def gradient_kernel(self, o: mi.Point3f, d: mi.Vector3f, hit: kernel.GridHit, active=True) -> mi.Vector3f:
         """Field gradient at ``hit`` in kernel space (grid units), per the ``normals`` option.
 
@@ -222,9 +274,11 @@ class Isosurface:
         its cell and local coordinates; the same signature as
         :meth:`TetIsosurface.gradient_kernel <mitsuba_trilinear.tet.isosurface.TetIsosurface.gradient_kernel>`).
         """
-        return _grid_gradient(self.grid, hit, mi.Bool(active), self.normals)
+        with self._changing():
+            return _grid_gradient(self.grid, hit, mi.Bool(active), self.normals)
 
     # -- numpy level -------------------------------------------------------
+    @package_call()
     def intersect(self, origins, directions, tmin=0.0, tmax=np.inf) -> Hits:
         """First crossings of world-space rays ``origins + t * directions``.
 
@@ -237,10 +291,14 @@ class Isosurface:
 
         # World -> grid: x_grid = L^-1 (x - offset); normals take L^-T (gradients are covectors).
         inv_linear = np.linalg.inv(self.volume.linear)
-        return hits_from_device(*_frozen_world_hits(
-            self.grid, self.clip, (self.clip.has_plane, self.clip.has_box), *device_rays(o, d, lo, hi),
-            mi.Matrix3d(inv_linear), mi.Point3d(*(float(v) for v in self.volume.offset)),
-            mi.Matrix3f(inv_linear.T.astype(np.float32)), self.solver, self.normals))
+        rays = device_rays(o, d, lo, hi)
+        with self._changing():  # one iso value and cut for the whole call (see the class docstring)
+            clip = self.clip
+            out = _frozen_world_hits(
+                self.grid, clip, (clip.has_plane, clip.has_box), *rays,
+                mi.Matrix3d(inv_linear), mi.Point3d(*(float(v) for v in self.volume.offset)),
+                mi.Matrix3f(inv_linear.T.astype(np.float32)), self.solver, self.normals)
+        return hits_from_device(*out)
 
 
 def _iso_range(value):
@@ -294,6 +352,20 @@ def _frozen_world_hits(grid, clip, cuts, o, d, tmin, tmax, to_grid, offset, norm
     # World gradient: f_world(x) = f_grid(L^-1 (x - offset)), so grad_world = L^-T grad_grid.
     grad_world = normal_matrix @ _grid_gradient(grid, hit, valid, normals)
     return device_hits(hit.t, -dr.normalize(grad_world), hit.cell, hit.local, valid)
+
+
+#: The cell sizes (world units) the kernel takes: it walks in float32 grid coordinates, where
+#: ray directions of unit length become 1/size, which must stay far from float32 underflow
+#: (1e-38, flushed to zero) and overflow.
+KERNEL_CELL_SIZES = (1e-12, 1e12)
+
+
+def _check_kernel_scale(volume: Volume) -> None:
+    sizes = np.linalg.svd(volume.linear, compute_uv=False)
+    lo, hi = KERNEL_CELL_SIZES
+    if sizes.min() < lo or sizes.max() > hi:
+        raise ValueError(f"{volume.source}: spacing: expected cell sizes within [{lo:g}, {hi:g}] world units "
+                         f"(the kernel works in float32 grid coordinates), got {tuple(volume.spacing)}")
 
 
 def intersect_rays(

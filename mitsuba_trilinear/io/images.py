@@ -133,16 +133,21 @@ def write_exr(
     ``image`` is a ``name -> (H, W)`` mapping, or an ``(H, W[, C])`` array /
     TensorXf / Bitmap whose channels are called ``names`` (see :func:`as_channels`).
     """
-    import OpenEXR
-
     channels = _channel_map(image, names)
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    header.update(_metadata_strings(metadata))
     path = Path(path)
     with atomic_path(path) as tmp:
-        with OpenEXR.File(header, channels) as exr:
-            exr.write(str(tmp))
+        _exr_file(tmp, channels, metadata)
     return path
+
+
+def _exr_file(path: Path, channels: Channels, metadata: Mapping | None) -> None:
+    """Write the EXR of ``channels`` to ``path`` itself (the callers make it atomic)."""
+    import OpenEXR
+
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    header.update(_metadata_strings(metadata))
+    with OpenEXR.File(header, dict(channels)) as exr:  # a copy: OpenEXR puts Channel objects into the dict
+        exr.write(str(path))
 
 
 def read_exr(path: str | os.PathLike) -> Channels:
@@ -245,7 +250,7 @@ def write_outputs(
     png_done = False
     try:
         with atomic_path(exr_path) as exr_tmp:
-            write_exr(exr_tmp, channels, metadata=metadata)
+            _exr_file(exr_tmp, channels, metadata)
             write_png(png_path, channels, exposure=exposure)  # atomic on its own
             png_done = True
         # leaving the block renamed the finished EXR into place

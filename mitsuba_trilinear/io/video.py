@@ -30,26 +30,46 @@ def _even(pixels: np.ndarray) -> np.ndarray:
 
 
 def write_video(path: str | os.PathLike, frames: Iterable[np.ndarray], fps: float = 24.0) -> Path:
-    """Write ``(H, W, 3)`` uint8 sRGB frames (one size) as an H.264 MP4 at ``fps`` frames/s, atomically."""
+    """Write ``(H, W, 3)`` uint8 sRGB frames (one size) as an H.264 MP4 at ``fps`` frames/s, atomically.
+
+    imageio-ffmpeg does not look at how ffmpeg ended, so a video that ffmpeg could not
+    finish (a full disk) would pass for written: the video is read back before it is
+    renamed into place, and one that does not hold every frame is an ``OSError``.
+    ffmpeg itself prints nothing (its lines would come on top of the caller's error).
+    """
     ffmpeg = import_ffmpeg()
     path = Path(path)
     with atomic_path(path) as tmp:
         writer = None
+        sent = 0
         try:
             for pixels in frames:
                 pixels = _even(np.ascontiguousarray(np.asarray(pixels, dtype=np.uint8)[:, :, :3]))
                 if writer is None:
                     size = (pixels.shape[1], pixels.shape[0])
                     writer = ffmpeg.write_frames(str(tmp), size, fps=fps, codec="libx264", pix_fmt_out="yuv420p",
-                                                 macro_block_size=1, quality=8, ffmpeg_log_level="error")
+                                                 macro_block_size=1, quality=8, ffmpeg_log_level="quiet")
                     writer.send(None)  # start ffmpeg
                 writer.send(pixels)
+                sent += 1
             if writer is None:
                 raise ValueError(f"{path}: no frames for the video")
         finally:
             if writer is not None:
                 writer.close()
+        _check_frames(ffmpeg, tmp, sent)
     return path
+
+
+def _check_frames(ffmpeg, video: Path, expected: int) -> None:
+    """Raise an ``OSError`` unless ffmpeg decodes ``expected`` frames from ``video``."""
+    try:
+        frames, _ = ffmpeg.count_frames_and_secs(str(video))
+    except Exception:  # ffmpeg cannot read it: cut off (no index at its end) or empty
+        frames = None
+    if frames != expected:
+        found = "cannot be read back" if frames is None else f"reads back {frames} of {expected} frames"
+        raise OSError(f"ffmpeg did not finish the video: it {found}")
 
 
 def video_frame_count(path: str | os.PathLike) -> int:

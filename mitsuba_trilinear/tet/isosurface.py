@@ -7,6 +7,8 @@ kernel the renderer uses too), and its numpy methods convert arrays.
 
 from __future__ import annotations
 
+import threading
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -16,7 +18,7 @@ from .. import clipping
 from ..hits import Hits, device_hits, device_rays, hits_from_device, kernel_rays, validated_normals, validated_rays
 from .mesh import TetMesh, tet_mesh
 from ..volume import validate_iso, warn_if_empty
-from ..frozen import frozen_kernel
+from ..frozen import frozen_kernel, package_call
 
 
 def as_tet_mesh(mesh) -> TetMesh:
@@ -47,6 +49,10 @@ class TetIsosurface:
 
     The drjit-level methods work in kernel space: mesh coordinates minus
     :attr:`origin`.
+
+    Threads may share a mesh isosurface as they may share an
+    :class:`~mitsuba_trilinear.grid.isosurface.Isosurface`: each intersection
+    sees the data of one iso value and one cut.
     """
 
     def __init__(self, mesh, iso: float, normals: str = "analytic") -> None:
@@ -71,20 +77,22 @@ class TetIsosurface:
         #: The kernel works in local coordinates, mesh coordinates minus this point (the
         #: bounding box centre), so that meshes far from the origin keep float32 precision.
         self.origin = 0.5 * (lo + hi)
-        self.data = tet_kernel.TetData(
-            points=mi.Float((mesh.points - self.origin).astype(np.float32).ravel()),
-            values=mi.Float((mesh.values - self._centre).astype(np.float32)),
-            iso=dr.opaque(mi.Float, 0.0, 1),
-            tets=mi.UInt32(mesh.tets.astype(np.uint32).ravel()),
-            neighbors=mi.Int32(neighbors.astype(np.int32).ravel()),
-            active=mi.UInt32(0), boundary=None, face_tet=mi.UInt32(0),
-            extent=float(np.linalg.norm(hi - lo)) or 1.0,
-            grads=mi.Float(mesh.tet_gradients().astype(np.float32).ravel()),
-        )
-        self._vertex_gradients = None
-        if normals == "smooth":
-            self._vertex_gradients = mi.Float(mesh.vertex_gradients().astype(np.float32).ravel())
+        with package_call():  # device data (see frozen.package_call)
+            self.data = tet_kernel.TetData(
+                points=mi.Float((mesh.points - self.origin).astype(np.float32).ravel()),
+                values=mi.Float((mesh.values - self._centre).astype(np.float32)),
+                iso=dr.opaque(mi.Float, 0.0, 1),
+                tets=mi.UInt32(mesh.tets.astype(np.uint32).ravel()),
+                neighbors=mi.Int32(neighbors.astype(np.int32).ravel()),
+                active=mi.UInt32(0), boundary=None, face_tet=mi.UInt32(0),
+                extent=float(np.linalg.norm(hi - lo)) or 1.0,
+                grads=mi.Float(mesh.tet_gradients().astype(np.float32).ravel()),
+            )
+            self._vertex_gradients = None
+            if normals == "smooth":
+                self._vertex_gradients = mi.Float(mesh.vertex_gradients().astype(np.float32).ravel())
         self.clip = clipping.ClipData()
+        self._lock = threading.Lock()  # held while the kernel's data are replaced or traced
         self.set_iso(iso)
 
     # -- iso value ---------------------------------------------------------
@@ -94,26 +102,35 @@ class TetIsosurface:
 
     def set_iso(self, iso: float) -> None:
         """Change the iso value: the active set and the boundary of the active region are rebuilt."""
-        self._iso = validate_iso(iso)
-        warn_if_empty(self.mesh.source, self._range, self._iso, kind="mesh")
-        iso_k = float(np.float32(self._iso - self._centre))
-        self.data.iso = dr.opaque(mi.Float, iso_k, 1)
+        iso = validate_iso(iso)
+        warn_if_empty(self.mesh.source, self._range, iso, kind="mesh")
+        with package_call():  # no decorator: the warning names the caller's line
+            self._set_iso(iso)
+
+    def _set_iso(self, iso: float) -> None:
+        """:meth:`set_iso` of a checked value: the new data are made, then put in place at once."""
+        iso_k = float(np.float32(iso - self._centre))
         active = (self._tet_min <= np.float32(iso_k)) & (self._tet_max >= np.float32(iso_k))
-        self.active_tets = int(active.sum())
-        self.data.active = mi.UInt32(active.astype(np.uint32))
         mesh = self.mesh
         nb = mesh.neighbors
         nb_active = np.where(nb >= 0, active[np.maximum(nb, 0)], False)
         owner, face = np.nonzero(active[:, None] & ~nb_active)
-        if owner.size == 0:
-            self.data.boundary, self.data.face_tet = None, mi.UInt32(0)
-            return
-        local = np.array(tet_kernel.FACES)[face]  # (F, 3) local vertex indices, outward
-        triangles = np.take_along_axis(mesh.tets[owner], local, axis=1)
-        self.data.boundary = triangle_scene(mesh.points - self.origin, triangles)  # local coordinates
-        self.data.face_tet = mi.UInt32((4 * owner + face).astype(np.uint32))
+        boundary, face_tet = None, mi.UInt32(0)
+        if owner.size:
+            local = np.array(tet_kernel.FACES)[face]  # (F, 3) local vertex indices, outward
+            triangles = np.take_along_axis(mesh.tets[owner], local, axis=1)
+            boundary = triangle_scene(mesh.points - self.origin, triangles)  # local coordinates
+            face_tet = mi.UInt32((4 * owner + face).astype(np.uint32))
+        device_active = mi.UInt32(active.astype(np.uint32))
+        iso_opaque = dr.opaque(mi.Float, iso_k, 1)
+        with self._lock:  # all at once: an intersection sees one iso value (see the class docstring)
+            self._iso = iso
+            self.active_tets = int(active.sum())
+            self.data.iso, self.data.active = iso_opaque, device_active
+            self.data.boundary, self.data.face_tet = boundary, face_tet
 
     # -- cut regions -------------------------------------------------------
+    @package_call()
     def set_clip(self, plane: tuple | None = None, box: tuple | None = None,
                  kernel_to_space: np.ndarray | None = None) -> None:
         """Cut regions away from the surface (rays see what lies beyond); ``None`` for none.
@@ -127,9 +144,12 @@ class TetIsosurface:
         if kernel_to_space is None:
             kernel_to_space = np.eye(4)
             kernel_to_space[:3, 3] = self.origin
-        self.clip = clipping.cut_regions(plane, box, kernel_to_space)
+        clip = clipping.cut_regions(plane, box, kernel_to_space)
+        with self._lock:
+            self.clip = clip
 
     @property
+    @package_call()
     def memory_bytes(self) -> int:
         """Bytes held beyond the mesh's own points and values (and their float32 device copies).
 
@@ -152,6 +172,7 @@ class TetIsosurface:
         return extra
 
     # -- drjit level -------------------------------------------------------
+    @package_call()
     def intersect_kernel(self, o: mi.Point3f, d: mi.Vector3f, tmin, tmax, active=True,
                          any_hit: bool = False, frozen: bool = False) -> tet_kernel.TetHit:
         """Kernel call on rays in kernel space, mesh coordinates minus :attr:`origin`
@@ -163,10 +184,17 @@ class TetIsosurface:
         new boundary scene, so its first call records anew.
         """
         args = (mi.Point3f(o), mi.Vector3f(d), mi.Float(tmin), mi.Float(tmax), mi.Bool(active))
-        if frozen:
-            return _frozen_hits(self.data, self.clip, (self.clip.has_plane, self.clip.has_box), *args, any_hit)
-        return _clipped_hits(self.data, self.clip, *args, any_hit)
+        with self._lock:  # traced (or replayed) on the data of one iso value and cut
+            return self._hits(args, any_hit, frozen)
 
+    def _hits(self, args, any_hit: bool, frozen: bool) -> tet_kernel.TetHit:
+        """:meth:`intersect_kernel` with :attr:`_lock` held."""
+        clip = self.clip
+        if frozen:
+            return _frozen_hits(self.data, clip, (clip.has_plane, clip.has_box), *args, any_hit)
+        return _clipped_hits(self.data, clip, *args, any_hit)
+
+    @package_call()
     def gradient_kernel(self, o: mi.Point3f, d: mi.Vector3f, hit: tet_kernel.TetHit, active=True) -> mi.Vector3f:
         """Field gradient at ``hit`` of the kernel-space ray ``o + t d`` (per the ``normals`` option)."""
         active = mi.Bool(active) & hit.is_valid()
@@ -181,6 +209,7 @@ class TetIsosurface:
         return g
 
     # -- numpy level -------------------------------------------------------
+    @package_call()
     def intersect(self, origins, directions, tmin=0.0, tmax=np.inf) -> Hits:
         """First crossings of world-space rays ``origins + t * directions`` (float32).
 
@@ -192,10 +221,12 @@ class TetIsosurface:
             return Hits.empty()
         o_flat, d_flat, lo, hi = device_rays(o, d, lo, hi)
         o_mi, d_mi = kernel_rays(o_flat, d_flat, mi.Matrix3d(1.0), mi.Point3d(*(float(v) for v in self.origin)))
-        hit = self.intersect_kernel(o_mi, d_mi, lo, hi)
-        valid = hit.is_valid()
-        g = self.gradient_kernel(o_mi, d_mi, hit, valid)
-        bary = tet_kernel.barycentric(self.data, o_mi + hit.t * d_mi, hit.tet, valid)
+        args = (o_mi, d_mi, mi.Float(lo), mi.Float(hi), mi.Bool(True))
+        with self._lock:  # the whole trace on one iso value; the traced arrays keep their data
+            hit = self._hits(args, False, False)
+            valid = hit.is_valid()
+            g = self.gradient_kernel(o_mi, d_mi, hit, valid)
+            bary = tet_kernel.barycentric(self.data, o_mi + hit.t * d_mi, hit.tet, valid)
         out = device_hits(hit.t, -dr.normalize(g), hit.tet, mi.Vector3f(bary[1], bary[2], bary[3]), valid)
         dr.eval(out)
         return hits_from_device(*out)
