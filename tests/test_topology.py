@@ -64,6 +64,29 @@ def test_two_gaussians_merge_at_their_saddle():
     np.testing.assert_allclose(at["position"][0], [16, 16, 16], atol=0.5)  # grid units: an array's placement
 
 
+def test_merge_trees_of_two_gaussians():
+    z, y, x = _grid(20)
+    f = np.exp(-((x - 0.6) ** 2 + y * y + z * z) / 0.1) + np.exp(-((x + 0.6) ** 2 + y * y + z * z) / 0.1)
+    topo = topology(f)
+    join = topo.merge_tree("join")
+    top = join[join["value"] > 0.05]  # the two blobs; the rest are joins near the box's corners
+    leaves, meet = top[top["kind"] == "maximum"], top[top["kind"] == "join"]
+    assert len(leaves) == 2 and len(meet) == 1
+    (merge,) = [c for c in topo.changes if c.before == (1, 0, 1) and c.after == (2, 0, 2)]
+    assert np.isclose(meet["value"][0], merge.value, rtol=1e-6)
+    meet_row = int(np.flatnonzero((join["kind"] == "join") & (join["value"] > 0.05))[0])
+    assert set(leaves["parent"]) == {meet_row}
+    np.testing.assert_allclose(np.sort(leaves["position"][:, 0]), [6, 13])  # the blobs' peaks, x in grid units
+    # every node but the roots has a parent with a value below it; the split tree rises instead
+    for tree, sign in ((join, 1), (topo.merge_tree("split"), -1)):
+        child = tree["parent"] >= 0
+        assert np.all(sign * (tree["value"][child] - tree["value"][tree["parent"][child]]) >= 0)
+    # one root per component of the whole box's superlevel set: the box is connected
+    assert np.sum(join["parent"] == -1) == 1
+    with pytest.raises(ValueError, match="which: expected 'join' or 'split'"):
+        topo.merge_tree("contour")
+
+
 def test_marschner_lobb_against_the_fine_count():
     volume = mt.data.marschner_lobb(21)
     topo = topology(volume)

@@ -21,7 +21,7 @@ import numpy as np
 from ..volume import Volume, as_volume
 from .critical import critical_set
 from .field import perturbed
-from .sweep import steps
+from .sweep import merge_tree, steps
 
 class TopologyWarning(UserWarning):
     """The critical points could not all be placed in float64 (see :attr:`Topology.resolved`)."""
@@ -94,6 +94,7 @@ class Topology:
                           "equal values differ from it by over about 1e12 times the plateau's gap to its next "
                           "value); Betti numbers may be off", TopologyWarning, stacklevel=3)
         self._steps = steps(f, cs)
+        self._field = f
         world = volume.grid_to_world
         points = np.zeros(len(cs.value), dtype=POINT_FIELDS)
         points["position"] = cs.position @ world[:3, :3].T + world[:3, 3]
@@ -101,6 +102,31 @@ class Topology:
             points[name] = getattr(cs, name)
         self.critical_points = points[np.argsort(cs.value, kind="stable")]
         self._range = (float(f.min()), float(f.max()))
+
+    def merge_tree(self, which: str = "join") -> np.ndarray:
+        """The join tree (``"join"``: components of ``{f >= c}`` as ``c`` falls, leaves at the
+        maxima) or the split tree (``"split"``: of ``{f <= c}`` as ``c`` rises, leaves at the
+        minima) of the field within the box: the two halves of its contour tree. A structured
+        array, one row per node: ``value``, ``kind`` (``"maximum"``/``"minimum"`` at leaves,
+        ``"join"`` where components meet), ``position`` (world; the extremum's sample, or the
+        critical point at the join's value) and ``parent`` (row index; -1 at a root: one per
+        component that never meets another in the box)."""
+        if which not in ("join", "split"):
+            raise ValueError(f"which: expected 'join' or 'split', got {which!r}")
+        sign = 1.0 if which == "join" else -1.0
+        vertex, value, parent = merge_tree(sign * self._field.ravel(), self._steps.graphs[which])
+        value = sign * value
+        rows = np.zeros(len(value), dtype=[("value", np.float64), ("kind", "<U7"), ("position", np.float64, (3,)),
+                                           ("parent", np.int64)])
+        rows["value"], rows["parent"] = value, parent
+        leaf = vertex >= 0
+        rows["kind"] = np.where(leaf, "maximum" if which == "join" else "minimum", "join")
+        world = self.volume.grid_to_world
+        zyx = np.stack(np.unravel_index(vertex[leaf], self._field.shape), axis=1)
+        rows["position"][leaf] = zyx[:, ::-1] @ world[:3, :3].T + world[:3, 3]
+        at = {float(v): p for v, p in zip(self.critical_points["value"], self.critical_points["position"])}
+        rows["position"][~leaf] = [at.get(float(v), np.full(3, np.nan)) for v in value[~leaf]]
+        return rows
 
     @property
     def value_range(self) -> tuple[float, float]:

@@ -36,6 +36,7 @@ class Steps:
     upper: np.ndarray  # (m + 1, 3): b0, components off the boundary, chi of {f >= c}
     lower: np.ndarray  # the same for {f < c}
     events: dict[str, np.ndarray]  # levels of "maximum", "minimum", "upper merge", "lower merge"
+    graphs: dict[str, tuple]  # "join", "split": (extremum vertices, tree a, tree b, level of -f for split)
 
     def kinds(self, level: float) -> set[str]:
         """Which component events happen at ``level``."""
@@ -105,7 +106,7 @@ def _components(g: np.ndarray, merges, on_boundary: np.ndarray):
     merged_box = _spanning_levels(len(maxima) + 1, np.concatenate([ta, touching]),
                                   np.concatenate([tb, np.full(len(touching), box)]),
                                   np.concatenate([level, touch[touching]]))
-    return flat[maxima], merged, merged_box
+    return flat[maxima], merged, merged_box, (maxima, ta, tb, level)
 
 
 def _box_boundary(shape) -> np.ndarray:
@@ -117,9 +118,9 @@ def _box_boundary(shape) -> np.ndarray:
 def steps(f: np.ndarray, cs: CriticalSet) -> Steps:
     """The step functions of the level sets of the tie-broken field ``f`` with critical set ``cs``."""
     boundary = _box_boundary(f.shape)
-    up_births, up_merged, up_box = _components(f, cs.upper_merges, boundary)
+    up_births, up_merged, up_box, up_graph = _components(f, cs.upper_merges, boundary)
     a, b, level = cs.lower_merges
-    low_births, low_merged, low_box = _components(-f, (a, b, -level), boundary)
+    low_births, low_merged, low_box, low_graph = _components(-f, (a, b, -level), boundary)
     low_births, low_merged, low_box = -low_births, -low_merged, -low_box
 
     levels = np.unique(np.concatenate([up_births, up_merged, up_box, low_births, low_merged, low_box, cs.value]))
@@ -149,4 +150,40 @@ def steps(f: np.ndarray, cs: CriticalSet) -> Steps:
     betti = np.stack([b0, b0 + b2 - chi, b2], axis=1)
     events = {"maximum": up_births, "minimum": low_births, "upper merge": up_merged, "lower merge": low_merged}
     return Steps(levels, betti, np.stack([b0_u, free_u, chi_u], axis=1), np.stack([b0_l, free_l, chi_l], axis=1),
-                 events)
+                 events, {"join": up_graph, "split": low_graph})
+
+
+def merge_tree(g: np.ndarray, graph):
+    """The merge tree of the superlevel sets of ``g`` (flat; ``-f`` gives the split tree of
+    ``f``'s sublevel sets) from its forest graph (:func:`_components`): leaves at the maxima, a
+    node where components join. Returns ``vertex`` (the maximum's flat index, -1 at joins),
+    ``value`` (of ``g``) and ``parent`` (-1 at roots) per node, leaves first, joins in the
+    sweep's order (Kruskal with union-find)."""
+    extrema, ta, tb, level = graph
+    keep = ta != tb
+    ta, tb, level = ta[keep], tb[keep], level[keep]
+    order = np.argsort(-level, kind="stable")
+    count = len(extrema)
+    uf = list(range(count))
+    top = list(range(count))  # the tree node at the top of each component
+    values = list(g[extrema])
+    parent = [-1] * count
+
+    def find(i: int) -> int:
+        while uf[i] != i:
+            uf[i] = uf[uf[i]]
+            i = uf[i]
+        return i
+
+    for e in order:
+        ra, rb = find(int(ta[e])), find(int(tb[e]))
+        if ra == rb:
+            continue
+        node = len(values)
+        values.append(float(level[e]))
+        parent.append(-1)
+        parent[top[ra]] = parent[top[rb]] = node
+        uf[rb] = ra
+        top[ra] = node
+    vertex = np.concatenate([extrema, np.full(len(values) - count, -1)])
+    return vertex, np.asarray(values), np.asarray(parent, np.int64)
