@@ -444,6 +444,25 @@ def test_output_below_a_regular_file_is_one_line(scene, tmp_path, capsys):
     assert blocker.read_text() == "not a folder" and _entries(tmp_path) == ["file.txt"]
 
 
+def test_an_output_that_cannot_be_written_fails_before_rendering(scene, tmp_path, capsys, monkeypatch):
+    from mitsuba_trilinear.cli import animate, render
+
+    def never(*args, **kwargs):
+        raise AssertionError("rendered although the output cannot be written")
+
+    monkeypatch.setattr(render, "render_image", never)
+    monkeypatch.setattr(animate, "render_frame", never)
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("not a folder")
+    for argv, out in ((["render", str(scene), "-o", str(blocker / "cube.exr"), *SMALL], blocker / "cube.exr"),
+                      (["animate", str(scene), "-o", str(blocker / "frames"), "--turntable", "2", *SMALL],
+                       blocker / "frames")):
+        assert cli.main(argv) == 1
+        err = capsys.readouterr().err.splitlines()
+        assert len(err) == 1 and err[0].startswith(f"{PREFIX}{out}"), err
+    assert _entries(tmp_path) == ["file.txt"]
+
+
 # -- how atomic writes name what failed ----------------------------------------------------
 
 def test_a_writer_error_naming_the_temporary_file_names_the_output(tmp_path):

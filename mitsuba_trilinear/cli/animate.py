@@ -15,6 +15,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from ..io.atomic import ensure_writable
 from ..io.images import Image, read_exr, read_exr_header, read_png
 from ..plugins import register
 from ..plugins.base import iso_shapes
@@ -255,6 +256,9 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(f"--video: needs every frame; {len(absent)} of them (frame {absent[0]}, ...) are neither "
                            f"in {out} nor chosen by --frame")
     metadata = {"scene": str(scene_path), "parameters": " ".join(f"{k}={v}" for k, v in params.items())}
+    # a write that would fail fails now, not after the frames
+    for path in ([frame_path(out, plan, todo[0].index)] if todo else []) + ([Path(args.video)] if args.video else []):
+        ensure_writable(path)
 
     start = time.perf_counter()
     written: list[int] = []

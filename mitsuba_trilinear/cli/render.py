@@ -9,6 +9,7 @@ from typing import Iterator
 
 import mitsuba as mi
 
+from ..io.atomic import ensure_writable
 from ..plugins import register
 from ..scene import RenderBar, render_image
 from ..scene.animation import MAX_SEED
@@ -125,6 +126,8 @@ def run(args: argparse.Namespace) -> int:
 
     params = dict(args.defines)
     scene = load_scene(args, scene_path, params)
+    for path in (out, out.with_suffix(".png")):  # a write that would fail fails now, not after the render
+        ensure_writable(path)
     extra = {} if args.tiles is None else {"render_tiles": args.tiles}  # "tiles" is an OpenEXR attribute
     try:
         with _tiles(args, scene, scene_path) as render_pass, \
