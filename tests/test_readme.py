@@ -23,6 +23,8 @@ def test_readme_python_examples_run():
     hits, image = namespace["hits"], namespace["image"]
     assert np.isinf(hits.t[0]) and abs(hits.t[1] - 4.08) < 0.01 and hits.normal.shape == (2, 3)
     assert image.shape == (256, 256, 3) and float(np.array(image).mean()) > 0
+    topo = namespace["topo"]  # the topology example: its comments say what it gives
+    assert topo.betti(0.25) == (1, 10, 1) and topo.betti(0.3) == (8, 0, 8) and len(namespace["join"]) > 8
     ball = namespace["ball"]  # the tetrahedral example
     assert abs(float(ball.intersect([[0.0, 0.0, 3.0]], [[0.0, 0.0, -1.0]]).t[0]) - 2.4) < 0.02
 

@@ -165,10 +165,10 @@ def test_betti_numbers_equal_the_fine_count(values):
 
 
 def test_unresolvable_dynamic_range_is_reported():
-    # a plateau of zeros whose gap to the next value (3e-13) is 3e12 times smaller than a
-    # neighbour (1.0): its tie-break steps vanish beside 1.0 in float64
+    # a plateau of zeros whose gap to the next value (1.2e-38, float32's smallest normal) is
+    # 1e38 times smaller than a neighbour (1.0): its tie-break steps vanish beside 1.0 in float64
     v = np.zeros((2, 2, 2))
-    v[0, 0, 0], v[0, 0, 1] = 3.2465e-13, 1.0
+    v[0, 0, 0], v[0, 0, 1] = 1.0, 1.17549435e-38
     with pytest.warns(mt.topo.TopologyWarning, match="not resolved in float64"):
         assert not topology(v).resolved
     assert topology(np.random.default_rng(0).random((4, 4, 4))).resolved

@@ -301,11 +301,26 @@ def _bodies(f: np.ndarray, parts: _Parts) -> None:
     nz = f.shape[0]
     for z0 in range(0, nz - 1, SLAB):
         z1 = min(z0 + SLAB, nz - 1)
-        c = _corners(f[z0:z1 + 1])
+        full = _corners(f[z0:z1 + 1])
+        shape = full[0][0][0].shape
+        # df/dx is bilinear in (y, z), so over the cell it lies between its values at the four
+        # x-edges: the edge differences. Where those four share a sign (on any axis) the
+        # gradient cannot vanish in the cell: most cells of smooth data.
+        x_edges = [full[i][j][1] - full[i][j][0] for i in (0, 1) for j in (0, 1)]
+        y_edges = [full[i][1][l] - full[i][0][l] for i in (0, 1) for l in (0, 1)]
+        z_edges = [full[1][j][l] - full[0][j][l] for j in (0, 1) for l in (0, 1)]
+        possible = np.ones(shape, bool)
+        for edges in (x_edges, y_edges, z_edges):
+            rising = np.all([e > 0 for e in edges], axis=0)
+            falling = np.all([e < 0 for e in edges], axis=0)
+            possible &= ~(rising | falling)
+        cells = np.flatnonzero(possible)
+        if not len(cells):
+            continue
+        c = [[[v.ravel()[cells] for v in row] for row in plane] for plane in full]
         terms = _cell_terms(c)
-        shape = terms[0].shape
         key, p = _guesses(c)
-        flat = [[[v.ravel() for v in row] for row in plane] for plane in c]
+        flat = c
         values = np.stack([v for plane in flat for row in plane for v in row])
         edges = np.concatenate([np.abs(flat[0][j][l] - flat[1][j][l])[None] for j in (0, 1) for l in (0, 1)] +
                                [np.abs(flat[i][0][l] - flat[i][1][l])[None] for i in (0, 1) for l in (0, 1)] +
@@ -331,7 +346,7 @@ def _bodies(f: np.ndarray, parts: _Parts) -> None:
         again[1:] = (key[1:] == key[:-1]) & (sign[1:] == sign[:-1]) & np.all(np.abs(p[1:] - p[:-1]) < 1e-4, axis=1)
         if np.any(~again):
             keep = ~again
-            cz, cy, cx = np.unravel_index(key[keep], shape)
+            cz, cy, cx = np.unravel_index(cells[key[keep]], shape)
             _body_points(f, parts, tuple(v[keep] for v in t), cz + z0, cy, cx, *p[keep].T)
 
 
