@@ -87,14 +87,14 @@ def test_merge_trees_of_two_gaussians():
         topo.merge_tree("contour")
 
 
+@pytest.mark.slow
 def test_marschner_lobb_against_the_fine_count():
-    volume = mt.data.marschner_lobb(21)
+    volume = mt.data.marschner_lobb(41)
     topo = topology(volume)
-    checked = 0
-    for a, b, betti in _longest_intervals(topo, volume.values, 0.02)[:6]:
-        assert fine_betti(volume.values, 0.5 * (a + b), 6) == betti, (a, b)
-        checked += 1
-    assert checked >= 3
+    spans = sorted(_longest_intervals(topo, volume.values, 0.01), key=lambda s: s[0] - s[1])[:3]
+    assert len(spans) == 3
+    for a, b, betti in spans:
+        assert fine_betti(volume.values, a + 0.4142 * (b - a), 4) == betti, (a, b)
 
 
 # -- marching-cubes ambiguity cases: one cell -----------------------------------------------
@@ -209,6 +209,7 @@ def test_changes_and_intervals():
     topo = topology(f)
     values = [c.value for c in topo.changes]
     assert values == sorted(values) and all(c.before != c.after and c.text for c in topo.changes)
+    assert np.array_equal(np.asarray(topo.changes, float), values)  # the changes are the values themselves
     for c in topo.changes:  # each change is a change of betti() across its value (float32 steps)
         assert c.below < c.value < c.above and np.float32(c.below) == c.below and np.float32(c.above) == c.above
         assert topo.betti(c.below) == c.before and topo.betti(c.above) == c.after

@@ -13,7 +13,6 @@ critical points and what each does to the level sets), :mod:`.sweep` (the step f
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -31,19 +30,30 @@ class TopologyWarning(UserWarning):
 POINT_FIELDS = [("position", np.float64, (3,)), ("value", np.float64), ("kind", "<U7"), ("index", np.int8),
                 ("location", "<U6"), ("boundary", bool)]
 
-@dataclass(frozen=True)
-class Change:
-    """At ``value`` the Betti numbers of ``{f = iso}`` go from ``before`` (iso just below) to
-    ``after`` (just above); ``text`` says what happens, in words. ``below`` and ``above`` are
-    the float32 values nearest the change on either side: ``betti(below) == before`` and
-    ``betti(above) == after``."""
+class Change(float):
+    """A value where the Betti numbers of ``{f = iso}`` change: a float (the value itself),
+    with ``before`` (iso just below) and ``after`` (just above), ``text`` (what happens, in
+    words), and ``below`` / ``above``, the float32 values nearest the change on either side:
+    ``betti(below) == before`` and ``betti(above) == after``."""
 
-    value: float
     before: tuple[int, int, int]
     after: tuple[int, int, int]
     text: str
     below: float
     above: float
+
+    def __new__(cls, value: float, before, after, text: str, below: float, above: float) -> "Change":
+        change = super().__new__(cls, value)
+        change.before, change.after, change.text = tuple(before), tuple(after), text
+        change.below, change.above = float(below), float(above)
+        return change
+
+    @property
+    def value(self) -> float:
+        return float(self)
+
+    def __repr__(self) -> str:
+        return f"Change({float(self)!r}, {self.before} -> {self.after}: {self.text})"
 
 
 def _plural(n: int, one: str, many: str) -> str:
