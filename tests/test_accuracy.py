@@ -46,6 +46,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mitsuba_trilinear.bench.soak import three_root_cell
 from mitsuba_trilinear.grid.reference import (
     EPS32,
     f32,
@@ -374,21 +375,6 @@ def test_reference_sign_change_on_face_counted_once():
     ref = reference_crossings(values, 0.0, o, d)
     assert ref.n_crossings.tolist() == [1, 1, 1, 1]
     assert np.allclose(ref.t_first, [3.0, 3.0, 3.0, 3.0], atol=1e-13)
-
-
-def three_root_cell():
-    """One cell whose interpolant along the main diagonal (s, s, s) is (s-0.2)(s-0.5)(s-0.8).
-
-    Along the diagonal the trilinear is a cubic with Bernstein coefficients c000,
-    mean(c100, c010, c001), mean(c110, c101, c011), c111.
-    """
-    b = [-0.08, 0.14, -0.14, 0.08]  # Bernstein form of s^3 - 1.5 s^2 + 0.66 s - 0.08
-    v = np.empty((2, 2, 2))
-    for k in (0, 1):
-        for j in (0, 1):
-            for i in (0, 1):
-                v[k, j, i] = b[i + j + k]
-    return v
 
 
 def test_reference_three_roots_in_one_cell():

@@ -196,9 +196,10 @@ def _signs(rng):
     return v, iso, {"shape": shape}
 
 
-def _three_roots(roots) -> np.ndarray:
-    # a lone cell whose interpolant along the diagonal (s, s, s) is prod(s - r): its Bernstein
-    # coefficients are c000, mean(c100, c010, c001), mean(c110, ...), c111
+def three_root_cell(roots=(0.2, 0.5, 0.8)) -> np.ndarray:
+    """A lone cell whose interpolant along the main diagonal (s, s, s) is prod(s - r) over
+    the three ``roots``. Along the diagonal the trilinear is a cubic with the Bernstein
+    coefficients c000, mean(c100, c010, c001), mean(c110, c101, c011), c111."""
     c2 = -sum(roots)
     c1 = roots[0] * roots[1] + roots[0] * roots[2] + roots[1] * roots[2]
     c0 = -roots[0] * roots[1] * roots[2]
@@ -227,7 +228,7 @@ def _topology(rng):
         v, params, iso = volumes.embedded_cell(corners), {}, float(rng.uniform(-0.5, 0.5))
     else:
         roots = sorted(float(r) for r in rng.uniform(0.05, 0.95, 3))
-        v, params = _three_roots(roots), {"roots": roots}
+        v, params = three_root_cell(roots), {"roots": roots}
     return v, iso, {"kind": kind, **params}
 
 
