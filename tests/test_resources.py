@@ -272,7 +272,14 @@ def test_sigkill_during_the_write_leaves_only_hidden_temporaries_that_the_next_w
                              env=child_env(PYTHONDONTWRITEBYTECODE="1"))
     try:
         deadline = time.monotonic() + 180
-        while not _entries(out.parent) and child.poll() is None and time.monotonic() < deadline:
+
+        def writing() -> bool:  # bytes in a temporary: not the empty probe of ensure_writable
+            try:
+                return any(p.stat().st_size > 0 for p in out.parent.iterdir())
+            except OSError:  # the folder not there yet, or a probe removed meanwhile
+                return False
+
+        while not writing() and child.poll() is None and time.monotonic() < deadline:
             time.sleep(0.001)
         child.send_signal(signal.SIGKILL)
         assert child.wait(30) == -signal.SIGKILL, child.stderr.read()
