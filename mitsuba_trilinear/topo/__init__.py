@@ -12,6 +12,7 @@ critical points and what each does to the level sets), :mod:`.sweep` (the step f
 
 from __future__ import annotations
 
+import functools
 import warnings
 from typing import Sequence
 
@@ -154,7 +155,7 @@ class Topology:
             raise ValueError(f"iso: expected a finite number, got {iso}")
         return self._steps.at(iso)
 
-    @property
+    @functools.cached_property
     def changes(self) -> list[Change]:
         """The values where the Betti numbers change, in increasing order, with what changes.
 
@@ -163,35 +164,33 @@ class Topology:
         change, at the first one's value."""
         s = self._steps
         differ = np.flatnonzero(np.any(s.betti[1:] != s.betti[:-1], axis=1))
-        out: list[Change] = []
+        if not len(differ):
+            return []
         rounded = s.levels[differ].astype(np.float32)
-        start = 0
-        while start < len(differ):
-            stop = start
-            while stop + 1 < len(differ) and rounded[stop + 1] <= np.nextafter(rounded[stop], np.float32(np.inf)):
-                stop += 1
-            before = tuple(int(v) for v in s.betti[differ[start]])
-            after = tuple(int(v) for v in s.betti[differ[stop] + 1])
-            if before != after:
-                kinds = set().union(*(s.kinds(s.levels[j]) for j in differ[start:stop + 1]))
-                below = np.nextafter(rounded[start], np.float32(-np.inf))
-                above = np.nextafter(rounded[stop], np.float32(np.inf))
-                out.append(Change(float(rounded[start]), before, after, _describe(before, after, kinds),
-                                  float(below), float(above)))
-            start = stop + 1
+        up, down = np.float32(np.inf), np.float32(-np.inf)
+        # a group starts where a float32 value lies between a change and the one before it
+        starts = np.flatnonzero(np.concatenate([[True], rounded[1:] > np.nextafter(rounded[:-1], up)]))
+        stops = np.append(starts[1:], len(differ)) - 1
+        before, after = s.betti[differ[starts]], s.betti[differ[stops] + 1]
+        flags = {name: np.logical_or.reduceat(at[differ], starts) for name, at in s.events.items()}
+        below, above = np.nextafter(rounded[starts], down), np.nextafter(rounded[stops], up)
+        out: list[Change] = []
+        for g in np.flatnonzero(np.any(before != after, axis=1)):
+            b, a = tuple(int(v) for v in before[g]), tuple(int(v) for v in after[g])
+            kinds = {name for name, f in flags.items() if f[g]}
+            out.append(Change(float(rounded[starts[g]]), b, a, _describe(b, a, kinds), float(below[g]),
+                              float(above[g])))
         return out
 
     def intervals(self, lo: float = -np.inf, hi: float = np.inf) -> list[tuple[float, float, tuple[int, int, int]]]:
         """The stable intervals ``(start, stop, betti)`` between consecutive changes that meet
         ``[lo, hi]``, clipped to the sample range."""
-        cuts = [c.value for c in self.changes]
-        edges = [self._range[0], *cuts, self._range[1]]
-        out = []
-        for start, stop in zip(edges[:-1], edges[1:]):
-            if stop < lo or start > hi or stop <= start:
-                continue
-            out.append((start, stop, self.betti(0.5 * (start + stop))))
-        return out
+        edges = np.concatenate([[self._range[0]], np.asarray(self.changes, np.float64), [self._range[1]]])
+        start, stop = edges[:-1], edges[1:]
+        keep = (stop >= lo) & (start <= hi) & (stop > start)
+        s = self._steps
+        betti = s.betti[np.searchsorted(s.levels, 0.5 * (start[keep] + stop[keep]), side="left")]
+        return [(float(a), float(b), tuple(int(v) for v in t)) for a, b, t in zip(start[keep], stop[keep], betti)]
 
 
 def topology(data, spacing: Sequence[float] | float = (1, 1, 1), offset: Sequence[float] = (0, 0, 0)) -> Topology:

@@ -35,12 +35,8 @@ class Steps:
     betti: np.ndarray  # (m + 1, 3) int64
     upper: np.ndarray  # (m + 1, 3): b0, components off the boundary, chi of {f >= c}
     lower: np.ndarray  # the same for {f < c}
-    events: dict[str, np.ndarray]  # levels of "maximum", "minimum", "upper merge", "lower merge"
+    events: dict[str, np.ndarray]  # per level: whether a "maximum", "minimum", "upper merge", "lower merge" is there
     graphs: dict[str, tuple]  # "join", "split": (extremum vertices, tree a, tree b, level of -f for split)
-
-    def kinds(self, level: float) -> set[str]:
-        """Which component events happen at ``level``."""
-        return {name for name, at in self.events.items() if np.any(at == level)}
 
     def at(self, c: float) -> tuple[int, int, int]:
         j = int(np.searchsorted(self.levels, c, side="left"))
@@ -148,7 +144,11 @@ def steps(f: np.ndarray, cs: CriticalSet) -> Steps:
     b2 = np.where(present, free_u + free_l, 0)
     chi = np.where(present, chi_u + chi_l - 1, 0)
     betti = np.stack([b0, b0 + b2 - chi, b2], axis=1)
-    events = {"maximum": up_births, "minimum": low_births, "upper merge": up_merged, "lower merge": low_merged}
+    events = {}
+    for name, at in (("maximum", up_births), ("minimum", low_births), ("upper merge", up_merged),
+                     ("lower merge", low_merged)):
+        events[name] = np.zeros(m, bool)
+        events[name][np.searchsorted(levels, at)] = True  # each is one of the levels
     return Steps(levels, betti, np.stack([b0_u, free_u, chi_u], axis=1), np.stack([b0_l, free_l, chi_l], axis=1),
                  events, {"join": up_graph, "split": low_graph})
 
