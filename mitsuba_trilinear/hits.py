@@ -64,85 +64,140 @@ class Hits:
         return Hits(np.zeros(0, np.float32), z, np.zeros(0, np.int64), z.copy())
 
 
-def validated_rays(origins, directions, tmin, tmax,
-                   keep_float32: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def validated_rays(origins, directions, tmin, tmax, for_kernel: bool = False) -> tuple:
     """(N, 3) origins and directions and (N,) tmin, tmax as float64, or ``ValueError`` naming the argument.
 
-    ``keep_float32``: origins and directions given as float32 stay so, and the bounds
-    are float32 (for kernels, which convert exactly what they are given: saves copies)."""
-    o = _rays("origins", origins, keep_float32)
-    d = _rays("directions", directions, keep_float32)
+    ``for_kernel``: what :func:`device_rays` takes instead. Origins, directions and
+    bound arrays given as float32 stay so, scalar bounds become float32 arrays
+    (kernels convert exactly what they are given, saving copies), and the values of
+    the arrays are not looked at: the kernel reads them anyway and reports
+    non-finite origins or directions and NaN bounds (:func:`kernel_rays`,
+    :func:`check_ray_faults`), where a pass on the host costs up to a quarter of
+    the trace."""
+    o = _rays("origins", origins, for_kernel)
+    d = _rays("directions", directions, for_kernel)
     if o.shape != d.shape:
         raise ValueError(f"origins and directions: shapes differ, {o.shape} vs {d.shape}")
     n = o.shape[0]
-    bound = np.float32 if keep_float32 else np.float64
-    return o, d, _ray_bound("tmin", tmin, n, 0.0, bound), _ray_bound("tmax", tmax, n, np.inf, bound)
+    return o, d, _ray_bound("tmin", tmin, n, 0.0, for_kernel), _ray_bound("tmax", tmax, n, np.inf, for_kernel)
 
 
-def _ray_bound(name: str, value, n: int, default: float, dtype=np.float64) -> np.ndarray:
-    a = np.asarray(default if value is None else value, dtype=np.float64)
+def _ray_bound(name: str, value, n: int, default: float, for_kernel: bool = False) -> np.ndarray:
+    a = np.asarray(default if value is None else value)
+    if not (for_kernel and a.dtype == np.float32):
+        a = np.asarray(a, dtype=np.float64)
     if a.ndim == 0:
         if np.isnan(a):
             raise ValueError(f"{name}: contains NaN")
-        return np.full(n, a, dtype)
+        return np.full(n, a, np.float32 if for_kernel else np.float64)
     if a.shape != (n,):
         raise ValueError(f"{name}: expected a number or an array of shape ({n},), got shape {a.shape}")
-    if np.any(np.isnan(a)):
+    if not for_kernel and a.size and np.isnan(a.max()):  # max propagates NaN
         raise ValueError(f"{name}: contains NaN")
-    return a.astype(dtype, copy=False)
+    return a
 
 
-def _rays(name: str, array, keep_float32: bool = False) -> np.ndarray:
+def _rays(name: str, array, for_kernel: bool = False) -> np.ndarray:
     a = np.asarray(array)
-    if not (keep_float32 and a.dtype == np.float32):
+    if not (for_kernel and a.dtype == np.float32):
         a = np.asarray(a, dtype=np.float64)
     if a.ndim == 1 and a.shape == (3,):
         a = a[None, :]
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"{name}: expected an array of shape (N, 3), got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name}: contains non-finite values")
+    if not for_kernel and not _all_finite(a):
+        raise ValueError(f"{name}: {NON_FINITE}")
     return np.ascontiguousarray(a)
 
 
+NON_FINITE = "contains non-finite values"
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    """``np.isfinite(a).all()`` without a boolean temporary: NaN propagates through
+    ``min``/``max`` and infinities are their own extremes, so two reductions decide
+    (not a BLAS dot product: its threads would compete with drjit's)."""
+    return a.size == 0 or bool(np.isfinite(a.min()) and np.isfinite(a.max()))
+
+
 def device_rays(o: np.ndarray, d: np.ndarray, tmin: np.ndarray, tmax: np.ndarray) -> tuple:
-    """Rays of :func:`validated_rays` as device arrays: origins and directions flat, in
-    their type (float32 or float64, for :func:`kernel_rays`), the bounds in float32."""
+    """Rays of ``validated_rays(..., for_kernel=True)`` as device arrays, for
+    :func:`kernel_rays`: origins and directions flat, everything in its type
+    (float32 or float64)."""
     import mitsuba as mi
 
-    flat = mi.Float if o.dtype == np.float32 else mi.Float64
-    return (flat(o.ravel()), flat(d.ravel()), mi.Float(tmin.astype(np.float32, copy=False)),
-            mi.Float(tmax.astype(np.float32, copy=False)))
+    def flat(a):
+        return (mi.Float if a.dtype == np.float32 else mi.Float64)(a.ravel())
+
+    return flat(o), flat(d), flat(tmin), flat(tmax)
 
 
-def kernel_rays(o_flat, d_flat, to_kernel, origin) -> tuple:
-    """In a kernel: flat world-space rays (:func:`device_rays`) in kernel space,
+def ray_faults():
+    """A fresh ``faults`` word for :func:`kernel_rays`, made outside the kernel."""
+    import drjit as dr
+    import mitsuba as mi
+
+    faults = dr.zeros(mi.UInt32, 1)
+    dr.make_opaque(faults)
+    return faults
+
+
+def kernel_rays(o_flat, d_flat, tmin, tmax, to_kernel, origin, faults) -> tuple:
+    """In a kernel: the world-space rays of :func:`device_rays` in kernel space,
     ``x_kernel = to_kernel (x - origin)`` in float64 (float32 rays converted exactly)
-    and then rounded to float32
-    (``to_kernel``: a ``Matrix3d``, ``origin``: a ``Point3d``)."""
+    and then rounded to float32, and their bounds in float32
+    (``to_kernel``: a ``Matrix3d``, ``origin``: a ``Point3d``).
+
+    Returns ``(o, d, tmin, tmax, good)``: ``good`` masks the rays whose origin and
+    direction are finite and whose bounds are not NaN (trace only those). Each
+    argument with a bad value sets its bit in ``faults`` (:func:`ray_faults`; read
+    by :func:`check_ray_faults`); only faulty lanes write, so good rays pay nothing."""
     import drjit as dr
     import mitsuba as mi
 
     given = (mi.Point3f, mi.Vector3f) if isinstance(o_flat, mi.Float) else (mi.Point3d, mi.Vector3d)
     o = mi.Point3d(dr.unravel(given[0], o_flat))
     d = mi.Vector3d(dr.unravel(given[1], d_flat))
-    return mi.Point3f(to_kernel @ (o - origin)), mi.Vector3f(to_kernel @ d)
+    good = mi.Bool(True)
+    for bit, ok in enumerate((dr.all(dr.isfinite(o)), dr.all(dr.isfinite(d)), ~dr.isnan(tmin), ~dr.isnan(tmax))):
+        # Direct: atomics on the word itself, only from faulty lanes
+        dr.scatter_reduce(dr.ReduceOp.Or, faults, mi.UInt32(1 << bit), mi.UInt32(0), ~ok, mode=dr.ReduceMode.Direct)
+        good &= ok
+    return mi.Point3f(to_kernel @ (o - origin)), mi.Vector3f(to_kernel @ d), mi.Float(tmin), mi.Float(tmax), good
+
+
+def check_ray_faults(faults) -> None:
+    """``ValueError`` naming the argument if ``faults`` (:func:`kernel_rays`, evaluated)
+    report bad values."""
+    bits = int(faults.numpy()[0])
+    for bit, (name, what) in enumerate((("origins", NON_FINITE), ("directions", NON_FINITE),
+                                        ("tmin", "contains NaN"), ("tmax", "contains NaN"))):
+        if bits & (1 << bit):
+            raise ValueError(f"{name}: {what}")
 
 
 def device_hits(t, normal, cell, local, valid) -> tuple:
     """In a kernel: the fields of :class:`Hits` for :func:`hits_from_device` (misses get
-    ``inf``, zeros and cell -1; non-finite normals become zeros)."""
+    ``inf``, zeros and cell -1; non-finite normals become zeros; cells as int64).
+
+    Element-wise only: a frozen replay for another number of rays reuses the recording,
+    so nothing here may be sized by the rays (``dr.ravel`` would be)."""
     import drjit as dr
     import mitsuba as mi
 
     normal = dr.select(valid & dr.isfinite(normal), normal, 0.0)
-    return dr.select(valid, t, dr.inf), normal, dr.select(valid, mi.Int32(cell), -1), dr.select(valid, local, 0.0)
+    return (dr.select(valid, t, dr.inf), normal, dr.select(valid, mi.Int64(mi.Int32(cell)), -1),
+            dr.select(valid, local, 0.0))
 
 
 def hits_from_device(t, normal, cell, local) -> Hits:
-    """:class:`Hits` from the evaluated arrays of :func:`device_hits`, with a copy only where
-    numpy needs another layout (``t`` is a view of the device array on the CPU)."""
+    """:class:`Hits` from the evaluated arrays of :func:`device_hits`: ``t`` and ``cell``
+    are views of the device arrays on the CPU; the vectors are interleaved here."""
     def rows(v):
-        return np.stack([c.numpy() for c in v], axis=1)
+        out = np.empty((t.shape[0], 3), np.float32)
+        for axis in range(3):
+            out[:, axis] = v[axis].numpy()
+        return out
 
-    return Hits(t=t.numpy(), normal=rows(normal), cell=cell.numpy().astype(np.int64), local=rows(local))
+    t = t.numpy()
+    return Hits(t=t, normal=rows(normal), cell=cell.numpy(), local=rows(local))

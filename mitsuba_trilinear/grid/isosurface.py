@@ -18,7 +18,8 @@ import numpy as np
 from . import accel, kernel, layout, solvers
 from .. import clipping
 from ..checks import as_int
-from ..hits import Hits, device_hits, device_rays, hits_from_device, kernel_rays, validated_normals, validated_rays
+from ..hits import (Hits, check_ray_faults, device_hits, device_rays, hits_from_device, kernel_rays, ray_faults,
+                    validated_normals, validated_rays)
 from . import samples as _samples
 from .samples import shared_samples
 from ..volume import Volume, as_volume, validate_iso, warn_if_empty
@@ -285,19 +286,22 @@ class Isosurface:
         ``origins``/``directions`` are (N, 3) arrays; ``tmin``/``tmax`` numbers
         or (N,) arrays. Computation is in float32.
         """
-        o, d, lo, hi = validated_rays(origins, directions, tmin, tmax, keep_float32=True)
+        o, d, lo, hi = validated_rays(origins, directions, tmin, tmax, for_kernel=True)
         if o.shape[0] == 0:
             return Hits.empty()
 
         # World -> grid: x_grid = L^-1 (x - offset); normals take L^-T (gradients are covectors).
         inv_linear = np.linalg.inv(self.volume.linear)
         rays = device_rays(o, d, lo, hi)
+        faults = ray_faults()
         with self._changing():  # one iso value and cut for the whole call (see the class docstring)
             clip = self.clip
             out = _frozen_world_hits(
                 self.grid, clip, (clip.has_plane, clip.has_box), *rays,
                 mi.Matrix3d(inv_linear), mi.Point3d(*(float(v) for v in self.volume.offset)),
-                mi.Matrix3f(inv_linear.T.astype(np.float32)), self.solver, self.normals)
+                mi.Matrix3f(inv_linear.T.astype(np.float32)), faults, self.solver, self.normals)
+        dr.eval(out)
+        check_ray_faults(faults)
         return hits_from_device(*out)
 
 
@@ -326,9 +330,11 @@ def _grid_gradient(grid, hit, active, normals: str) -> mi.Vector3f:
 # Module-level functions: a frozen function owned by each Isosurface would form
 # a reference cycle, and the cycle collector could then destroy one while
 # another records. Recordings are keyed by the arguments' layout and by the
-# solver (equal solvers compare equal); ``limit`` bounds how many are kept. A
-# call with another number of rays records anew (drjit 1.5), no dearer than
-# plain tracing, so that is not warned about.
+# solver (equal solvers compare equal); ``limit`` bounds how many are kept. Not
+# by the number of rays: a call with another number replays the same recording
+# (drjit 1.5), so nothing in these kernels may be sized by the rays (no
+# ``dr.ravel``, ``dr.arange(n)``, ``dr.full(..., n)``: the size recorded would be
+# replayed). Re-recording is not warned about: no dearer than plain tracing.
 _NO_WARNING = 2**31 - 1
 
 
@@ -345,12 +351,15 @@ def _frozen_hits(grid, clip, cuts, o, d, tmin, tmax, active, solver, any_hit):
 
 
 @frozen_kernel(limit=16, warn_after=_NO_WARNING)
-def _frozen_world_hits(grid, clip, cuts, o, d, tmin, tmax, to_grid, offset, normal_matrix, solver, normals):
-    o, d = kernel_rays(o, d, to_grid, offset)
-    hit = _clipped_hits(grid, clip, o, d, tmin, tmax, mi.Bool(True), solver, False)
+def _frozen_world_hits(grid, clip, cuts, o, d, tmin, tmax, to_grid, offset, normal_matrix, faults, solver, normals):
+    o, d, tmin, tmax, good = kernel_rays(o, d, tmin, tmax, to_grid, offset, faults)
+    hit = _clipped_hits(grid, clip, o, d, tmin, tmax, good, solver, False)
     valid = hit.is_valid()
     # World gradient: f_world(x) = f_grid(L^-1 (x - offset)), so grad_world = L^-T grad_grid.
-    grad_world = normal_matrix @ _grid_gradient(grid, hit, valid, normals)
+    # A branch, not a masked expression: packets of missing rays skip the corner gathers.
+    grad_world = dr.if_stmt((grid, hit, valid), valid,
+                            lambda grid, hit, valid: mi.Vector3f(normal_matrix @ _grid_gradient(grid, hit, valid, normals)),
+                            lambda grid, hit, valid: mi.Vector3f(0.0))
     return device_hits(hit.t, -dr.normalize(grad_world), hit.cell, hit.local, valid)
 
 

@@ -15,7 +15,8 @@ import numpy as np
 
 from . import kernel as tet_kernel
 from .. import clipping
-from ..hits import Hits, device_hits, device_rays, hits_from_device, kernel_rays, validated_normals, validated_rays
+from ..hits import (Hits, check_ray_faults, device_hits, device_rays, hits_from_device, kernel_rays, ray_faults,
+                    validated_normals, validated_rays)
 from .mesh import TetMesh, tet_mesh
 from ..volume import validate_iso, warn_if_empty
 from ..frozen import frozen_kernel, package_call
@@ -216,12 +217,15 @@ class TetIsosurface:
         Returns :class:`~mitsuba_trilinear.hits.Hits` with ``cell`` the
         hit tetrahedron and ``local`` its barycentric coordinates 1..3.
         """
-        o, d, lo, hi = validated_rays(origins, directions, tmin, tmax, keep_float32=True)
+        o, d, lo, hi = validated_rays(origins, directions, tmin, tmax, for_kernel=True)
         if o.shape[0] == 0:
             return Hits.empty()
         o_flat, d_flat, lo, hi = device_rays(o, d, lo, hi)
-        o_mi, d_mi = kernel_rays(o_flat, d_flat, mi.Matrix3d(1.0), mi.Point3d(*(float(v) for v in self.origin)))
-        args = (o_mi, d_mi, mi.Float(lo), mi.Float(hi), mi.Bool(True))
+        faults = ray_faults()
+        o_mi, d_mi, lo, hi, good = kernel_rays(o_flat, d_flat, lo, hi, mi.Matrix3d(1.0),
+                                               mi.Point3d(*(float(v) for v in self.origin)), faults)
+        check_ray_faults(faults)
+        args = (o_mi, d_mi, lo, hi, good)
         with self._lock:  # the whole trace on one iso value; the traced arrays keep their data
             hit = self._hits(args, False, False)
             valid = hit.is_valid()
@@ -240,8 +244,9 @@ def _clipped_hits(data, clip, o, d, tmin, tmax, active, any_hit):
 
 # As for grids (see grid/isosurface.py): a module-level function, so that no
 # isosurface owns a recording. The boundary's Embree scene is an input that
-# drjit traverses; a new iso value (a new scene) records anew (drjit 1.5), as a
-# new number of rays does, so re-recording is not warned about.
+# drjit traverses; a new iso value (a new scene) records anew (drjit 1.5), so
+# re-recording is not warned about. Another number of rays replays the same
+# recording: nothing in the kernel may be sized by the rays.
 @frozen_kernel(limit=16, warn_after=2**31 - 1)
 def _frozen_hits(data, clip, cuts, o, d, tmin, tmax, active, any_hit):
     return _clipped_hits(data, clip, o, d, tmin, tmax, active, any_hit)

@@ -299,7 +299,9 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
     tmin, tmax = mi.Float(tmin), mi.Float(tmax)
     active = mi.Bool(active) & (tmin <= tmax)
     if dr.hint(data.boundary is None, mode="scalar"):  # no active tetrahedron: nothing to hit
-        return TetHit(dr.full(mi.Float, dr.inf, dr.width(active)), dr.zeros(mi.UInt32, dr.width(active)))
+        # element-wise, not sized by dr.width: a frozen replay for another number of rays
+        # reuses this recording, with any size it saw baked in
+        return TetHit(dr.select(active, mi.Float(dr.inf), dr.inf), dr.select(active, mi.UInt32(0), 0))
     nudge = 2.0**-20 * (data.extent * dr.rcp(dr.norm(d)))  # a step past a face met at its own point
     # the query's jitter is along E1, the first-order term of the walk's symbolic
     # perturbation, so that Embree's triangle is mostly the one the walk expects
