@@ -113,7 +113,7 @@ def test_brick_clearance_is_chebyshev_distance(rng):
     assert set(np.unique(capped)) <= {0, 1, 2} and np.all(capped[dist >= 2] == 2)
 
 
-@pytest.mark.parametrize("size", [1, 3, 4, 5])
+@pytest.mark.parametrize("size", [1, 3, 4, 5, 9, 12, 40])  # 9 and up: rows in more than one run of cells
 def test_cell_bits_are_the_corner_test(rng, size):
     v = _random_volume(rng, shape=(9, 12, 14))
     for iso in (0.5, 0.97, float(v[3, 4, 5])):  # the last: a sample value exactly
@@ -168,6 +168,22 @@ def test_memory_is_a_few_bits_per_cell():
     assert surf.stored_bricks == 16**3 and surf.sample_bytes == 4 * 128 * 16**3
     surf.set_iso(5.0)  # nothing occupied: no cell bit is set (the stored bricks keep theirs)
     assert surf.occupied_bricks == 0
+
+
+@pytest.mark.parametrize("dtype", ["float16", "uint8", "int8", "uint16", "int16"])
+@pytest.mark.parametrize("size", [2, 3, 4, 9])
+def test_cell_bits_of_packed_samples_are_the_corner_test(rng, size, dtype):
+    """The cell bits read packed samples a run of words at a time (layout.sample_run):
+    every alignment of a run in its words, and runs cut short at a brick's end."""
+    info = np.iinfo(dtype) if np.issubdtype(np.dtype(dtype), np.integer) else None
+    raw = rng.random((11, 10, 13))
+    values = (info.min + raw * (int(info.max) - int(info.min))).astype(dtype) if info else raw.astype(dtype)
+    for iso in (float(np.median(values)), float(values[3, 4, 5])):
+        surf = mt.Isosurface(values, iso, macrocell=size, iso_range="iso")
+        expected = _brute_cell_brackets(surf._shared.kernel_value(surf.volume.values),
+                                        np.float32(surf._kernel_iso(iso)))
+        assert expected.any() and not expected.all()
+        np.testing.assert_array_equal(_decode_cell_bits(surf), expected)
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64", "float16", "uint8", "int8", "uint16", "int16"])

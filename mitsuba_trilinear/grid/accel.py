@@ -117,27 +117,56 @@ def brick_clearance(occupied: np.ndarray, cap: int = MAX_CLEARANCE) -> np.ndarra
 
     0 for occupied bricks. An empty brick at distance ``k`` is the centre of a
     cube of ``(2k - 1)^3`` empty bricks, which a ray crosses in one step.
-    Computed by repeated 3x3x3 dilation (three 1-D passes each), stopping
-    once nothing new is reached.
+    Computed by repeated 3x3x3 dilation, stopping once everything is reached, on
+    bits: rows along x are packed 64 bricks to a word (a dilation is a few shifts
+    and ORs per word, not per brick), and the distance ``sum over k of [not yet
+    reached after k dilations]`` is counted in bit planes, unpacked once at the end.
     """
+    occupied = np.asarray(occupied, dtype=bool)
     dist = np.full(occupied.shape, cap, dtype=np.uint8)
-    reach = np.ascontiguousarray(occupied, dtype=bool)
-    dist[reach] = 0
-    for k in range(1, cap):
-        grown = reach.copy()
-        for axis in range(3):
-            src = grown.copy()
-            lead = [slice(None)] * 3
-            tail = [slice(None)] * 3
+    if occupied.size == 0 or not occupied.any() or cap == 0:
+        dist[occupied] = 0
+        return dist
+    nz, ny, nx = occupied.shape
+    words = -(-nx // 64)
+    packed = np.zeros((nz, ny, words * 8), np.uint8)
+    packed[:, :, :-(-nx // 8)] = np.packbits(occupied, axis=2, bitorder="little")
+    # bit i of word w: brick 64 w + i (little-endian); words first, so that every
+    # operation below runs over whole (z, y) planes, not over rows of a few words
+    reach = np.ascontiguousarray(np.moveaxis(packed.view(np.uint64), 2, 0))
+    row = np.zeros(words * 64, bool)
+    row[:nx] = True
+    inside = np.packbits(row, bitorder="little").view(np.uint64)[:, None, None]  # the bits that are bricks
+    one, top = np.uint64(1), np.uint64(63)
+    planes: list = []  # bit planes of the distance, least significant first
+    for k in range(cap):
+        missing = ~reach & inside
+        if not missing.any():
+            break
+        carry = missing  # add one where not reached yet (ripple carry through the planes)
+        for plane in planes:
+            carry, plane[...] = plane & carry, plane ^ carry
+        if carry.any():
+            planes.append(carry)
+        if k + 1 == cap:
+            break
+        grown = reach | (reach << one) | (reach >> one)  # along x, then across words
+        grown[1:] |= reach[:-1] >> top
+        grown[:-1] |= reach[1:] << top
+        for axis in (1, 2):  # z, y
+            lead, tail = [slice(None)] * 3, [slice(None)] * 3
             lead[axis], tail[axis] = slice(1, None), slice(None, -1)
+            src = grown.copy()
             grown[tuple(lead)] |= src[tuple(tail)]
             grown[tuple(tail)] |= src[tuple(lead)]
-        new = grown & ~reach
-        if not new.any():
-            break
-        dist[new] = k
-        reach = grown
-    return dist
+        reach = grown & inside
+    # at most ``cap`` additions: the count is the capped distance (shifts and minima of uint8
+    # arrays are slow in numpy, products and ORs are not)
+    count = np.zeros((nz, ny, words * 64), np.uint8)
+    for j, plane in enumerate(planes):
+        rows = np.ascontiguousarray(np.moveaxis(plane, 0, 2)).view(np.uint8)
+        count |= np.unpackbits(rows, axis=2, bitorder="little") * np.uint8(1 << j)
+    return np.ascontiguousarray(count[:, :, :nx])
 
 
 def crop(occupied: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
@@ -195,6 +224,11 @@ def words_per_brick(size: int) -> int:
     return -(-(size**3) // 32)
 
 
+#: Cells of a brick row that one lane of :func:`occupied_cell_bits` tests (at most 8, so
+#: that their bits straddle at most one word boundary).
+ROW_CHUNK = 8
+
+
 def occupied_cell_bits(pool, dtype, res: tuple[int, int, int], size: int, occupied_flat: np.ndarray,
                        slots: np.ndarray, stored: int, iso, bricks: mi.UInt32,
                        crop_lo: tuple[int, int, int], crop_shape: tuple[int, int, int]) -> mi.UInt32:
@@ -208,10 +242,17 @@ def occupied_cell_bits(pool, dtype, res: tuple[int, int, int], size: int, occupi
     is set when its 8 corners are finite and bracket ``iso``. ``pool``, ``dtype``:
     the stored samples (:mod:`.layout`); ``iso`` the kernel's iso value (a drjit
     array, so the kernel is reused for new values).
+
+    A lane tests a run of up to :data:`ROW_CHUNK` cells along x: it reads the four
+    rows of samples around them once (each sample serves two cells) and writes
+    their bits with one or two ORs, where a lane per cell read 8 samples and wrote
+    one bit.
     """
     nx, ny, nz = res
     nbx, nby, _ = brick_shape(res, size)
-    per = size**3
+    chunk = min(size, ROW_CHUNK)
+    chunks = -(-size // chunk)
+    per = size * size * chunks  # lanes per brick: rows of the brick, times chunks per row
     wpb = words_per_brick(size)
     n_occ = int(occupied_flat.size)
     bits = dr.zeros(mi.UInt32, max(stored * wpb, 1))
@@ -226,27 +267,46 @@ def occupied_cell_bits(pool, dtype, res: tuple[int, int, int], size: int, occupi
     bx = brick % nbx
     by = (brick // nbx) % nby
     bz = brick // (nbx * nby)
-    lx = local % size
-    ly = (local // size) % size
-    lz = local // (size * size)
-    cx, cy, cz = bx * size + lx, by * size + ly, bz * size + lz
-    valid = (cx < nx - 1) & (cy < ny - 1) & (cz < nz - 1)
-    below, above, finite = mi.Bool(False), mi.Bool(False), mi.Bool(True)
-    for corner in layout.corner_indices(size, slot, mi.Vector3i(mi.Int32(lx), mi.Int32(ly), mi.Int32(lz))):
-        c = layout.sample(pool, dtype, corner, valid)
-        below |= c <= iso
-        above |= c >= iso
-        finite &= dr.isfinite(c)
-    on = valid & below & above & finite
-    dr.scatter_reduce(dr.ReduceOp.Or, bits, mi.UInt32(1) << (local & 31), slot * wpb + (local >> 5), on,
+    x0 = (local % chunks) * chunk
+    ly = (local // chunks) % size
+    lz = local // (chunks * size)
+    cy, cz = by * size + ly, bz * size + lz
+    row_ok = (cy < ny - 1) & (cz < nz - 1)
+    # the four sample rows around the cells (y, z) .. (y + 1, z + 1), from x0 on
+    side = layout.record_side(size)
+    base = slot * layout.record_stride(size) + (lz * side + ly) * side + x0
+    starts = [base + dy * side + dz * side * side for dz in (0, 1) for dy in (0, 1)]
+    # a brick's last chunk ends at its row's last sample where chunks do not divide the side
+    rows = [layout.sample_run(pool, dtype, start, chunk + 1, mi.UInt32(size + 1) - x0, row_ok) for start in starts]
+    below, above, finite = [], [], []
+    for k in range(chunk + 1):  # sample column k: its 4 samples' tests
+        values = [r[k] for r in rows]
+        below.append((values[0] <= iso) | (values[1] <= iso) | (values[2] <= iso) | (values[3] <= iso))
+        above.append((values[0] >= iso) | (values[1] >= iso) | (values[2] >= iso) | (values[3] >= iso))
+        finite.append(dr.isfinite(values[0]) & dr.isfinite(values[1]) & dr.isfinite(values[2]) & dr.isfinite(values[3]))
+    mask = mi.UInt32(0)
+    half = size // 2
+    sub_mask = mi.UInt32(0)
+    for k in range(chunk):
+        lx = x0 + k
+        on = (row_ok & (lx < size) & (bx * size + lx < nx - 1) & (below[k] | below[k + 1]) & (above[k] | above[k + 1])
+              & finite[k] & finite[k + 1])
+        mask |= dr.select(on, mi.UInt32(1 << k), 0)
+        if size % 2 == 0:
+            sub = (lx // half) | ((ly // half) << 1) | ((lz // half) << 2)
+            sub_mask |= dr.select(on, mi.UInt32(1) << sub, 0)
+    first = (lz * size + ly) * size + x0  # the chunk's first cell, in the brick's bit order
+    word = slot * wpb + (first >> 5)
+    shift = first & 31
+    dr.scatter_reduce(dr.ReduceOp.Or, bits, mask << shift, word, mask != 0, mode=dr.ReduceMode.Local)
+    spill = (shift + chunk > 32) & (shift > 0)  # bits past the word boundary
+    dr.scatter_reduce(dr.ReduceOp.Or, bits, mask >> (32 - shift), word + 1, (mask != 0) & spill,
                       mode=dr.ReduceMode.Local)
     if size % 2 == 0:
-        half = size // 2
-        sub = (lx // half) | ((ly // half) << 1) | ((lz // half) << 2)
         # opaque: the crop region changes with the iso value and the samples, the kernel does not
-        (z0, y0, x0), (_, cy, cx) = ((dr.opaque(mi.UInt32, v, 1) for v in t) for t in (crop_lo, crop_shape))
-        in_crop = ((bz - z0) * cy + (by - y0)) * cx + (bx - x0)
-        dr.scatter_reduce(dr.ReduceOp.Or, bricks, mi.UInt32(1) << sub, in_crop, on, mode=dr.ReduceMode.Local)
+        (z0, y0, x0c), (_, cy_, cx_) = ((dr.opaque(mi.UInt32, v, 1) for v in t) for t in (crop_lo, crop_shape))
+        in_crop = ((bz - z0) * cy_ + (by - y0)) * cx_ + (bx - x0c)
+        dr.scatter_reduce(dr.ReduceOp.Or, bricks, sub_mask, in_crop, sub_mask != 0, mode=dr.ReduceMode.Local)
     # A pending scatter belongs to this thread's drjit state: another thread reading
     # ``bits`` or ``bricks`` before it runs fails ("remains dirty"). Run it now.
     dr.eval(bits, bricks)
