@@ -496,6 +496,25 @@ def test_an_error_about_another_file_is_left_as_it_is(tmp_path):
     assert _entries(tmp_path) == []
 
 
+def test_a_set_of_outputs_is_published_whole_or_not_at_all(tmp_path):
+    """Bench results (json, markdown, charts) are one set: a writer failing after the
+    others have written leaves the old files as they were, and no temporaries."""
+    (tmp_path / "results.json").write_bytes(b"old json")
+
+    def chart_fails(tmp):
+        tmp.write_bytes(b"half a png")
+        raise RuntimeError("matplotlib broke")
+
+    with pytest.raises(RuntimeError, match="matplotlib broke"):
+        atomic.atomic_write_all({tmp_path / "results.json": b"new json", tmp_path / "results.md": b"new md",
+                                 tmp_path / "chart.png": chart_fails})
+    assert _entries(tmp_path) == ["results.json"] and (tmp_path / "results.json").read_bytes() == b"old json"
+    written = atomic.atomic_write_all({tmp_path / "results.json": b"new json",
+                                       tmp_path / "chart.png": lambda tmp: tmp.write_bytes(b"png")})
+    assert written == [tmp_path / "results.json", tmp_path / "chart.png"]
+    assert _entries(tmp_path) == ["chart.png", "results.json"] and (tmp_path / "chart.png").read_bytes() == b"png"
+
+
 def test_ensure_writable_checks_before_the_work_and_leaves_nothing(tmp_path):
     target = tmp_path / "new" / "cube.exr"
     atomic.ensure_writable(target)

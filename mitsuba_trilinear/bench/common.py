@@ -109,3 +109,16 @@ def _clean(o):
 def json_bytes(results: dict) -> bytes:
     """``results`` as JSON text (NaN and inf as null, numpy values as numbers), newline-terminated."""
     return (json.dumps(_clean(results), indent=1, default=_json_default, allow_nan=False) + "\n").encode()
+
+
+def write_results(out, files: dict) -> list:
+    """The bench's outputs into the folder ``out`` (made if absent), as one set
+    (:func:`~mitsuba_trilinear.io.atomic.atomic_write_all`): ``files`` maps file names
+    to bytes or to ``writer(tmp_path)``."""
+    from pathlib import Path
+
+    from ..io.atomic import atomic_write_all
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return atomic_write_all({out / name: content for name, content in files.items()})

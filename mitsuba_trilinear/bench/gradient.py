@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from ..checks import as_int
-from .common import BenchError, json_bytes, machine_info
+from .common import BenchError, json_bytes, machine_info, write_results
 
 SIZES = (64, 256)
 #: (image side, spp, timed rounds), full and quick.
@@ -120,9 +120,4 @@ def gradient_markdown(results: dict) -> str:
 
 
 def write_gradient(out: Path, results: dict) -> list[Path]:
-    from ..io.atomic import atomic_write_bytes
-
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "gradient.json", json_bytes(results))
-    atomic_write_bytes(out / "gradient.md", gradient_markdown(results).encode())
-    return [out / "gradient.json", out / "gradient.md"]
+    return write_results(out, {"gradient.json": json_bytes(results), "gradient.md": gradient_markdown(results).encode()})

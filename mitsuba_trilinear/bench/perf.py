@@ -41,7 +41,7 @@ from . import baselines as _baselines
 from . import rays as _rays
 from . import volumes as _volumes
 from ..checks import as_int
-from .common import BenchError, json_bytes, machine_info, machine_label, progress_display, sync
+from .common import BenchError, json_bytes, machine_info, machine_label, progress_display, sync, write_results
 from .run import BaselineRunner, Config, MethodRunner
 
 #: Samples per axis of the blob volumes (full run, --quick).
@@ -385,12 +385,7 @@ def scaling(records: list) -> dict:
 
 
 def write_perf(out: Path, results: dict) -> list[Path]:
-    from ..io.atomic import atomic_write_bytes
-
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "perf.json", json_bytes(results))
-    atomic_write_bytes(out / "perf.md", perf_markdown(results).encode())
-    return [out / "perf.json", out / "perf.md"]
+    return write_results(out, {"perf.json": json_bytes(results), "perf.md": perf_markdown(results).encode()})
 
 
 def _mb(v) -> str:

@@ -35,7 +35,7 @@ import numpy as np
 from ..grid.reference import iso32, near_tangent, reference_crossings
 from . import baselines as _baselines
 from . import metrics, rays, volumes
-from .common import BenchError, json_bytes, machine_info, machine_label, progress_display, sync
+from .common import BenchError, json_bytes, machine_info, machine_label, progress_display, sync, write_results
 
 #: Parameter swept per method: (option name, full sweep, quick sweep).
 SWEEPS = {
@@ -428,21 +428,13 @@ def _require_matplotlib():
 
 
 def write_outputs(out: Path, results: dict, charts: bool = True) -> list[Path]:
-    from ..io.atomic import atomic_write, atomic_write_bytes
-
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    atomic_write_bytes(out / "results.json", json_bytes(results))
-    written.append(out / "results.json")
-    atomic_write_bytes(out / "results.md", markdown(results).encode())
-    written.append(out / "results.md")
+    files = {"results.json": json_bytes(results), "results.md": markdown(results).encode()}
     if charts:
         from . import charts as _charts
 
-        atomic_write(out / "accuracy_vs_speed.png", lambda p: _charts.accuracy_vs_speed(results, p))
-        atomic_write(out / "failures.png", lambda p: _charts.failures(results, p))
-        written += [out / "accuracy_vs_speed.png", out / "failures.png"]
-    return written
+        files["accuracy_vs_speed.png"] = lambda p: _charts.accuracy_vs_speed(results, p)
+        files["failures.png"] = lambda p: _charts.failures(results, p)
+    return write_results(out, files)
 
 
 def _f(v, fmt="{:.3g}"):

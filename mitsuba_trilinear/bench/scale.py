@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..checks import as_int
-from .common import BenchError, json_bytes, machine_info, machine_label
+from .common import BenchError, json_bytes, machine_info, machine_label, write_results
 
 #: Scan sizes (samples per axis), full and ``--quick``.
 SIZES = (512, 1024)
@@ -205,12 +205,7 @@ def run_scale(out: Path | None = None, quick: bool = False, sizes=None, rounds: 
     results = {"machine": machine_info(), "records": records, "extrapolated": extrapolate(records[-1], 2048),
                "settings": {"sizes": sizes, "rounds": rounds, "elapsed_s": time.perf_counter() - started}}
     if out is not None:
-        from ..io.atomic import atomic_write_bytes
-
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(out / "scale.json", json_bytes(results))
-        atomic_write_bytes(out / "scale.md", (scale_markdown(results) + "\n").encode())
+        write_results(out, {"scale.json": json_bytes(results), "scale.md": (scale_markdown(results) + "\n").encode()})
     return results
 
 

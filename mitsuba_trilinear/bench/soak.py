@@ -134,7 +134,7 @@ from ..grid.reference import (
 )
 from ..progress import Progress, duration
 from . import metrics, rays, volumes
-from .common import BenchError, json_bytes, machine_info, machine_label
+from .common import BenchError, json_bytes, machine_info, machine_label, write_results
 from .volumes import BenchVolume
 
 __all__ = ["K_ULPS", "STABLE_CELLS", "AMPLIFY", "VOLUME_FAMILIES", "RAY_FAMILIES", "Case", "Conditioning",
@@ -918,19 +918,13 @@ def run_soak(n_rays: int, seed: int = 0, out: str | os.PathLike | None = None, c
 
 def write_outputs(out: Path, results: dict, failed_cases: dict | None = None) -> list[Path]:
     """``soak.json``, ``soak.md`` and, with failures, ``soak_failures.npz`` (samples of the failing
-    cases, ``case_<index>``), each written atomically."""
-    from ..io.atomic import atomic_write_bytes
-
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "soak.json", json_bytes(results))
-    atomic_write_bytes(out / "soak.md", markdown(results).encode())
-    written = [out / "soak.json", out / "soak.md"]
+    cases, ``case_<index>``), written as one set."""
+    files = {"soak.json": json_bytes(results), "soak.md": markdown(results).encode()}
     if failed_cases:
         buf = io.BytesIO()
         np.savez_compressed(buf, **{f"case_{i}": v for i, v in failed_cases.items()})
-        atomic_write_bytes(out / "soak_failures.npz", buf.getvalue())
-        written.append(out / "soak_failures.npz")
-    return written
+        files["soak_failures.npz"] = buf.getvalue()
+    return write_results(out, files)
 
 
 def _f(v, fmt="{:.3g}") -> str:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import statistics
 import time
-from pathlib import Path
 
 import drjit as dr
 import mitsuba as mi
@@ -28,7 +27,7 @@ from ..tet.marching import marching_tetrahedra
 from ..tet.reference import reference_first_hits
 from ..tet.isosurface import TetIsosurface, triangle_scene
 from .baselines import Baseline
-from .common import json_bytes, machine_info, progress_display
+from .common import json_bytes, machine_info, progress_display, write_results
 
 
 def tet_cases(quick: bool, seed: int = 0) -> list[tuple[str, object, float, str]]:
@@ -150,12 +149,7 @@ def run_tet(out=None, quick: bool = False, rounds: int | None = None, seed: int 
                             "elapsed_s": time.perf_counter() - start_all},
                "machine": machine_info(), "records": records}
     if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        from ..io.atomic import atomic_write_bytes
-
-        atomic_write_bytes(out / "tet.json", json_bytes(results))
-        atomic_write_bytes(out / "tet.md", tet_markdown(results).encode())
+        write_results(out, {"tet.json": json_bytes(results), "tet.md": tet_markdown(results).encode()})
     return results
 
 

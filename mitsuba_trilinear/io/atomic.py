@@ -184,3 +184,18 @@ def atomic_write(path: str | os.PathLike, writer: Callable[[Path], None]) -> Non
     """Call ``writer(tmp_path)`` and move the result to ``path`` if it succeeds."""
     with atomic_path(path) as tmp:
         writer(tmp)
+
+
+def atomic_write_all(files: dict) -> list[Path]:
+    """Write several files as one set: ``files`` maps each path to its bytes or to a
+    ``writer(tmp_path)``. Every file is written to its temporary first and renamed
+    into place only once all are written, so a failure (of a writer, of the disk)
+    leaves none of them new, never a mixed set."""
+    with contextlib.ExitStack() as stack:
+        temps = {Path(path): stack.enter_context(atomic_path(path)) for path in files}
+        for content, tmp in zip(files.values(), temps.values()):
+            if callable(content):
+                content(tmp)
+            else:
+                tmp.write_bytes(content)
+    return list(temps)
