@@ -213,7 +213,13 @@ def test_stored_corners_are_the_cell_corners(rng, shape, size, dtype):
     assert grid.dtype == ("float32" if dtype == "float64" else dtype)
 
 
-def test_too_many_occupied_bricks_is_a_clear_error(monkeypatch):
+def test_too_many_bricks_is_refused_before_the_samples_are_read(monkeypatch):
+    from mitsuba_trilinear.grid import samples
+
     monkeypatch.setattr(accel, "MAX_OCCUPIED_BRICKS", 4)
-    with pytest.raises(ValueError, match="macrocell: .* occupied bricks exceed the limit of 4; use larger macrocells"):
+    read = []
+    monkeypatch.setattr(samples.SharedSamples, "_records", lambda self, *a: read.append(a))
+    with pytest.raises(ValueError, match="macrocell: .* stored bricks exceed the limit of 4; "
+                                         "use larger macrocells or a narrower iso_range"):
         mt.Isosurface(mt.data.blobs("cube", 17), 0.25, macrocell=1)
+    assert read == []

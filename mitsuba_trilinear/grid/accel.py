@@ -201,11 +201,7 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray) -> tuple[n
     clearance (1..255, see :func:`brick_clearance`).
     """
     flat = np.flatnonzero(occupied.ravel())
-    slots = slot_of[flat]
-    for what, count in (("occupied", flat.size), ("stored", int(slot_of.max()) + 1)):
-        if count >= MAX_OCCUPIED_BRICKS:
-            raise ValueError(f"macrocell: {count} {what} bricks exceed the limit of {MAX_OCCUPIED_BRICKS}; "
-                             "use larger macrocells" + (" or a narrower iso_range" if what == "stored" else ""))
+    slots = slot_of[flat]  # occupied bricks are stored: their count is in the limit (check_stored_count)
     if np.any(slots < 0):
         raise AssertionError("an occupied brick is not stored")  # the pool covers every iso value asked for
     lo, shape = crop(occupied)
@@ -217,6 +213,15 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray) -> tuple[n
     if words.size == 0:
         words = np.ones(1, np.uint32)  # nothing occupied: one empty word (drjit cannot gather from nothing)
     return words, flat.astype(np.uint32), lo, shape
+
+
+def check_stored_count(count: int) -> None:
+    """``ValueError`` if ``count`` stored bricks do not fit the brick word's slot field
+    (every occupied brick is stored, so this bounds them too): checked before the
+    samples are read for them."""
+    if count >= MAX_OCCUPIED_BRICKS:
+        raise ValueError(f"macrocell: {count} stored bricks exceed the limit of {MAX_OCCUPIED_BRICKS}; "
+                         "use larger macrocells or a narrower iso_range")
 
 
 def words_per_brick(size: int) -> int:
