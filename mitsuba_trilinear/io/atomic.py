@@ -193,9 +193,15 @@ def atomic_write_all(files: dict) -> list[Path]:
     leaves none of them new, never a mixed set."""
     with contextlib.ExitStack() as stack:
         temps = {Path(path): stack.enter_context(atomic_path(path)) for path in files}
-        for content, tmp in zip(files.values(), temps.values()):
-            if callable(content):
-                content(tmp)
-            else:
-                tmp.write_bytes(content)
+        for (path, tmp), content in zip(temps.items(), files.values()):
+            try:
+                if callable(content):
+                    content(tmp)
+                else:
+                    tmp.write_bytes(content)
+            except OSError as exc:  # named now: an error about no file would be claimed by the last
+                named = _naming(exc, path, (str(tmp),))
+                if named is exc:
+                    raise
+                raise named from exc
     return list(temps)
