@@ -64,7 +64,8 @@ class Hits:
         return Hits(np.zeros(0, np.float32), z, np.zeros(0, np.int64), z.copy())
 
 
-def validated_rays(origins, directions, tmin, tmax, for_kernel: bool = False) -> tuple:
+def validated_rays(origins, directions, tmin, tmax,
+                   for_kernel: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(N, 3) origins and directions and (N,) tmin, tmax as float64, or ``ValueError`` naming the argument.
 
     ``for_kernel``: what :func:`device_rays` takes instead. Origins, directions and
@@ -115,8 +116,7 @@ NON_FINITE = "contains non-finite values"
 
 def _all_finite(a: np.ndarray) -> bool:
     """``np.isfinite(a).all()`` without a boolean temporary: NaN propagates through
-    ``min``/``max`` and infinities are their own extremes, so two reductions decide
-    (not a BLAS dot product: its threads would compete with drjit's)."""
+    ``min``/``max`` and infinities are their own extremes, so two reductions decide."""
     return a.size == 0 or bool(np.isfinite(a.min()) and np.isfinite(a.max()))
 
 
@@ -193,11 +193,12 @@ def device_hits(t, normal, cell, local, valid) -> tuple:
 def hits_from_device(t, normal, cell, local) -> Hits:
     """:class:`Hits` from the evaluated arrays of :func:`device_hits`: ``t`` and ``cell``
     are views of the device arrays on the CPU; the vectors are interleaved here."""
+    t = t.numpy()
+
     def rows(v):
         out = np.empty((t.shape[0], 3), np.float32)
         for axis in range(3):
             out[:, axis] = v[axis].numpy()
         return out
 
-    t = t.numpy()
     return Hits(t=t, normal=rows(normal), cell=cell.numpy(), local=rows(local))

@@ -21,6 +21,9 @@ never get their bit.
 
 from __future__ import annotations
 
+import functools
+import operator
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -229,8 +232,8 @@ def words_per_brick(size: int) -> int:
     return -(-(size**3) // 32)
 
 
-#: Cells of a brick row that one lane of :func:`occupied_cell_bits` tests (at most 8, so
-#: that their bits straddle at most one word boundary).
+#: Cells of a brick row that one lane of :func:`occupied_cell_bits` tests: a run of at most
+#: 8, so that their bits straddle at most one word boundary.
 ROW_CHUNK = 8
 
 
@@ -272,45 +275,44 @@ def occupied_cell_bits(pool, dtype, res: tuple[int, int, int], size: int, occupi
     bx = brick % nbx
     by = (brick // nbx) % nby
     bz = brick // (nbx * nby)
-    x0 = (local % chunks) * chunk
+    run = (local % chunks) * chunk  # local x of the run's first cell
     ly = (local // chunks) % size
     lz = local // (chunks * size)
-    cy, cz = by * size + ly, bz * size + lz
-    row_ok = (cy < ny - 1) & (cz < nz - 1)
-    # the four sample rows around the cells (y, z) .. (y + 1, z + 1), from x0 on
+    row_ok = (by * size + ly < ny - 1) & (bz * size + lz < nz - 1)
+    # the four sample rows around the cells (y, z) .. (y + 1, z + 1), from the run on; a
+    # brick's last run ends at its row's last sample where runs do not divide the side
     side = layout.record_side(size)
-    base = slot * layout.record_stride(size) + (lz * side + ly) * side + x0
+    base = slot * layout.record_stride(size) + (lz * side + ly) * side + run
     starts = [base + dy * side + dz * side * side for dz in (0, 1) for dy in (0, 1)]
-    # a brick's last chunk ends at its row's last sample where chunks do not divide the side
-    rows = [layout.sample_run(pool, dtype, start, chunk + 1, mi.UInt32(size + 1) - x0, row_ok) for start in starts]
+    rows = [layout.sample_run(pool, dtype, start, chunk + 1, mi.UInt32(size + 1) - run, row_ok) for start in starts]
     below, above, finite = [], [], []
-    for k in range(chunk + 1):  # sample column k: its 4 samples' tests
-        values = [r[k] for r in rows]
-        below.append((values[0] <= iso) | (values[1] <= iso) | (values[2] <= iso) | (values[3] <= iso))
-        above.append((values[0] >= iso) | (values[1] >= iso) | (values[2] >= iso) | (values[3] >= iso))
-        finite.append(dr.isfinite(values[0]) & dr.isfinite(values[1]) & dr.isfinite(values[2]) & dr.isfinite(values[3]))
+    for k in range(chunk + 1):  # sample column k: the tests of its 4 samples
+        column = [r[k] for r in rows]
+        below.append(functools.reduce(operator.or_, (c <= iso for c in column)))
+        above.append(functools.reduce(operator.or_, (c >= iso for c in column)))
+        finite.append(functools.reduce(operator.and_, (dr.isfinite(c) for c in column)))
     mask = mi.UInt32(0)
     half = size // 2
     sub_mask = mi.UInt32(0)
     for k in range(chunk):
-        lx = x0 + k
+        lx = run + k
         on = (row_ok & (lx < size) & (bx * size + lx < nx - 1) & (below[k] | below[k + 1]) & (above[k] | above[k + 1])
               & finite[k] & finite[k + 1])
         mask |= dr.select(on, mi.UInt32(1 << k), 0)
         if size % 2 == 0:
             sub = (lx // half) | ((ly // half) << 1) | ((lz // half) << 2)
             sub_mask |= dr.select(on, mi.UInt32(1) << sub, 0)
-    first = (lz * size + ly) * size + x0  # the chunk's first cell, in the brick's bit order
+    first = (lz * size + ly) * size + run  # the run's first cell, in the brick's bit order
     word = slot * wpb + (first >> 5)
     shift = first & 31
     dr.scatter_reduce(dr.ReduceOp.Or, bits, mask << shift, word, mask != 0, mode=dr.ReduceMode.Local)
-    spill = (shift + chunk > 32) & (shift > 0)  # bits past the word boundary
+    spill = shift + chunk > 32  # bits past the word boundary (then shift > 0: no shift by 32 is used)
     dr.scatter_reduce(dr.ReduceOp.Or, bits, mask >> (32 - shift), word + 1, (mask != 0) & spill,
                       mode=dr.ReduceMode.Local)
     if size % 2 == 0:
         # opaque: the crop region changes with the iso value and the samples, the kernel does not
-        (z0, y0, x0c), (_, cy_, cx_) = ((dr.opaque(mi.UInt32, v, 1) for v in t) for t in (crop_lo, crop_shape))
-        in_crop = ((bz - z0) * cy_ + (by - y0)) * cx_ + (bx - x0c)
+        (z0, y0, x0), (_, cy, cx) = ((dr.opaque(mi.UInt32, v, 1) for v in t) for t in (crop_lo, crop_shape))
+        in_crop = ((bz - z0) * cy + (by - y0)) * cx + (bx - x0)
         dr.scatter_reduce(dr.ReduceOp.Or, bricks, sub_mask, in_crop, sub_mask != 0, mode=dr.ReduceMode.Local)
     # A pending scatter belongs to this thread's drjit state: another thread reading
     # ``bits`` or ``bricks`` before it runs fails ("remains dirty"). Run it now.

@@ -357,9 +357,10 @@ def _frozen_world_hits(grid, clip, cuts, o, d, tmin, tmax, to_grid, offset, norm
     valid = hit.is_valid()
     # World gradient: f_world(x) = f_grid(L^-1 (x - offset)), so grad_world = L^-T grad_grid.
     # A branch, not a masked expression: packets of missing rays skip the corner gathers.
-    grad_world = dr.if_stmt((grid, hit, valid), valid,
-                            lambda grid, hit, valid: mi.Vector3f(normal_matrix @ _grid_gradient(grid, hit, valid, normals)),
-                            lambda grid, hit, valid: mi.Vector3f(0.0))
+    def gradient(grid, hit, valid):
+        return mi.Vector3f(normal_matrix @ _grid_gradient(grid, hit, valid, normals))
+
+    grad_world = dr.if_stmt((grid, hit, valid), valid, gradient, lambda grid, hit, valid: mi.Vector3f(0.0))
     return device_hits(hit.t, -dr.normalize(grad_world), hit.cell, hit.local, valid)
 
 

@@ -224,7 +224,6 @@ class TetIsosurface:
         faults = ray_faults()
         o_mi, d_mi, lo, hi, good = kernel_rays(o_flat, d_flat, lo, hi, mi.Matrix3d(1.0),
                                                mi.Point3d(*(float(v) for v in self.origin)), faults)
-        check_ray_faults(faults)
         args = (o_mi, d_mi, lo, hi, good)
         with self._lock:  # the whole trace on one iso value; the traced arrays keep their data
             hit = self._hits(args, False, False)
@@ -233,6 +232,7 @@ class TetIsosurface:
             bary = tet_kernel.barycentric(self.data, o_mi + hit.t * d_mi, hit.tet, valid)
         out = device_hits(hit.t, -dr.normalize(g), hit.tet, mi.Vector3f(bary[1], bary[2], bary[3]), valid)
         dr.eval(out)
+        check_ray_faults(faults)  # read by the trace itself: the rays are read once
         return hits_from_device(*out)
 
 
