@@ -123,9 +123,17 @@ class GridData:
         self.crop_res = mi.Vector3i(*(dr.opaque(mi.Int32, int(v), 1) for v in res))
 
 
+def _brick_of(size: int, cell: mi.Vector3i) -> mi.Vector3i:
+    """The brick of a cell (non-negative coordinates): a shift for power-of-two bricks,
+    where the walk's box arithmetic is the hot path, else a division."""
+    if size & (size - 1) == 0:
+        return cell >> (size.bit_length() - 1)
+    return cell // size
+
+
 def _word(grid: GridData, cell: mi.Vector3i, active) -> mi.UInt32:
     """The word of ``cell``'s brick (1, an empty brick's step, outside the crop region)."""
-    c = cell // grid.brick - grid.crop_lo
+    c = _brick_of(grid.brick, cell) - grid.crop_lo
     in_crop = dr.all((c >= 0) & (c < grid.crop_res))
     word = dr.gather(mi.UInt32, grid.bricks, mi.UInt32((c.z * grid.crop_res.y + c.y) * grid.crop_res.x + c.x),
                      active & in_crop)
@@ -164,7 +172,7 @@ def _locate(grid: GridData, cell: mi.Vector3i, active):
     word = _word(grid, cell, active)
     in_use = word >= OCCUPIED
     clearance = dr.select(in_use, 0, word & 255)
-    local = cell - (cell // size) * size
+    local = cell - _brick_of(size, cell) * size
     hop = mi.Bool(False)
     if size % 2 == 0:
         sub = local // (size // 2)
@@ -331,14 +339,25 @@ def intersect_grid(
             size = grid.brick
             reach = mi.Int32(clearance) - 1
             jump = ~leaving & (clearance > 0)
-            b_lo = (cell // size - reach) * size
-            lo = dr.select(jump, dr.maximum(b_lo, 0), cell)
-            hi = dr.select(jump, dr.minimum(b_lo + (2 * reach + 1) * size, cell_max + 1), cell + 1)
-            if dr.hint(size % 2 == 0, mode="scalar"):
+            if dr.hint(size & (size - 1) == 0 and size > 1, mode="scalar"):
+                # Power-of-two bricks: one box of side (2 r + 1) 2^k around the cell's
+                # block of 2^k cells, k = log2(size) for a jump, one less for a hop,
+                # 0 for a cell: shifts, no divisions, no per-case boxes.
                 hop &= ~leaving
-                s_lo = (cell // (size // 2)) * (size // 2)
-                lo = dr.select(hop, s_lo, lo)
-                hi = dr.select(hop, dr.minimum(s_lo + size // 2, cell_max + 1), hi)
+                k = dr.select(jump, mi.Int32(size.bit_length() - 1), dr.select(hop, mi.Int32(size.bit_length() - 2), 0))
+                r = dr.select(jump, reach, 0)
+                b_lo = ((cell >> k) - r) << k
+                lo = dr.maximum(b_lo, 0)
+                hi = dr.minimum(b_lo + ((2 * r + 1) << k), cell_max + 1)
+            else:
+                b_lo = (_brick_of(size, cell) - reach) * size
+                lo = dr.select(jump, dr.maximum(b_lo, 0), cell)
+                hi = dr.select(jump, dr.minimum(b_lo + (2 * reach + 1) * size, cell_max + 1), cell + 1)
+                if dr.hint(size % 2 == 0, mode="scalar"):
+                    hop &= ~leaving
+                    s_lo = (cell // (size // 2)) * (size // 2)
+                    lo = dr.select(hop, s_lo, lo)
+                    hi = dr.select(hop, dr.minimum(s_lo + size // 2, cell_max + 1), hi)
             # Where the ray leaves the box (for every lane, without a branch: the
             # result is used only where the walk goes on).
             t_face = exits(lo, hi)
