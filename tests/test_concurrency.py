@@ -77,6 +77,18 @@ MIXED = """
                 reading.clear()
             assert setting.result(timeout=WAIT) > 1
         return seen, last[0]
+
+    def report_mixed(build, serial, isos, cuts, what, **options):
+        \"\"\":func:`mixed` over every (iso, cut) state: no intersection may see a torn state and
+        the surface ends in the last one set; prints the counts the tests check.\"\"\"
+        states = [(iso, cut) for iso in isos for cut in cuts]
+        surf = build(*states[0])
+        seen, final = mixed(surf, states, **options)
+        known = {v: k for k, v in serial.items()}
+        torn = sum(k not in known for k in seen)
+        assert torn == 0, f"{torn} of {len(seen)} intersections saw no single state (torn)"
+        assert key(surf.intersect(o, d)) == serial[final], f"the {what} does not end in the last state set"
+        print(json.dumps({"results": len(seen), "states_seen": len({known[k] for k in seen})}))
 """
 
 GRID = """
@@ -119,14 +131,7 @@ GRID = """
         assert all(job.result(timeout=WAIT) == serial[(0.3, None)] for job in jobs), "shared surface differs"
 
     # changes beside intersections
-    states = [(iso, cut) for iso in ISOS for cut in CUTS]
-    surf = build(*states[0])
-    seen, final = mixed(surf, states, count=10)
-    known = {v: k for k, v in serial.items()}
-    torn = sum(k not in known for k in seen)
-    assert torn == 0, f"{torn} of {len(seen)} intersections saw no single state (torn)"
-    assert key(surf.intersect(o, d)) == serial[final], "the surface does not end in the last state set"
-    print(json.dumps({"results": len(seen), "states_seen": len({known[k] for k in seen})}))
+    report_mixed(build, serial, ISOS, CUTS, "surface", count=10)
 """
 
 TET = """
@@ -157,14 +162,7 @@ TET = """
         jobs = [pool.submit(lambda: key(shared.intersect(o, d))) for _ in range(9)]
         assert all(job.result(timeout=WAIT) == serial[(0.35, None)] for job in jobs), "shared mesh differs"
 
-    states = [(iso, cut) for iso in ISOS for cut in CUTS]
-    surf = build(*states[0])
-    seen, final = mixed(surf, states, count=8, readers=2)
-    known = {v: k for k, v in serial.items()}
-    torn = sum(k not in known for k in seen)
-    assert torn == 0, f"{torn} of {len(seen)} intersections saw no single state (torn)"
-    assert key(surf.intersect(o, d)) == serial[final], "the mesh does not end in the last state set"
-    print(json.dumps({"results": len(seen), "states_seen": len({known[k] for k in seen})}))
+    report_mixed(build, serial, ISOS, CUTS, "mesh", count=8, readers=2)
 """
 
 

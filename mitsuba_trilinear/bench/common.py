@@ -111,6 +111,11 @@ def json_bytes(results: dict) -> bytes:
     return (json.dumps(_clean(results), indent=1, default=_json_default, allow_nan=False) + "\n").encode()
 
 
+def notes_markdown(notes: list) -> list[str]:
+    """The markdown lines of a bench's notes: a bulleted "Notes:" block, or nothing."""
+    return ["Notes:", ""] + [f"* {n}" for n in notes] + [""] if notes else []
+
+
 def write_results(out, files: dict) -> list:
     """The bench's outputs into the folder ``out`` (made if absent), as one set
     (:func:`~mitsuba_trilinear.io.atomic.atomic_write_all`): ``files`` maps file names

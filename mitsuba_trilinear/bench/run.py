@@ -35,7 +35,8 @@ import numpy as np
 from ..grid.reference import iso32, near_tangent, reference_crossings
 from . import baselines as _baselines
 from . import metrics, rays, volumes
-from .common import BenchError, json_bytes, machine_info, machine_label, progress_display, sync, write_results
+from .common import (BenchError, json_bytes, machine_info, machine_label, notes_markdown, progress_display, sync,
+                     write_results)
 
 #: Parameter swept per method: (option name, full sweep, quick sweep).
 SWEEPS = {
@@ -474,8 +475,7 @@ def markdown(results: dict) -> str:
         "Pooled median/p99 |dt| weight every (volume, family) equally; max is over all rays.",
         "",
     ]
-    if results["notes"]:
-        lines += ["Notes:", ""] + [f"* {n}" for n in results["notes"]] + [""]
+    lines += notes_markdown(results["notes"])
 
     def table(rows, title):
         out = [f"## {title}", "",

@@ -134,7 +134,7 @@ from ..grid.reference import (
 )
 from ..progress import Progress, duration
 from . import metrics, rays, volumes
-from .common import BenchError, json_bytes, machine_info, machine_label, write_results
+from .common import BenchError, json_bytes, machine_info, machine_label, notes_markdown, write_results
 from .volumes import BenchVolume
 
 __all__ = ["K_ULPS", "STABLE_CELLS", "AMPLIFY", "VOLUME_FAMILIES", "RAY_FAMILIES", "Case", "Conditioning",
@@ -974,8 +974,7 @@ def markdown(results: dict) -> str:
         "rays, and near_tangent's exclusions / ill-conditioned rays it does not exclude.",
         "",
     ]
-    if results["notes"]:
-        lines += ["Notes:", ""] + [f"* {n}" for n in results["notes"]] + [""]
+    lines += notes_markdown(results["notes"])
     lines += ["## Total", ""] + _HEADER + [_row("all", t), ""]
     lines += [f"Rays whose range starts exactly on the iso value (f - iso = 0 there, as on the plateaus of quantised "
               f"data; ill-conditioned by the definition): {t['on_surface']}; on {t['on_surface_fp']} of them ours "
