@@ -113,8 +113,15 @@ def test_brick_clearance_is_chebyshev_distance(rng):
     assert set(np.unique(capped)) <= {0, 1, 2} and np.all(capped[dist >= 2] == 2)
 
 
-@pytest.mark.parametrize("size", [1, 3, 4, 5, 9, 12, 40])  # 9 and up: rows in more than one run of cells
-def test_cell_bits_are_the_corner_test(rng, size):
+#: The two ways of computing cell bits (accel.occupied_cell_bits): a lane per run of cells,
+#: and, for bricks of up to BRICK_LANE_MAX cells a side, a lane per word of a brick.
+_LANES = {"rows": 2**62, "words": 0}  # accel.LLVM_BLOCK: lanes needed per thread for words
+
+
+@pytest.mark.parametrize("size, lanes", [(1, "rows"), (1, "words"), (3, "rows"), (3, "words"), (4, "rows"),
+                                         (4, "words"), (5, "rows"), (9, "rows"), (12, "rows"), (40, "rows")])
+def test_cell_bits_are_the_corner_test(rng, size, lanes, monkeypatch):  # 9 and up: rows in more than one run
+    monkeypatch.setattr(accel, "LLVM_BLOCK", _LANES[lanes])
     v = _random_volume(rng, shape=(9, 12, 14))
     for iso in (0.5, 0.97, float(v[3, 4, 5])):  # the last: a sample value exactly
         surf = mt.Isosurface(mt.Volume(v), iso, macrocell=size, iso_range="iso")
@@ -171,10 +178,12 @@ def test_memory_is_a_few_bits_per_cell():
 
 
 @pytest.mark.parametrize("dtype", ["float16", "uint8", "int8", "uint16", "int16"])
-@pytest.mark.parametrize("size", [2, 3, 4, 9])
-def test_cell_bits_of_packed_samples_are_the_corner_test(rng, size, dtype):
+@pytest.mark.parametrize("size, lanes", [(2, "rows"), (2, "words"), (3, "rows"), (3, "words"), (4, "rows"),
+                                         (4, "words"), (9, "rows")])
+def test_cell_bits_of_packed_samples_are_the_corner_test(rng, size, lanes, dtype, monkeypatch):
     """The cell bits read packed samples a run of words at a time (layout.sample_run):
     every alignment of a run in its words, and runs cut short at a brick's end."""
+    monkeypatch.setattr(accel, "LLVM_BLOCK", _LANES[lanes])
     info = np.iinfo(dtype) if np.issubdtype(np.dtype(dtype), np.integer) else None
     raw = rng.random((11, 10, 13))
     values = (info.min + raw * (int(info.max) - int(info.min))).astype(dtype) if info else raw.astype(dtype)

@@ -21,7 +21,10 @@ import numpy as np
 import pytest
 
 from mitsuba_trilinear.io import images
+from mitsuba_trilinear._variant import ISA_ENV
+from mitsuba_trilinear.bench.common import machine_info
 from tests.helpers import determinism
+from tests.helpers.isolated import run_isolated
 
 #: Pixels: relative difference allowed for all but ``PIXEL_FRACTION`` of them.
 PIXEL_RTOL, PIXEL_FRACTION = 1e-5, 0.01
@@ -56,9 +59,8 @@ def reference() -> dict[str, np.ndarray]:
         return dict(data)
 
 
-@pytest.mark.parametrize("name", list(determinism.RENDERS))
-def test_renders_match_the_committed_reference_within_the_cross_cpu_tolerance(reference, name):
-    fresh, committed = determinism.render(name), reference[f"render_{name}"]
+def _check_render(name: str, fresh: np.ndarray, reference: dict) -> None:
+    committed = reference[f"render_{name}"]
     assert fresh.shape == committed.shape and committed.mean() > 0.05
     off = np.abs(fresh - committed) > PIXEL_RTOL * (1 + np.abs(committed))
     print(f"[{name}] pixels beyond {PIXEL_RTOL:g}: {off.mean():.4%}, max |d| {np.abs(fresh - committed).max():.3g}")
@@ -66,10 +68,9 @@ def test_renders_match_the_committed_reference_within_the_cross_cpu_tolerance(re
     assert off.mean() <= PIXEL_FRACTION
 
 
-def test_hits_match_the_committed_reference_within_the_cross_cpu_tolerance(reference):
+def _check_hits(t: np.ndarray, cell: np.ndarray, reference: dict) -> None:
     from mitsuba_trilinear.grid.reference import near_tangent, reference_crossings
 
-    t, cell = determinism.hits()
     t_ref, cell_ref = reference["hit_t"], reference["hit_cell"]
     o, d = determinism.hit_rays()
     values = determinism.hit_volume()
@@ -84,3 +85,41 @@ def test_hits_match_the_committed_reference_within_the_cross_cpu_tolerance(refer
     assert dt_cells.max() <= HIT_CELLS
     # a hit within the tolerance of a cell face may land in the neighbouring cell
     assert np.mean(cell[both] == cell_ref[both]) >= 0.995
+
+
+@pytest.mark.parametrize("name", list(determinism.RENDERS))
+def test_renders_match_the_committed_reference_within_the_cross_cpu_tolerance(reference, name):
+    _check_render(name, determinism.render(name), reference)
+
+
+def test_hits_match_the_committed_reference_within_the_cross_cpu_tolerance(reference):
+    _check_hits(*determinism.hits(), reference)
+
+
+@pytest.mark.slow
+def test_avx2_kernels_match_the_committed_reference_within_the_cross_cpu_tolerance(reference, tmp_path):
+    """The other CPU family on this one: a child process builds its LLVM kernels for AVX2
+    (8 lanes; ``MITSUBA_TRILINEAR_LLVM_ISA``) and must meet the reference as any CPU does."""
+    if not machine_info()["vector"].startswith(("AVX2", "AVX-512")):
+        pytest.skip("this CPU has no AVX2, so AVX2 kernels cannot run on it")
+    out = tmp_path / "avx2.npz"
+    printed = run_isolated(f"""
+        import mitsuba as mi
+        mi.set_variant("llvm_ad_rgb")  # also where a GPU would be chosen
+        import numpy as np
+        from mitsuba_trilinear._variant import llvm_target
+        from tests.helpers import determinism
+        target = llvm_target()
+        assert (target["lanes"], target["isa"]) == (8, "AVX2"), target
+        t, cell = determinism.hits()
+        np.savez({str(out)!r}, t=t, cell=cell,
+                 **{{name: determinism.render(name) for name in determinism.RENDERS}})
+        print(target)
+        """, timeout=600, env={ISA_ENV: "avx2"})
+    print(printed)
+    with np.load(out, allow_pickle=False) as data:
+        fresh = dict(data)
+    _check_hits(fresh["t"], fresh["cell"], reference)
+    for name in determinism.RENDERS:
+        _check_render(name, fresh[name], reference)
+

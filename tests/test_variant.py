@@ -46,3 +46,36 @@ def test_old_llvm_refused_without_crash():
         pytest.skip("a CUDA device is present, so the LLVM backend is not needed")
     assert out.returncode == 1, out.stderr  # a Python exception, not an abort inside LLVM
     assert "libLLVM 15" in out.stderr and "libllvm19" in out.stderr
+
+
+def test_an_unknown_instruction_set_is_refused_by_name():
+    out = _import_in_subprocess(env={"MITSUBA_TRILINEAR_LLVM_ISA": "avx9"})
+    if "cuda_ad_rgb" in out.stdout:
+        pytest.skip("a CUDA device is present, so the LLVM backend is not chosen")
+    assert out.returncode != 0
+    assert "MITSUBA_TRILINEAR_LLVM_ISA='avx9'" in out.stderr and "one of: avx2" in out.stderr
+
+
+def test_the_llvm_kernels_can_be_narrowed_to_avx2_and_back():
+    from mitsuba_trilinear._variant import llvm_target
+
+    if not llvm_target()["host_isa"] in ("AVX2", "AVX-512"):
+        pytest.skip("this CPU has no AVX2")
+    code = ("from mitsuba_trilinear._variant import llvm_target, set_llvm_isa\n"
+            "print('narrowed', llvm_target())\n"
+            "set_llvm_isa('native'); print('native', llvm_target())")
+    run = subprocess.run([sys.executable, "-c", "import mitsuba as mi; mi.set_variant('llvm_ad_rgb')\n" + code],
+                         capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "MITSUBA_TRILINEAR_LLVM_ISA": "avx2"})
+    assert run.returncode == 0, run.stderr
+    narrowed, native = (eval(line.split(" ", 1)[1]) for line in run.stdout.splitlines())
+    assert (narrowed["isa"], narrowed["lanes"], narrowed["narrowed"]) == ("AVX2", 8, True)
+    assert native["narrowed"] is False and native["isa"] == narrowed["host_isa"]
+    assert native["lanes"] == (16 if native["isa"] == "AVX-512" else 8)
+
+
+def test_set_llvm_isa_refuses_an_unknown_name():
+    from mitsuba_trilinear._variant import VariantError, set_llvm_isa
+
+    with pytest.raises(VariantError, match="unknown LLVM instruction set 'sse9'"):
+        set_llvm_isa("sse9")

@@ -11,6 +11,7 @@ import platform
 
 import numpy as np
 
+from .._variant import ISA_ENV
 from .._version import __version__
 from ..io.mapped import usable_cores
 from ..progress import Progress
@@ -64,6 +65,14 @@ def machine_info() -> dict:
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
     info["drjit_threads"] = int(dr.thread_count())
+    if mi.variant().startswith("llvm"):
+        from .._variant import llvm_target
+
+        target = llvm_target()
+        info["llvm_target"] = target
+        if target["narrowed"]:  # the kernels' width, not the CPU's (Embree keeps the CPU's)
+            info["vector"] = (f"{target['isa']} ({target['lanes']} lanes; LLVM narrowed from "
+                              f"{info['vector']} by {ISA_ENV}; Embree's own code keeps the CPU's)")
     return info
 
 

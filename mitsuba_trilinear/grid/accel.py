@@ -236,6 +236,16 @@ def words_per_brick(size: int) -> int:
 #: 8, so that their bits straddle at most one word boundary.
 ROW_CHUNK = 8
 
+#: Largest brick side whose bits a lane computes a word at a time, reading each of the
+#: word's samples once (75 per word at side 4, where the lanes per row read 160), so
+#: that the kernel, unrolled over them, stays small.
+BRICK_LANE_MAX = 4
+
+#: drjit's LLVM backend hands a kernel's lanes to its threads in blocks of this many:
+#: the lanes per word pay (30 % at 512^3) only with a block for every thread, and
+#: with fewer (the CT stent, 64^3 blobs) the more numerous row lanes are quicker.
+LLVM_BLOCK = 16384
+
 
 def occupied_cell_bits(pool, dtype, res: tuple[int, int, int], size: int, occupied_flat: np.ndarray,
                        slots: np.ndarray, stored: int, iso, bricks: mi.UInt32,
@@ -251,27 +261,102 @@ def occupied_cell_bits(pool, dtype, res: tuple[int, int, int], size: int, occupi
     the stored samples (:mod:`.layout`); ``iso`` the kernel's iso value (a drjit
     array, so the kernel is reused for new values).
 
-    A lane tests a run of up to :data:`ROW_CHUNK` cells along x: it reads the four
-    rows of samples around them once (each sample serves two cells) and writes
-    their bits with one or two ORs, where a lane per cell read 8 samples and wrote
-    one bit.
+    With many occupied bricks of up to :data:`BRICK_LANE_MAX` cells a side, a lane
+    tests the cells of one word of a brick (reading each of their samples once and
+    writing the word); otherwise a lane takes a run of up to :data:`ROW_CHUNK`
+    cells along x: it reads the four rows of samples around them once (each sample
+    serves two cells) and writes their bits with one or two ORs.
     """
+    n_occ = int(occupied_flat.size)
+    bits = dr.zeros(mi.UInt32, max(stored * words_per_brick(size), 1))
+    if n_occ == 0:
+        return bits
+    dr.make_opaque(bits)  # a buffer of its own first: a literal's size would end up in the kernel
+    slots = mi.UInt32(slots.astype(np.uint32))
+    occupied_flat = mi.UInt32(occupied_flat)
+    if size <= BRICK_LANE_MAX and n_occ * words_per_brick(size) >= LLVM_BLOCK * dr.thread_count():
+        sub_mask, brick = _brick_lane_bits(pool, dtype, res, size, occupied_flat, slots, iso, bits)
+    else:
+        sub_mask, brick = _row_lane_bits(pool, dtype, res, size, occupied_flat, slots, iso, bits)
+    if size % 2 == 0:
+        nbx, nby, _ = brick_shape(res, size)
+        bx, by, bz = brick % nbx, (brick // nbx) % nby, brick // (nbx * nby)
+        # opaque: the crop region changes with the iso value and the samples, the kernel does not
+        (z0, y0, x0), (_, cy, cx) = ((dr.opaque(mi.UInt32, v, 1) for v in t) for t in (crop_lo, crop_shape))
+        in_crop = ((bz - z0) * cy + (by - y0)) * cx + (bx - x0)
+        dr.scatter_reduce(dr.ReduceOp.Or, bricks, sub_mask, in_crop, sub_mask != 0, mode=dr.ReduceMode.Local)
+    # A pending scatter belongs to this thread's drjit state: another thread reading
+    # ``bits`` or ``bricks`` before it runs fails ("remains dirty"). Run it now.
+    dr.eval(bits, bricks)
+    return bits
+
+
+def _brick_lane_bits(pool, dtype, res, size: int, occupied: mi.UInt32, slots: mi.UInt32, iso, bits: mi.UInt32):
+    """:func:`occupied_cell_bits` with a lane per word of an occupied brick's bits (its
+    z layers of cells, or the whole brick where one word holds it); returns its sub-brick
+    masks and bricks. The corner tests are reduced along x, then y, then z, so that each
+    sample's test is made once per lane. One word per lane: a second scatter into the
+    same array would start a second kernel, which reads the samples again."""
+    nbx, nby, _ = brick_shape(res, size)
+    side = layout.record_side(size)
+    wpb = words_per_brick(size)
+    layers = size if wpb == 1 else 32 // (size * size)  # z layers of cells per word
+    assert wpb == 1 or layers * size * size == 32, size  # a word holds whole layers
+    lane = dr.arange(mi.UInt32, dr.width(occupied) * wpb)
+    index = lane // wpb if wpb > 1 else lane
+    part = lane - index * wpb  # the word of the brick
+    brick = dr.gather(mi.UInt32, occupied, index)
+    slot = dr.gather(mi.UInt32, slots, index)
+    z0 = part * layers  # the lane's first layer of cells
+    origin = (brick % nbx * size, (brick // nbx) % nby * size, brick // (nbx * nby) * size + z0)
+    # the planes of samples around the lane's layers: one run in the record's order (x fastest)
+    count = (layers + 1) * side * side
+    samples = layout.sample_run(pool, dtype, slot * layout.record_stride(size) + z0 * side * side, count, count,
+                                True)
+    tests = [(v <= iso, v >= iso, dr.isfinite(v)) for v in samples]
+
+    def pairs(a, b):  # any below, any above, all finite over two sets of corners
+        return a[0] | b[0], a[1] | b[1], a[2] & b[2]
+
+    at = lambda x, y, z: tests[(z * side + y) * side + x]  # noqa: E731
+    along_x = {(x, y, z): pairs(at(x, y, z), at(x + 1, y, z))
+               for z in range(layers + 1) for y in range(side) for x in range(size)}
+    along_y = {(x, y, z): pairs(along_x[x, y, z], along_x[x, y + 1, z])
+               for z in range(layers + 1) for y in range(size) for x in range(size)}
+    inside = [[origin[axis] + k < n - 1 for k in range(size)] for axis, n in enumerate(res)]
+    word = mi.UInt32(0)
+    sub_mask = mi.UInt32(0)
+    half = size // 2
+    for z in range(layers):
+        subs: dict = {}
+        for y in range(size):
+            for x in range(size):
+                below, above, finite = pairs(along_y[x, y, z], along_y[x, y, z + 1])
+                on = below & above & finite & inside[0][x] & inside[1][y] & inside[2][z]
+                word |= dr.select(on, mi.UInt32(1 << ((z * size + y) * size + x)), 0)
+                if size % 2 == 0:
+                    sub = x // half | (y // half) << 1
+                    subs[sub] = subs[sub] | on if sub in subs else on
+        for sub, on in subs.items():  # the layer's half-size sub-bricks
+            sub_mask |= dr.select(on, mi.UInt32(1) << (sub | ((z0 + z) // half) << 2), 0)
+    dr.scatter(bits, word, slot * wpb + part)
+    return sub_mask, brick
+
+
+def _row_lane_bits(pool, dtype, res, size: int, occupied: mi.UInt32, slots: mi.UInt32, iso, bits: mi.UInt32):
+    """:func:`occupied_cell_bits` with a lane per run of cells along x; returns the
+    runs' sub-brick masks and bricks."""
     nx, ny, nz = res
     nbx, nby, _ = brick_shape(res, size)
     chunk = min(size, ROW_CHUNK)
     chunks = -(-size // chunk)
     per = size * size * chunks  # lanes per brick: rows of the brick, times chunks per row
     wpb = words_per_brick(size)
-    n_occ = int(occupied_flat.size)
-    bits = dr.zeros(mi.UInt32, max(stored * wpb, 1))
-    if n_occ == 0:
-        return bits
-    dr.make_opaque(bits)  # a buffer of its own first: a literal's size would end up in the kernel
-    lane = dr.arange(mi.UInt32, n_occ * per)
+    lane = dr.arange(mi.UInt32, dr.width(occupied) * per)
     index = lane // per
     local = lane - index * per
-    brick = dr.gather(mi.UInt32, mi.UInt32(occupied_flat), index)
-    slot = dr.gather(mi.UInt32, mi.UInt32(slots.astype(np.uint32)), index)
+    brick = dr.gather(mi.UInt32, occupied, index)
+    slot = dr.gather(mi.UInt32, slots, index)
     bx = brick % nbx
     by = (brick // nbx) % nby
     bz = brick // (nbx * nby)
@@ -309,15 +394,7 @@ def occupied_cell_bits(pool, dtype, res: tuple[int, int, int], size: int, occupi
     spill = shift + chunk > 32  # bits past the word boundary (then shift > 0: no shift by 32 is used)
     dr.scatter_reduce(dr.ReduceOp.Or, bits, mask >> (32 - shift), word + 1, (mask != 0) & spill,
                       mode=dr.ReduceMode.Local)
-    if size % 2 == 0:
-        # opaque: the crop region changes with the iso value and the samples, the kernel does not
-        (z0, y0, x0), (_, cy, cx) = ((dr.opaque(mi.UInt32, v, 1) for v in t) for t in (crop_lo, crop_shape))
-        in_crop = ((bz - z0) * cy + (by - y0)) * cx + (bx - x0)
-        dr.scatter_reduce(dr.ReduceOp.Or, bricks, sub_mask, in_crop, sub_mask != 0, mode=dr.ReduceMode.Local)
-    # A pending scatter belongs to this thread's drjit state: another thread reading
-    # ``bits`` or ``bricks`` before it runs fails ("remains dirty"). Run it now.
-    dr.eval(bits, bricks)
-    return bits
+    return sub_mask, brick
 
 
 def vertex_gradients(values: np.ndarray) -> np.ndarray:
