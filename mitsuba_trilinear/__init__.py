@@ -9,7 +9,7 @@ with a GPU, else ``llvm_ad_rgb``), checks it, and registers the plugins
 
 from __future__ import annotations
 
-from ._variant import VariantError
+from ._variant import VariantError, llvm_target, set_llvm_isa
 from ._version import __version__  # noqa: F401  (the package version, re-exported)
 from .plugins import register
 
@@ -48,6 +48,7 @@ __all__ = [
     "from_scattered",
     "intersect_rays",
     "iso_shapes",
+    "llvm_target",
     "load_dict",
     "load_file",
     "load_string",
@@ -58,6 +59,7 @@ __all__ = [
     "register",
     "render",
     "render_image",
+    "set_llvm_isa",
     "tet_mesh",
     "topology",
 ]
