@@ -17,6 +17,15 @@ def _import_in_subprocess(prelude: str = "", env: dict | None = None) -> subproc
     )
 
 
+def _llvm_refused(env: dict) -> subprocess.CompletedProcess:
+    """Import with ``env``; the import must fail (skipped where a GPU makes LLVM unneeded)."""
+    out = _import_in_subprocess(env=env)
+    if "cuda_ad_rgb" in out.stdout:
+        pytest.skip("a CUDA device is present, so the LLVM backend is not needed")
+    assert out.returncode != 0
+    return out
+
+
 def test_default_variant_is_jit():
     out = _import_in_subprocess()
     assert out.returncode == 0, out.stderr
@@ -31,28 +40,20 @@ def test_scalar_variant_refused():
 
 
 def test_missing_llvm_refused():
-    out = _import_in_subprocess(env={"DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so"})
-    if "cuda_ad_rgb" in out.stdout:
-        pytest.skip("a CUDA device is present, so the LLVM backend is not needed")
-    assert out.returncode != 0
+    out = _llvm_refused({"DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so"})
     assert "VariantError" in out.stderr and "apt-get install -y libllvm19" in out.stderr
 
 
 @pytest.mark.skipif(not glob.glob("/usr/lib/*/libLLVM-15.so*"), reason="needs the system's libLLVM 15")
 def test_old_llvm_refused_without_crash():
     old = sorted(glob.glob("/usr/lib/*/libLLVM-15.so*"))[0]
-    out = _import_in_subprocess(env={"DRJIT_LIBLLVM_PATH": old})
-    if "cuda_ad_rgb" in out.stdout:
-        pytest.skip("a CUDA device is present, so the LLVM backend is not needed")
+    out = _llvm_refused({"DRJIT_LIBLLVM_PATH": old})
     assert out.returncode == 1, out.stderr  # a Python exception, not an abort inside LLVM
     assert "libLLVM 15" in out.stderr and "libllvm19" in out.stderr
 
 
 def test_an_unknown_instruction_set_is_refused_by_name():
-    out = _import_in_subprocess(env={"MITSUBA_TRILINEAR_LLVM_ISA": "avx9"})
-    if "cuda_ad_rgb" in out.stdout:
-        pytest.skip("a CUDA device is present, so the LLVM backend is not chosen")
-    assert out.returncode != 0
+    out = _llvm_refused({"MITSUBA_TRILINEAR_LLVM_ISA": "avx9"})
     assert "MITSUBA_TRILINEAR_LLVM_ISA='avx9'" in out.stderr and "one of: avx2" in out.stderr
 
 
