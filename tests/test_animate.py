@@ -383,3 +383,27 @@ def test_animate_the_series_scene_equals_single_renders_of_its_frames(tmp_path, 
         assert rc == 0, err
         assert pixels(single) == pixels(out / f"frame_{k:04d}.exr")
     assert pixels(out / "frame_0000.exr") != pixels(out / "frame_0019.exr")
+
+
+def test_a_frame_outside_a_count_the_scene_set_is_not_a_usage_error():
+    """--frame is checked against the plan: a count from the command line alone (turntable,
+    iso sweep) makes a bad index a usage error; one the scene set (a series' length, the
+    topology changes of a sweep) does not (``Plan.from_scene``)."""
+    from types import SimpleNamespace
+
+    from mitsuba_trilinear.cli.animate import _chosen
+    from mitsuba_trilinear.cli.common import CliError, UsageError
+    from mitsuba_trilinear.scene.animation import (Sweep, iso_sweep_plan, time_series_plan,
+                                                   topology_sweep_plan, turntable_plan)
+
+    change = SimpleNamespace(value=0.4, below=float(np.nextafter(np.float32(0.4), np.float32(0))),
+                             above=float(np.nextafter(np.float32(0.4), np.float32(1))))
+    plans = {"turntable": (turntable_plan(4), UsageError),
+             "iso sweep": (iso_sweep_plan([Sweep(None, 0.3, 0.6, 4)]), UsageError),
+             "time series": (time_series_plan(3), CliError),
+             "at changes": (topology_sweep_plan(Sweep(None, 0.3, 0.6, 8), [change]), CliError)}
+    for name, (plan, error) in plans.items():
+        assert [f.index for f in _chosen(SimpleNamespace(frame=[1]), plan)] == [1], name
+        with pytest.raises(CliError, match=rf"--frame {len(plan)}: expected a frame index") as caught:
+            _chosen(SimpleNamespace(frame=[len(plan)]), plan)
+        assert type(caught.value) is error, name

@@ -131,8 +131,7 @@ def _changes(scene, sweep: Sweep) -> list:
 def _chosen(args: argparse.Namespace, plan: Plan) -> list[Frame]:
     if not args.frame:
         return list(plan.frames)
-    # a series' length, and the stops at topology changes, are the scene's
-    error = CliError if plan.mode == "time-series" or plan.description.endswith("at-changes") else UsageError
+    error = CliError if plan.from_scene else UsageError  # a count the scene set is not a usage error
     for k in args.frame:
         if not 0 <= k < len(plan):
             raise error(f"--frame {k}: expected a frame index in [0, {len(plan) - 1}] "

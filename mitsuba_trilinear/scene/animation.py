@@ -84,11 +84,14 @@ class Frame:
 @dataclass(frozen=True)
 class Plan:
     """The frames of an animation; ``mode`` is ``turntable``, ``iso-sweep`` or ``time-series`` and
-    ``description`` the mode with its settings (written to each frame, compared by ``--resume``)."""
+    ``description`` the mode with its settings (written to each frame, compared by ``--resume``).
+    ``from_scene``: the scene set the number of frames (a series' length, the topology changes
+    of a sweep), not the settings alone."""
 
     mode: str
     description: str
     frames: tuple[Frame, ...] = field(default_factory=tuple)
+    from_scene: bool = False
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -171,7 +174,7 @@ def topology_sweep_plan(sweep: Sweep, changes, seed: int = 0) -> Plan:
                          f"{sweep.stop:g} need {len(values)} frames, more than N = {sweep.count}; narrow the range "
                          "or raise N")
     frames = tuple(Frame(k, s, iso=((sweep.shape, v),)) for k, (s, v) in enumerate(zip(_seeds(len(values), seed), values)))
-    return Plan("iso-sweep", f"iso-sweep {sweep.text()} at-changes", frames)
+    return Plan("iso-sweep", f"iso-sweep {sweep.text()} at-changes", frames, from_scene=True)
 
 
 def series_length(scene: mi.Scene) -> int:
@@ -191,7 +194,7 @@ def time_series_plan(count: int, seed: int = 0) -> Plan:
     """One frame per volume of a series of ``count`` volumes (see :func:`series_length`)."""
     count = as_int(count, "time series: the volume count", minimum=1)
     return Plan("time-series", f"time-series {count}",
-                tuple(Frame(k, s, series=k) for k, s in enumerate(_seeds(count, seed))))
+                tuple(Frame(k, s, series=k) for k, s in enumerate(_seeds(count, seed))), from_scene=True)
 
 
 def orbit_axis(to_world: np.ndarray) -> np.ndarray:
