@@ -13,7 +13,6 @@ from pathlib import Path
 from ..bench import gradient, perf, rays, scale, soak, tet, volumes
 from ..bench import run as bench_run
 from ..bench.common import BenchError
-from ..checks import as_int
 from ..plugins import register
 from .common import CliError, UsageError, check_counts, output_folder, say
 
@@ -115,11 +114,7 @@ def _check_usage(args: argparse.Namespace) -> None:
         _refuse(args, ("volumes", "methods", "baselines", "families", "rays", "camera_rays"), "not used with --perf")
         if args.scale:
             _refuse(args, ("no_render", "no_ct"), "not used with --scale")
-            for n in args.sizes or ():
-                try:
-                    as_int(n, "--sizes", minimum=16)  # scans of 16^3 at least
-                except ValueError as exc:
-                    raise UsageError(str(exc)) from None
+            check_counts(args, "sizes", minimum=16)  # scans of 16^3 at least
         return
     if args.tet:
         _refuse(args, ("volumes", "methods", "baselines", "families", "rays", "camera_rays", "sizes", "scale"),

@@ -49,11 +49,13 @@ def say(kind: str, text: str) -> None:
 
 
 def check_counts(args: argparse.Namespace, *dests: str, minimum: int = 1, maximum: int | None = None) -> None:
-    """Check that the integer options ``dests`` that were given are in ``[minimum, maximum]``
-    (a :class:`UsageError` naming the option)."""
+    """Check that the integer options ``dests`` that were given (each a number or a list of
+    them) are in ``[minimum, maximum]`` (a :class:`UsageError` naming the option)."""
     for dest in dests:
-        value = getattr(args, dest)
-        if value is not None:
+        given = getattr(args, dest)
+        if given is None:
+            continue
+        for value in given if isinstance(given, (list, tuple)) else (given,):
             try:
                 as_int(value, "--" + dest.replace("_", "-"), minimum=minimum, maximum=maximum)
             except ValueError as exc:
