@@ -38,6 +38,7 @@ LLVM_ISAS = {
     "avx2": ("x86-64-v3", "+avx,+avx2,+fma,+f16c,+bmi,+bmi2,+lzcnt,+movbe,+popcnt,+sse4.2", 8),
 }
 
+
 class VariantError(RuntimeError):
     """The active Mitsuba variant cannot run mitsuba-trilinear."""
 

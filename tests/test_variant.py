@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import glob
 import os
 import subprocess
@@ -69,7 +70,7 @@ def test_the_llvm_kernels_can_be_narrowed_to_avx2_and_back():
                          capture_output=True, text=True, timeout=120,
                          env={**os.environ, "MITSUBA_TRILINEAR_LLVM_ISA": "avx2"})
     assert run.returncode == 0, run.stderr
-    narrowed, native = (eval(line.split(" ", 1)[1]) for line in run.stdout.splitlines())
+    narrowed, native = (ast.literal_eval(line.split(" ", 1)[1]) for line in run.stdout.splitlines())
     assert (narrowed["isa"], narrowed["lanes"], narrowed["narrowed"]) == ("AVX2", 8, True)
     assert native["narrowed"] is False and native["isa"] == narrowed["host_isa"]
     assert native["lanes"] == (16 if native["isa"] == "AVX-512" else 8)

@@ -11,7 +11,6 @@ import platform
 
 import numpy as np
 
-from .._variant import ISA_ENV
 from .._version import __version__
 from ..io.mapped import usable_cores
 from ..progress import Progress
@@ -66,7 +65,7 @@ def machine_info() -> dict:
     }
     info["drjit_threads"] = int(dr.thread_count())
     if mi.variant().startswith("llvm"):
-        from .._variant import llvm_target
+        from .._variant import ISA_ENV, llvm_target
 
         target = llvm_target()
         info["llvm_target"] = target
