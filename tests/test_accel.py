@@ -165,6 +165,37 @@ def test_set_iso_rebuilds_what_a_fresh_build_has(rng):
     assert np.isfinite(surf.intersect(o, d).t).sum() > 500
 
 
+@pytest.mark.parametrize("size", [3, 4])  # odd: no sub-brick masks; even: masks set anew
+def test_a_new_value_with_the_same_occupied_bricks_reuses_their_words(size, monkeypatch):
+    """Where the same bricks bracket the new value, ``set_iso`` keeps the brick words (the
+    table is not built again) but for the sub-brick masks, and the result is what a fresh
+    build at that value has."""
+    vol = mt.data.blobs("cube", 33)
+    surf = mt.Isosurface(vol, 0.25, macrocell=size, iso_range=(0.2, 0.3))
+    occupancy = lambda iso: accel.brick_occupancy(surf._brick_min, surf._brick_max, surf._kernel_iso(iso))  # noqa: E731
+    # a second value with the same occupied bricks but other cells (and, with sub-bricks,
+    # other sub-brick masks, so that stale masks would show)
+    changed = "bricks" if size % 2 == 0 else "bits"
+    later = next(float(iso) for iso in np.linspace(0.2401, 0.2599, 199)
+                 if np.array_equal(occupancy(iso), occupancy(0.25))
+                 and not np.array_equal(np.array(getattr(mt.Isosurface(vol, iso, macrocell=size).grid, changed)),
+                                        np.array(getattr(surf.grid, changed))))
+    built = []
+    table = accel.brick_table
+    monkeypatch.setattr(accel, "brick_table", lambda *a, **k: built.append(1) or table(*a, **k))
+    rng = np.random.default_rng(5)
+    o, d = rng.uniform(-2, 2, (3000, 3)), rng.normal(size=(3000, 3))
+    for iso in (later, 0.25, later):
+        surf.set_iso(iso)
+        fresh = mt.Isosurface(vol, iso, macrocell=size, iso_range=(0.2, 0.3))
+        np.testing.assert_array_equal(np.array(surf.grid.bricks), np.array(fresh.grid.bricks))
+        np.testing.assert_array_equal(np.array(surf.grid.bits), np.array(fresh.grid.bits))
+        np.testing.assert_array_equal(surf.intersect(o, d).t, fresh.intersect(o, d).t)
+    assert len(built) == 3  # the fresh builds only: every set_iso reused the words
+    surf.set_iso(0.2)  # other bricks: the table is built again
+    assert len(built) == 4
+
+
 def test_memory_is_a_few_bits_per_cell():
     vol = mt.data.blobs("cube", 64)
     surf = mt.Isosurface(vol, 0.25)

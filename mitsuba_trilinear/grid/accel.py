@@ -36,6 +36,8 @@ DEFAULT_BRICK = 4
 MAX_CLEARANCE = 255
 #: An occupied brick's word: this flag, its slot in bits 8..30, its sub-brick mask in bits 0..7.
 OCCUPIED = 1 << 31
+#: The sub-brick mask bits of an occupied brick's word (see :func:`brick_table`).
+SUB_MASKS = 0xFF
 MAX_OCCUPIED_BRICKS = 1 << 23
 
 
@@ -186,7 +188,8 @@ def crop(occupied: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, in
     return tuple(lo), tuple(h - l for l, h in zip(lo, hi))
 
 
-def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple, tuple]:
+def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray,
+                flat: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, tuple, tuple]:
     """One uint32 word per brick of the crop region (flat ``[z, y, x]`` order within
     it), the occupied bricks' flat indices in the whole brick grid, and the crop
     region itself (``lo``, ``shape`` of :func:`crop`).
@@ -201,9 +204,11 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray) -> tuple[n
     ``sx | sy << 1 | sz << 2`` for the sub-brick of side ``size / 2`` at ``(sx,
     sy, sz)`` that holds an occupied cell; for odd sizes there are no
     sub-bricks and the mask is all ones). An empty brick's word is its
-    clearance (1..255, see :func:`brick_clearance`).
+    clearance (1..255, see :func:`brick_clearance`). ``flat``: the occupied
+    bricks' flat indices, if already known.
     """
-    flat = np.flatnonzero(occupied.ravel())
+    if flat is None:
+        flat = np.flatnonzero(occupied.ravel())
     slots = slot_of[flat]  # occupied bricks are stored: their count is in the limit (check_stored_count)
     if np.any(slots < 0):
         raise AssertionError("an occupied brick is not stored")  # the pool covers every iso value asked for
@@ -212,7 +217,7 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray) -> tuple[n
     region = occupied[z0:z0 + cz, y0:y0 + cy, x0:x0 + cx]
     words = brick_clearance(region).astype(np.uint32).ravel()
     words[np.flatnonzero(region.ravel())] = (OCCUPIED | (slots.astype(np.uint32) << 8)
-                                            | (0 if size % 2 == 0 else 0xFF))
+                                            | (0 if size % 2 == 0 else SUB_MASKS))
     if words.size == 0:
         words = np.ones(1, np.uint32)  # nothing occupied: one empty word (drjit cannot gather from nothing)
     return words, flat.astype(np.uint32), lo, shape

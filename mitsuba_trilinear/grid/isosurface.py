@@ -117,6 +117,7 @@ class Isosurface:
                                         dtype=str(shared.dtype))
             self._brick_min, self._brick_max = shared.kernel_ranges(brick)
             self._pool = None
+            self._table = None  # (pool, occupied bricks, crop region) of the brick words in use
             self.clip = clipping.ClipData()
             # Held while the kernel's data are replaced or read (see the class docstring).
             self._lock = threading.Lock()
@@ -172,9 +173,20 @@ class Isosurface:
         pool = self._pool = self._shared.pool(self.grid.brick, self._needed(), user=self)
         iso = dr.opaque(mi.Float, self._kernel_iso(self._iso), 1)
         occupied = accel.brick_occupancy(self._brick_min, self._brick_max, self._kernel_iso(self._iso))
-        words, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick, pool.slot_of)
+        flat = np.flatnonzero(occupied.ravel()).astype(np.uint32)
+        last = self._table
+        if last is not None and last[0] is pool and np.array_equal(last[1], flat):
+            # The same bricks bracket the new value (common for nearby values in sparse
+            # scans): the words stand, but for the sub-brick masks, which are set again below.
+            crop_lo, crop_shape = last[2]
+            bricks = self.grid.bricks
+            if self.grid.brick % 2 == 0:
+                bricks = dr.select(bricks >= accel.OCCUPIED, bricks & ~mi.UInt32(accel.SUB_MASKS), bricks)
+        else:
+            words, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick, pool.slot_of, flat)
+            bricks = mi.UInt32(words)
+        self._table = (pool, flat, (crop_lo, crop_shape))
         self.occupied_bricks = int(flat.size)
-        bricks = mi.UInt32(words)
         self.grid.bits = accel.occupied_cell_bits(pool.samples, pool.dtype, self.grid.res, self.grid.brick, flat,
                                                   pool.slot_of[flat], pool.count, iso, bricks,
                                                   crop_lo, crop_shape)
