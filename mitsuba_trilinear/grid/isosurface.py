@@ -182,6 +182,7 @@ class Isosurface:
             bricks = self.grid.bricks
             if self.grid.brick % 2 == 0:
                 bricks = dr.select(bricks >= accel.OCCUPIED, bricks & ~mi.UInt32(accel.SUB_MASKS), bricks)
+                dr.eval(bricks)  # an array of its own now, whether or not cell bits follow
         else:
             words, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick, pool.slot_of, flat)
             bricks = mi.UInt32(words)
