@@ -69,10 +69,21 @@ def llvm_target() -> dict:
             "host_isa": _widest(_host()[1]), "narrowed": cpu != _host()[0]}
 
 
+#: x86 vector extensions, widest first: ``/proc/cpuinfo`` flag, name, float32 lanes LLVM packs.
+VECTOR_EXTENSIONS = (("avx512f", "AVX-512", 16), ("avx2", "AVX2", 8), ("avx", "AVX", 8), ("sse4_2", "SSE4.2", 4))
+
+
+def widest_extension(flags: set) -> tuple[str, int] | None:
+    """Name and lanes of the widest of :data:`VECTOR_EXTENSIONS` in ``flags`` (cpuinfo
+    spelling), or None."""
+    return next(((name, lanes) for flag, name, lanes in VECTOR_EXTENSIONS if flag in flags), None)
+
+
 def _widest(features: str) -> str:
-    enabled = set(features.split(","))
-    return next((name for flag, name in (("+avx512f", "AVX-512"), ("+avx2", "AVX2"), ("+avx", "AVX"),
-                                         ("+sse4.2", "SSE4.2")) if flag in enabled), "unknown")
+    """The widest extension an LLVM feature string (``+avx2,-avx512f,...``) enables."""
+    enabled = {f[1:].replace(".", "_") for f in features.split(",") if f.startswith("+")}
+    found = widest_extension(enabled)
+    return found[0] if found else "unknown"
 
 
 def set_llvm_isa(isa: str) -> int:
@@ -106,9 +117,10 @@ def _host() -> tuple:
     """CPU, features and lanes drjit chose for this CPU, read before any :func:`set_llvm_isa`."""
     if not _HOST:
         get_cpu, get_features, get_lanes, _ = _jit_core()
-        if not get_cpu():
+        cpu = get_cpu()
+        if not cpu:
             raise VariantError("drjit's LLVM backend has not started (select an LLVM variant first)")
-        _HOST.append((get_cpu().decode(), get_features().decode(), int(get_lanes())))
+        _HOST.append((cpu.decode(), get_features().decode(), int(get_lanes())))
     return _HOST[0]
 
 

@@ -78,11 +78,10 @@ def machine_info() -> dict:
 def vector_width(flags: set) -> str:
     """The widest x86 vector extension in ``flags`` (``/proc/cpuinfo``) and the float32
     lanes LLVM packs with it, e.g. ``"AVX-512 (16 lanes)"``; ``"unknown"`` without flags."""
-    for flag, name, lanes in (("avx512f", "AVX-512", 16), ("avx2", "AVX2", 8), ("avx", "AVX", 8),
-                              ("sse4_2", "SSE4.2", 4)):
-        if flag in flags:
-            return f"{name} ({lanes} lanes)"
-    return "unknown"
+    from .._variant import widest_extension
+
+    found = widest_extension(flags)
+    return f"{found[0]} ({found[1]} lanes)" if found else "unknown"
 
 
 def machine_label(m: dict) -> str:

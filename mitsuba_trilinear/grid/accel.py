@@ -220,7 +220,7 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray,
                                             | (0 if size % 2 == 0 else SUB_MASKS))
     if words.size == 0:
         words = np.ones(1, np.uint32)  # nothing occupied: one empty word (drjit cannot gather from nothing)
-    return words, flat.astype(np.uint32), lo, shape
+    return words, flat.astype(np.uint32, copy=False), lo, shape
 
 
 def check_stored_count(count: int) -> None:
