@@ -45,6 +45,9 @@ class Hits:
     local : (N, 3) float32
         Grids: hit coordinates inside the cell, in [0, 1]^3; tetrahedral
         meshes: barycentric coordinates 1..3 in the tetrahedron. Zeros on a miss.
+
+    ``normal`` and ``local`` are column-major (Fortran order: each component is
+    contiguous), as the kernels write them; ``np.ascontiguousarray`` gives rows.
     """
 
     t: np.ndarray
@@ -192,13 +195,12 @@ def device_hits(t, normal, cell, local, valid) -> tuple:
 
 def hits_from_device(t, normal, cell, local) -> Hits:
     """:class:`Hits` from the evaluated arrays of :func:`device_hits`: ``t`` and ``cell``
-    are views of the device arrays on the CPU; the vectors are interleaved here."""
+    are views of the device arrays on the CPU; each vector is one contiguous copy of
+    its three components, (3, N), handed out as its (N, 3) transpose: interleaving
+    them into rows took up to a tenth of a call."""
     t = t.numpy()
 
     def rows(v):
-        out = np.empty((t.shape[0], 3), np.float32)
-        for axis in range(3):
-            out[:, axis] = v[axis].numpy()
-        return out
+        return np.stack([v[axis].numpy() for axis in range(3)]).T
 
     return Hits(t=t, normal=rows(normal), cell=cell.numpy(), local=rows(local))

@@ -105,6 +105,28 @@ def test_bad_rays():
     assert empty.t.shape == (0,) and empty.normal.shape == (0, 3)
 
 
+@pytest.mark.parametrize("kind", ["grid", "tetrahedral"])
+def test_hits_have_the_documented_fields(kind):
+    from mitsuba_trilinear.tet.build import cube_grid_tets
+
+    z, y, x = np.meshgrid(*(np.arange(9.0),) * 3, indexing="ij")
+    values = np.sqrt((x - 4) ** 2 + (y - 4) ** 2 + (z - 4) ** 2)  # grid units, [z, y, x]
+    surf = mt.Isosurface(values, 2.4) if kind == "grid" else mt.TetIsosurface(cube_grid_tets(values), 2.4)
+    o = np.array([[-3.0, 4.1, 4.05], [-3.0, 12.0, 4.0], [4.0, 4.0, 4.0]])
+    d = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    hits = surf.intersect(o, d)
+    assert hits.t.dtype == np.float32 and hits.t.shape == (3,)
+    assert hits.cell.dtype == np.int64 and hits.cell[1] == -1 and np.all(hits.cell[[0, 2]] >= 0)
+    assert hits.hit.tolist() == [True, False, True]
+    for field in (hits.normal, hits.local):
+        # column-major, as documented: each component contiguous
+        assert field.dtype == np.float32 and field.shape == (3, 3) and field.flags.f_contiguous
+        assert np.all(field[1] == 0)
+    np.testing.assert_allclose(np.linalg.norm(hits.normal[[0, 2]], axis=1), 1.0, rtol=1e-5)
+    # the sphere's normal points inward, toward lower values
+    assert hits.normal[0, 0] > 0.9 and hits.normal[2, 2] < -0.9
+
+
 def test_shared_cache_makes_outside_its_lock_and_keeps_the_first_value():
     """The one cache of loaded volumes, data sets and device copies: a thread making a value
     holds no lock (another thread is served meanwhile), the first value stored wins, and an

@@ -238,6 +238,9 @@ def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, 
                     sums[c] += dr.select(weight != 0.0, weight * value, 0.0)
                 k += 1
             totals = sums
+    # One kernel for all the sums: scattered unevaluated, each channel's scatter would
+    # run the loops above again in a kernel of its own.
+    dr.eval(totals)
     interleaved = dr.zeros(mi.Float, out.width * out.height * n_channels)
     for c, total in enumerate(totals):
         dr.scatter(interleaved, total, q * n_channels + c)
