@@ -91,6 +91,16 @@ def test_instances_render_like_placed_shapes(kind, integrator):
     _assert_same_image(image, _render(_placed(kind, integrator=INTEGRATORS[integrator])))
 
 
+@pytest.mark.parametrize("integrator", ["iso_path", "iso_direct"])
+def test_instances_render_after_the_scene_is_traversed(integrator):
+    """``mi.traverse`` makes the shape's parameter objects (its samples among them); the
+    loops of a render must not take them in through the placements."""
+    scene = _instanced("trilinear", integrator=INTEGRATORS[integrator])
+    params = mi.traverse(scene)
+    assert "grp.blob.data" in params.keys()
+    _assert_same_image(_render(scene), _render(_placed("trilinear", integrator=INTEGRATORS[integrator])))
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_intersections_through_an_instance_are_the_placed_shapes(kind):
     scene, placed = _instanced(kind), _placed(kind)

@@ -145,9 +145,12 @@ class InstancedShape:
         self._linear, self._inverse, self._offset = opaque_affine(to_world)
 
     def __getattr__(self, name: str):
-        # Only called for names not found on the placement: the shape's own attributes.
-        if name == "shape":  # not set yet (e.g. while unpickling): no recursion
-            raise AttributeError(name)
+        # Only called for names not found on the placement: the shape's own attributes,
+        # but not Python's protocols nor drjit's: drjit traverses loop state through
+        # ``_traverse_1_cb_rw``, and the shape's would hand it the shape's own arrays (once
+        # ``mi.traverse`` has made them, a render's loops then took their size).
+        if name == "shape" or name.startswith("__") or name.startswith("_traverse"):
+            raise AttributeError(name)  # ("shape": not set yet, e.g. while unpickling)
         return getattr(self.shape, name)
 
     def describe(self) -> str:
