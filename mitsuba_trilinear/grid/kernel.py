@@ -244,7 +244,7 @@ def intersect_grid(
     if solver is None:
         solver = IntervalSolver()
     nx, ny, nz = grid.res
-    cell_max = mi.Vector3i(nx - 2, ny - 2, nz - 2)
+    cell_max = mi.ScalarVector3i(nx - 2, ny - 2, nz - 2)  # constants in the kernel, not loop state
 
     # -- Stage 1: clip to the crop box, re-base at the entry point --------
     # The box: the grid's cells, cropped to the bounding box of the occupied bricks.
@@ -316,7 +316,8 @@ def intersect_grid(
     t_out = mi.Float(0.0)
     c0, c1, c2, c3 = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
     c4, c5, c6, c7 = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
-    b0, b1, b2, b3 = mi.Float(0.0), mi.Float(0.0), mi.Float(0.0), mi.Float(0.0)
+    # Only for solvers that take them: unchanged loop state would make drjit trace the loop twice.
+    b0, b1, b2, b3 = [mi.Float(0.0) for _ in range(4)] if solver.uses_bernstein else [None] * 4
     state = solver.initial_state()
     searching = mi.Bool(False)  # the current cell is set up and being searched
     leaving = mi.Bool(False)  # the current cell was searched: step out of it first
@@ -325,12 +326,15 @@ def intersect_grid(
     hit_t = mi.Float(dr.inf)
     hit_s = mi.Float(0.0)
 
-    while active:
+    # The loops (and the branches in them) leave out of their state what they only read:
+    # drjit would trace a loop body a second time to drop such variables (and the loops
+    # nested in it, again).
+    while dr.hint(active, exclude=[d, grid, p0, positive, solver, speed, t_span]):
         # -- Stage 2: walk to the next occupied cell ------------------------
         # A tight inner loop that carries only (cell, t_in, axis_in): empty
         # space is crossed a cube of bricks or a cell per step.
         walking = active & ~searching
-        while walking:
+        while dr.hint(walking, exclude=[d, grid, p0, positive, solver, speed, t_span]):
             clearance, hop, occupied, word = _locate(grid, cell, walking & ~leaving)
             occupied &= ~leaving
             # The box to leave: the cell; or the cube of empty bricks around an
@@ -375,15 +379,10 @@ def intersect_grid(
             )
             if dr.hint(solver.prefilter, mode="scalar"):
                 # Cheap per-ray test of an occupied cell, without leaving the walk.
-                if occupied:
-                    u_a, u_b, t_b = segment(cell, t_in, axis_in, t_face)  # the box is the cell here
+                if dr.hint(occupied, exclude=[d, grid, p0, positive, solver, speed, t_span]):
+                    u_a, u_b, _ = segment(cell, t_in, axis_in, t_face)  # the box is the cell here
                     bern = bernstein_coefficients(_gather_corners(grid, cell, occupied, word), u_a, u_b)
                     occupied &= solver.may_hold(bern)
-                    if dr.hint(any_hit, mode="scalar"):
-                        certain = occupied & strictly_opposite(bern[0], bern[3])
-                        found |= certain
-                        hit_t = dr.select(certain, t_b, hit_t)
-                        hit_s = dr.select(certain, -1.0, hit_s)  # located from the ray below
             walking &= ~occupied
             cell = dr.select(walking, cell_next, cell)
             axis_in = dr.select(walking, dr.select(go_x, mi.UInt32(0), dr.select(go_y, mi.UInt32(1), mi.UInt32(2))),
@@ -398,7 +397,7 @@ def intersect_grid(
         active &= ~found
 
         # -- Stage 3: set up a newly reached occupied cell ------------------
-        if active & ~searching:
+        if dr.hint(active & ~searching, exclude=[d, grid, p0, positive, solver, speed, t_span]):
             u_in, u_out, t_out = segment(cell, t_in, axis_in)
             corners = _gather_corners(grid, cell, active)
             c0, c1, c2, c3 = corners[0], corners[1], corners[2], corners[3]
@@ -408,9 +407,17 @@ def intersect_grid(
             seg = Segment(corners, u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
             state = solver.begin(seg, state, ~searched_last)
             searching = mi.Bool(True)
+            if dr.hint(any_hit and solver.prefilter, mode="scalar"):
+                # Occlusion: a segment whose end values have strictly opposite signs holds a
+                # crossing; its exit point will do.
+                ends = bernstein_coefficients(corners, u_in, u_out) if not solver.uses_bernstein else (b0, b1, b2, b3)
+                found = strictly_opposite(ends[0], ends[3])
+                hit_t = dr.select(found, t_out, hit_t)
+                hit_s = dr.select(found, -1.0, hit_s)  # located from the ray below
+        active &= ~found
 
         # -- Stage 4: one solver step in the current cell -------------------
-        if active:
+        if dr.hint(active, exclude=[d, grid, p0, positive, solver, speed, t_span]):
             seg = Segment([c0, c1, c2, c3, c4, c5, c6, c7], u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
             step = solver.step(seg, state)
             state, found, hit_s, hit_t = step.state, step.found, step.s_hit, step.t_hit

@@ -320,10 +320,11 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
     steps = mi.UInt32(0)
     tries = mi.UInt32(0)  # restarts with a jittered ray
 
-    while active:
+    # (what the loop only reads stays out of its state: drjit would trace the body twice)
+    while dr.hint(active, exclude=[data, nudge, tmax, tmin]):
         # -- Stage 1: entry query against the active region's boundary --------
         querying = active & (tet < 0)
-        if querying:
+        if dr.hint(querying, exclude=[data, nudge, tmax, tmin]):
             # Embree is not watertight at edges and vertices: the query ray is moved by a
             # tiny jitter (the walk then checks that its triangle is the right one). It is
             # unbounded: an origin inside the active region is only recognised by the
@@ -352,7 +353,7 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
 
         # -- Stage 2: one tetrahedron of the walk --------------------------------
         walking = active & (tet >= 0) & ~querying
-        if walking:
+        if dr.hint(walking, exclude=[data, nudge, tmax, tmin]):
             current = mi.UInt32(tet)
             step = _tet_step(data, o, d, current, entry, sigma, walking)
             exit_face, t_x, f_x = step.exit_face, step.t_exit, step.f_exit

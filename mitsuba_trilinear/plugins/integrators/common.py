@@ -169,6 +169,15 @@ def check_variant(plugin: str) -> None:
         )
 
 
+def loops_traced_once():
+    """Scope for an integrator's loops (``with loops_traced_once(): while ...``): with
+    ``OptimizeLoops`` drjit traces a loop body a second time to drop loop state that stays
+    the same (a sampler's stream increment, the path's time), and every loop nested in it
+    again each time; carried along, such state costs less than that trace. What a loop
+    only reads is left out of its state with ``dr.hint(..., exclude=[...])``."""
+    return dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False)
+
+
 def mis_weight(pdf_a, pdf_b):
     """Power heuristic (exponent 2) weight of technique ``a``; 0 where undefined."""
     a2 = dr.square(pdf_a)

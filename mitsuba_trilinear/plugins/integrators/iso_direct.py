@@ -119,33 +119,37 @@ class IsoDirectIntegrator(mi.SamplingIntegrator):
         # --------------------------- Emitter sampling ---------------------------
         sample_emitter = active & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
         i = mi.UInt32(0)
-        while dr.hint(sample_emitter & (i < n_em), label="iso_direct_emitter"):
-            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False, sample_emitter)
-            active_e = sample_emitter & (ds.pdf != 0.0)
-            active_e &= ~common.ray_test(scene, shapes, common.spawn_shadow_ray(si, ds), active_e)
-            wo = si.to_local(ds.d)
-            bsdf_val, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, wo, active_e)
-            # Delta lights cannot be BSDF-sampled: full weight, averaged over samples.
-            mis = weight_em * dr.select(
-                ds.delta, 1.0, common.mis_weight(ds.pdf * frac_em, bsdf_pdf * frac_bsdf)
-            )
-            result[active_e] += mis * bsdf_val * em_weight
-            i += 1
+        with common.loops_traced_once():
+            while dr.hint(sample_emitter & (i < n_em), label="iso_direct_emitter",
+                          exclude=[bsdf, bsdf_ctx, frac_bsdf, frac_em, sample_emitter, scene, shapes, si, weight_em]):
+                ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False, sample_emitter)
+                active_e = sample_emitter & (ds.pdf != 0.0)
+                active_e &= ~common.ray_test(scene, shapes, common.spawn_shadow_ray(si, ds), active_e)
+                wo = si.to_local(ds.d)
+                bsdf_val, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, wo, active_e)
+                # Delta lights cannot be BSDF-sampled: full weight, averaged over samples.
+                mis = weight_em * dr.select(
+                    ds.delta, 1.0, common.mis_weight(ds.pdf * frac_em, bsdf_pdf * frac_bsdf)
+                )
+                result[active_e] += mis * bsdf_val * em_weight
+                i += 1
 
         # ---------------------------- BSDF sampling -----------------------------
         j = mi.UInt32(0)
-        while dr.hint(active & (j < n_bsdf), label="iso_direct_bsdf"):
-            bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(), sampler.next_2d(), active)
-            active_b = active & dr.any(bsdf_weight != 0.0)
-            si_b = common.intersect(scene, shapes, si.spawn_ray(si.to_world(bs.wo)), active_b)[0]
-            emitter = si_b.emitter(scene, active_b)
-            active_b &= emitter != None  # noqa: E711
-            emitted = emitter.eval(si_b, active_b)
-            ds = mi.DirectionSample3f(scene, si_b, si)
-            delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
-            em_pdf = dr.select(delta, 0.0, scene.pdf_emitter_direction(si, ds, active_b & ~delta))
-            mis = common.mis_weight(bs.pdf * frac_bsdf, em_pdf * frac_em) * weight_bsdf
-            result[active_b] += bsdf_weight * emitted * mis
-            j += 1
+        with common.loops_traced_once():
+            while dr.hint(active & (j < n_bsdf), label="iso_direct_bsdf",
+                          exclude=[active, bsdf, bsdf_ctx, frac_bsdf, frac_em, scene, shapes, si, weight_bsdf]):
+                bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(), sampler.next_2d(), active)
+                active_b = active & dr.any(bsdf_weight != 0.0)
+                si_b = common.intersect(scene, shapes, si.spawn_ray(si.to_world(bs.wo)), active_b)[0]
+                emitter = si_b.emitter(scene, active_b)
+                active_b &= emitter != None  # noqa: E711
+                emitted = emitter.eval(si_b, active_b)
+                ds = mi.DirectionSample3f(scene, si_b, si)
+                delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+                em_pdf = dr.select(delta, 0.0, scene.pdf_emitter_direction(si, ds, active_b & ~delta))
+                mis = common.mis_weight(bs.pdf * frac_bsdf, em_pdf * frac_em) * weight_bsdf
+                result[active_b] += bsdf_weight * emitted * mis
+                j += 1
 
         return result, valid_ray, []

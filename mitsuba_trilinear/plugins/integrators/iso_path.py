@@ -86,60 +86,60 @@ class IsoPathIntegrator(common.PathIntegrator):
         if dr.hint(self.hide_emitters, mode="scalar"):
             ray, hit = common.skip_area_emitters(scene, shapes, ray, hit, active)
         si = common.interaction(scene, shapes, ray, hit, active)
+        with common.loops_traced_once():
+            while dr.hint(active, label="iso_path", exclude=[bsdf_ctx, scene, shapes]):
+                # Emission seen by the previous BSDF sample (or the camera):
+                # MIS-weighted against emitter sampling at the previous vertex.
+                ds = mi.DirectionSample3f(scene, si, prev_si)
+                em_pdf = dr.select(
+                    prev_bsdf_delta, 0.0, scene.pdf_emitter_direction(prev_si, ds, ~prev_bsdf_delta)
+                )
+                mis_bsdf = common.mis_weight(prev_bsdf_pdf, em_pdf)
+                result = dr.fma(throughput, ds.emitter.eval(si, prev_bsdf_pdf > 0.0) * mis_bsdf, result)
 
-        while dr.hint(active, label="iso_path"):
-            # Emission seen by the previous BSDF sample (or the camera):
-            # MIS-weighted against emitter sampling at the previous vertex.
-            ds = mi.DirectionSample3f(scene, si, prev_si)
-            em_pdf = dr.select(
-                prev_bsdf_delta, 0.0, scene.pdf_emitter_direction(prev_si, ds, ~prev_bsdf_delta)
-            )
-            mis_bsdf = common.mis_weight(prev_bsdf_pdf, em_pdf)
-            result = dr.fma(throughput, ds.emitter.eval(si, prev_bsdf_pdf > 0.0) * mis_bsdf, result)
+                # Continue the path beyond this vertex?
+                active_next = (depth + 1 < max_depth) & si.is_valid()
+                bsdf = si.bsdf(ray)
 
-            # Continue the path beyond this vertex?
-            active_next = (depth + 1 < max_depth) & si.is_valid()
-            bsdf = si.bsdf(ray)
+                # Emitter sampling: next event estimation with our own shadow ray.
+                active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+                ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False, active_em)
+                active_em &= ds.pdf != 0.0
+                active_em &= ~common.ray_test(scene, shapes, common.spawn_shadow_ray(si, ds), active_em)
+                wo = si.to_local(ds.d)
 
-            # Emitter sampling: next event estimation with our own shadow ray.
-            active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False, active_em)
-            active_em &= ds.pdf != 0.0
-            active_em &= ~common.ray_test(scene, shapes, common.spawn_shadow_ray(si, ds), active_em)
-            wo = si.to_local(ds.d)
+                # BSDF: evaluate towards the emitter sample, sample the next direction.
+                sample_1 = sampler.next_1d()
+                sample_2 = sampler.next_2d()
+                bsdf_val, bsdf_pdf, bsdf_sample, bsdf_weight = bsdf.eval_pdf_sample(
+                    bsdf_ctx, si, wo, sample_1, sample_2, active
+                )
 
-            # BSDF: evaluate towards the emitter sample, sample the next direction.
-            sample_1 = sampler.next_1d()
-            sample_2 = sampler.next_2d()
-            bsdf_val, bsdf_pdf, bsdf_sample, bsdf_weight = bsdf.eval_pdf_sample(
-                bsdf_ctx, si, wo, sample_1, sample_2, active
-            )
+                # Emitter-sampling contribution (delta lights get weight 1).
+                mis_em = dr.select(ds.delta, 1.0, common.mis_weight(ds.pdf, bsdf_pdf))
+                result[active_em] = dr.fma(throughput, bsdf_val * em_weight * mis_em, result)
 
-            # Emitter-sampling contribution (delta lights get weight 1).
-            mis_em = dr.select(ds.delta, 1.0, common.mis_weight(ds.pdf, bsdf_pdf))
-            result[active_em] = dr.fma(throughput, bsdf_val * em_weight * mis_em, result)
+                # Move to the BSDF-sampled direction.
+                ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
+                throughput *= bsdf_weight
+                eta *= bsdf_sample.eta
+                valid_ray |= (
+                    active & si.is_valid() & ~mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Null)
+                )
+                prev_si = mi.Interaction3f(si)
+                prev_bsdf_pdf = bsdf_sample.pdf
+                prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
 
-            # Move to the BSDF-sampled direction.
-            ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
-            throughput *= bsdf_weight
-            eta *= bsdf_sample.eta
-            valid_ray |= (
-                active & si.is_valid() & ~mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Null)
-            )
-            prev_si = mi.Interaction3f(si)
-            prev_bsdf_pdf = bsdf_sample.pdf
-            prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
+                # Stopping: depth limit, zero throughput, Russian roulette.
+                depth[si.is_valid()] += 1
+                throughput_max = dr.max(throughput)
+                rr_prob = dr.minimum(throughput_max * dr.square(eta), 0.95)
+                rr_active = depth >= rr_depth
+                rr_continue = sampler.next_1d() < rr_prob
+                throughput[rr_active] *= dr.rcp(rr_prob)
+                active = active_next & (~rr_active | rr_continue) & (throughput_max != 0.0)
 
-            # Stopping: depth limit, zero throughput, Russian roulette.
-            depth[si.is_valid()] += 1
-            throughput_max = dr.max(throughput)
-            rr_prob = dr.minimum(throughput_max * dr.square(eta), 0.95)
-            rr_active = depth >= rr_depth
-            rr_continue = sampler.next_1d() < rr_prob
-            throughput[rr_active] *= dr.rcp(rr_prob)
-            active = active_next & (~rr_active | rr_continue) & (throughput_max != 0.0)
-
-            # Next vertex.
-            si = common.intersect(scene, shapes, ray, active)[0]
+                # Next vertex.
+                si = common.intersect(scene, shapes, ray, active)[0]
 
         return dr.select(valid_ray, result, 0.0), valid_ray, []

@@ -91,7 +91,10 @@ class IsoPathReplay:
             ray, hit = common.skip_area_emitters(scene, shapes, ray, hit, active)
         hit_prev = hit
 
-        while dr.hint(active, max_iterations=max_depth, label=f"{self.PLUGIN} ({mode.name})"):
+        # (what the loop only reads stays out of its state, as in Mitsuba's prb: drjit would
+        # trace the body a second time to drop it; see common.loops_traced_once)
+        while dr.hint(active, max_iterations=max_depth, label=f"{self.PLUGIN} ({mode.name})",
+                      exclude=[bsdf_ctx, scene, self, shapes]):
             active_next = mi.Bool(active)
 
             # Interaction, attached to the scene parameters in the replay: the vertex

@@ -124,116 +124,117 @@ class IsoVolpathIntegrator(common.PathIntegrator):
         last_scatter_event = dr.zeros(mi.Interaction3f)
         last_scatter_pdf = mi.Float(1.0)
 
-        while dr.hint(active, label="iso_volpath"):
-            # Russian roulette and the depth limit.
-            active &= dr.any(throughput != 0.0)
-            q = dr.minimum(dr.max(throughput) * dr.square(eta), 0.95)
-            perform_rr = depth > rr_depth
-            active &= (sampler.next_1d(active) < q) | ~perform_rr
-            throughput[perform_rr] *= dr.rcp(q)
-            active &= depth < max_depth
+        with common.loops_traced_once():
+            while dr.hint(active, label="iso_volpath", exclude=[bsdf_ctx, channel, phase_ctx, scene, self, shapes]):
+                # Russian roulette and the depth limit.
+                active &= dr.any(throughput != 0.0)
+                q = dr.minimum(dr.max(throughput) * dr.square(eta), 0.95)
+                perform_rr = depth > rr_depth
+                active &= (sampler.next_1d(active) < q) | ~perform_rr
+                throughput[perform_rr] *= dr.rcp(q)
+                active &= depth < max_depth
 
-            act_medium = active & (medium != None)  # noqa: E711
-            act_surface = active & ~act_medium
-            is_spectral = act_medium & medium.has_spectral_extinction()
-            not_spectral = act_medium & ~is_spectral
+                act_medium = active & (medium != None)  # noqa: E711
+                act_surface = active & ~act_medium
+                is_spectral = act_medium & medium.has_spectral_extinction()
+                not_spectral = act_medium & ~is_spectral
 
-            # Free-flight sample in the current medium; a homogeneous medium's collision
-            # bounds the surface query (nothing beyond it can matter).
-            mei = medium.sample_interaction(ray, sampler.next_1d(act_medium), channel, act_medium)
-            ray.maxt[act_medium & medium.is_homogeneous() & mei.is_valid()] = mei.t
+                # Free-flight sample in the current medium; a homogeneous medium's collision
+                # bounds the surface query (nothing beyond it can matter).
+                mei = medium.sample_interaction(ray, sampler.next_1d(act_medium), channel, act_medium)
+                ray.maxt[act_medium & medium.is_homogeneous() & mei.is_valid()] = mei.t
 
-            # One surface query per step, for medium and surface lanes alike.
-            intersect = active & needs_intersection
-            hit = common.intersect_preliminary(scene, shapes, ray, intersect)
-            if dr.hint(hide_emitters, mode="scalar"):
-                skip = intersect & act_surface & (depth == 0)
-                ray_skip, hit_skip = common.skip_area_emitters(scene, shapes, ray, hit, skip)
-                ray = dr.select(skip, ray_skip, ray)
-                hit = dr.select(skip, hit_skip, hit)
-            si = dr.select(intersect, common.interaction(scene, shapes, ray, hit, intersect), si)
-            needs_intersection &= ~intersect
+                # One surface query per step, for medium and surface lanes alike.
+                intersect = active & needs_intersection
+                hit = common.intersect_preliminary(scene, shapes, ray, intersect)
+                if dr.hint(hide_emitters, mode="scalar"):
+                    skip = intersect & act_surface & (depth == 0)
+                    ray_skip, hit_skip = common.skip_area_emitters(scene, shapes, ray, hit, skip)
+                    ray = dr.select(skip, ray_skip, ray)
+                    hit = dr.select(skip, hit_skip, hit)
+                si = dr.select(intersect, common.interaction(scene, shapes, ray, hit, intersect), si)
+                needs_intersection &= ~intersect
 
-            # Medium: the surface first, or a real / null collision.
-            mei.t[act_medium & (si.t < mei.t)] = dr.inf
-            tr, free_flight_pdf = medium.transmittance_eval_pdf(mei, si, is_spectral)
-            tr_pdf = _channel_value(free_flight_pdf, channel)
-            throughput[is_spectral] *= dr.select(tr_pdf > 0.0, tr / tr_pdf, 0.0)
-            escaped_medium = act_medium & ~mei.is_valid()
-            act_medium &= mei.is_valid()
-            null_prob = dr.mean(mei.sigma_n / mei.combined_extinction)
-            act_null = act_medium & (sampler.next_1d(act_medium) < null_prob)
-            act_scatter = act_medium & ~act_null
-            throughput[is_spectral & act_null] *= mei.sigma_n / null_prob
-            depth[act_scatter] += 1
-            last_scatter_event[act_scatter] = _as_interaction(mei)
-            active &= depth < max_depth
-            act_scatter &= active
-            ray.o[act_null] = mei.p
-            si.t[act_null] = si.t - mei.t  # the cached surface hit, from the new origin
-            throughput[is_spectral & act_scatter] *= mei.sigma_s / dr.mean(mei.sigma_t / mei.combined_extinction)
-            throughput[not_spectral & act_scatter] *= mei.sigma_s / mei.sigma_t
-            phase = mei.medium.phase_function()
-            phase[~act_scatter] = dr.zeros(mi.PhaseFunctionPtr)
-            sample_emitters = mei.medium.use_emitter_sampling()
-            valid_ray |= act_scatter
-            specular_chain &= ~act_scatter
-            specular_chain |= act_scatter & ~sample_emitters
+                # Medium: the surface first, or a real / null collision.
+                mei.t[act_medium & (si.t < mei.t)] = dr.inf
+                tr, free_flight_pdf = medium.transmittance_eval_pdf(mei, si, is_spectral)
+                tr_pdf = _channel_value(free_flight_pdf, channel)
+                throughput[is_spectral] *= dr.select(tr_pdf > 0.0, tr / tr_pdf, 0.0)
+                escaped_medium = act_medium & ~mei.is_valid()
+                act_medium &= mei.is_valid()
+                null_prob = dr.mean(mei.sigma_n / mei.combined_extinction)
+                act_null = act_medium & (sampler.next_1d(act_medium) < null_prob)
+                act_scatter = act_medium & ~act_null
+                throughput[is_spectral & act_null] *= mei.sigma_n / null_prob
+                depth[act_scatter] += 1
+                last_scatter_event[act_scatter] = _as_interaction(mei)
+                active &= depth < max_depth
+                act_scatter &= active
+                ray.o[act_null] = mei.p
+                si.t[act_null] = si.t - mei.t  # the cached surface hit, from the new origin
+                throughput[is_spectral & act_scatter] *= mei.sigma_s / dr.mean(mei.sigma_t / mei.combined_extinction)
+                throughput[not_spectral & act_scatter] *= mei.sigma_s / mei.sigma_t
+                phase = mei.medium.phase_function()
+                phase[~act_scatter] = dr.zeros(mi.PhaseFunctionPtr)
+                sample_emitters = mei.medium.use_emitter_sampling()
+                valid_ray |= act_scatter
+                specular_chain &= ~act_scatter
+                specular_chain |= act_scatter & ~sample_emitters
 
-            # Surface: emission seen by the previous scattering event (or the camera).
-            act_surface |= escaped_medium
-            count_direct = (act_surface & (depth == 0)) | specular_chain
-            emitter = si.emitter(scene)
-            active_e = act_surface & (emitter != None) & ~((depth == 0) & hide_emitters)  # noqa: E711
-            ds = mi.DirectionSample3f(scene, si, last_scatter_event)
-            em_pdf = scene.pdf_emitter_direction(last_scatter_event, ds, active_e & ~count_direct)
-            emitted = emitter.eval(si, active_e)
-            mis = dr.select(count_direct, 1.0, common.mis_weight(last_scatter_pdf, em_pdf))
-            result[active_e] += throughput * emitted * mis
-            act_surface &= si.is_valid()
-            bsdf = si.bsdf(ray)
+                # Surface: emission seen by the previous scattering event (or the camera).
+                act_surface |= escaped_medium
+                count_direct = (act_surface & (depth == 0)) | specular_chain
+                emitter = si.emitter(scene)
+                active_e = act_surface & (emitter != None) & ~((depth == 0) & hide_emitters)  # noqa: E711
+                ds = mi.DirectionSample3f(scene, si, last_scatter_event)
+                em_pdf = scene.pdf_emitter_direction(last_scatter_event, ds, active_e & ~count_direct)
+                emitted = emitter.eval(si, active_e)
+                mis = dr.select(count_direct, 1.0, common.mis_weight(last_scatter_pdf, em_pdf))
+                result[active_e] += throughput * emitted * mis
+                act_surface &= si.is_valid()
+                bsdf = si.bsdf(ray)
 
-            # Emitter sampling (one sample, at a surface or a medium vertex), with
-            # transmittance through media and null boundaries.
-            active_e_surface = act_surface & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth) & (depth + 1 < max_depth)
-            active_e_medium = act_scatter & sample_emitters
-            active_e = active_e_surface | active_e_medium
-            ref = dr.select(act_scatter, _as_interaction(mei), _as_interaction(si))
-            emitted, ds = self._sample_emitter(scene, shapes, sampler, ref, si, active_e_surface, medium, channel,
-                                               active_e)
-            bsdf_val, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, si.to_local(ds.d), active_e_surface)
-            phase_val, phase_pdf = phase.eval_pdf(phase_ctx, mei, ds.d, active_e_medium)
-            nee_val = dr.select(active_e_surface, bsdf_val, phase_val)
-            nee_pdf = dr.select(ds.delta, 0.0, dr.select(active_e_surface, bsdf_pdf, phase_pdf))
-            result[active_e] += throughput * nee_val * emitted * common.mis_weight(ds.pdf, nee_pdf)
+                # Emitter sampling (one sample, at a surface or a medium vertex), with
+                # transmittance through media and null boundaries.
+                active_e_surface = act_surface & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth) & (depth + 1 < max_depth)
+                active_e_medium = act_scatter & sample_emitters
+                active_e = active_e_surface | active_e_medium
+                ref = dr.select(act_scatter, _as_interaction(mei), _as_interaction(si))
+                emitted, ds = self._sample_emitter(scene, shapes, sampler, ref, si, active_e_surface, medium, channel,
+                                                   active_e)
+                bsdf_val, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, si.to_local(ds.d), active_e_surface)
+                phase_val, phase_pdf = phase.eval_pdf(phase_ctx, mei, ds.d, active_e_medium)
+                nee_val = dr.select(active_e_surface, bsdf_val, phase_val)
+                nee_pdf = dr.select(ds.delta, 0.0, dr.select(active_e_surface, bsdf_pdf, phase_pdf))
+                result[active_e] += throughput * nee_val * emitted * common.mis_weight(ds.pdf, nee_pdf)
 
-            # Medium scattering: sample the phase function.
-            wo, phase_weight, phase_pdf = phase.sample(
-                phase_ctx, mei, sampler.next_1d(act_scatter), sampler.next_2d(act_scatter), act_scatter
-            )
-            act_scatter &= phase_pdf > 0.0
-            ray[act_scatter] = mei.spawn_ray(wo)
-            needs_intersection |= act_scatter
-            last_scatter_pdf[act_scatter] = phase_pdf
-            throughput[act_scatter] *= phase_weight
+                # Medium scattering: sample the phase function.
+                wo, phase_weight, phase_pdf = phase.sample(
+                    phase_ctx, mei, sampler.next_1d(act_scatter), sampler.next_2d(act_scatter), act_scatter
+                )
+                act_scatter &= phase_pdf > 0.0
+                ray[act_scatter] = mei.spawn_ray(wo)
+                needs_intersection |= act_scatter
+                last_scatter_pdf[act_scatter] = phase_pdf
+                throughput[act_scatter] *= phase_weight
 
-            # Surface scattering: sample the BSDF; null lobes (medium boundaries) count no bounce.
-            bs, bsdf_weight = bsdf.sample(
-                bsdf_ctx, si, sampler.next_1d(act_surface), sampler.next_2d(act_surface), act_surface
-            )
-            throughput[act_surface] *= bsdf_weight
-            eta[act_surface] *= bs.eta
-            ray[act_surface] = si.spawn_ray(si.to_world(bs.wo))
-            needs_intersection |= act_surface
-            non_null = act_surface & ~mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
-            depth[non_null] += 1
-            last_scatter_event[non_null] = _as_interaction(si)
-            last_scatter_pdf[non_null] = bs.pdf
-            valid_ray |= non_null
-            specular_chain |= non_null & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
-            specular_chain &= ~(act_surface & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Smooth))
-            medium[act_surface & si.is_medium_transition()] = si.target_medium(ray.d)
-            active &= act_surface | act_medium
+                # Surface scattering: sample the BSDF; null lobes (medium boundaries) count no bounce.
+                bs, bsdf_weight = bsdf.sample(
+                    bsdf_ctx, si, sampler.next_1d(act_surface), sampler.next_2d(act_surface), act_surface
+                )
+                throughput[act_surface] *= bsdf_weight
+                eta[act_surface] *= bs.eta
+                ray[act_surface] = si.spawn_ray(si.to_world(bs.wo))
+                needs_intersection |= act_surface
+                non_null = act_surface & ~mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
+                depth[non_null] += 1
+                last_scatter_event[non_null] = _as_interaction(si)
+                last_scatter_pdf[non_null] = bs.pdf
+                valid_ray |= non_null
+                specular_chain |= non_null & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+                specular_chain &= ~(act_surface & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Smooth))
+                medium[act_surface & si.is_medium_transition()] = si.target_medium(ray.d)
+                active &= act_surface | act_medium
 
         return result, valid_ray, []
 
@@ -265,49 +266,50 @@ class IsoVolpathIntegrator(common.PathIntegrator):
         si = dr.zeros(mi.SurfaceInteraction3f)
         needs_intersection = mi.Bool(True)
 
-        while dr.hint(active, label="iso_volpath_shadow"):
-            remaining = max_dist - total_dist
-            ray.maxt = remaining
-            active &= remaining > 0.0
-            act_medium = active & (medium != None)  # noqa: E711
-            act_surface = active & ~act_medium
+        with common.loops_traced_once():
+            while dr.hint(active, label="iso_volpath_shadow", exclude=[channel, dist, max_dist, scene, shapes]):
+                remaining = max_dist - total_dist
+                ray.maxt = remaining
+                active &= remaining > 0.0
+                act_medium = active & (medium != None)  # noqa: E711
+                act_surface = active & ~act_medium
 
-            mei = medium.sample_interaction(ray, sampler.next_1d(act_medium), channel, act_medium)
-            ray.maxt[act_medium & medium.is_homogeneous() & mei.is_valid()] = dr.minimum(mei.t, remaining)
-            intersect = active & needs_intersection
-            si = dr.select(intersect, common.intersect(scene, shapes, ray, intersect)[0], si)
-            needs_intersection &= ~intersect
+                mei = medium.sample_interaction(ray, sampler.next_1d(act_medium), channel, act_medium)
+                ray.maxt[act_medium & medium.is_homogeneous() & mei.is_valid()] = dr.minimum(mei.t, remaining)
+                intersect = active & needs_intersection
+                si = dr.select(intersect, common.intersect(scene, shapes, ray, intersect)[0], si)
+                needs_intersection &= ~intersect
 
-            mei.t[act_medium & (si.t < mei.t)] = dr.inf
-            is_spectral = act_medium & medium.has_spectral_extinction()
-            not_spectral = act_medium & ~is_spectral
-            t = dr.minimum(remaining, dr.minimum(mei.t, si.t)) - mei.mint
-            tr = dr.exp(-t * mei.combined_extinction)
-            free_flight_pdf = dr.select((si.t < mei.t) | (mei.t > remaining), tr, tr * mei.combined_extinction)
-            tr_pdf = _channel_value(free_flight_pdf, channel)
-            transmittance[is_spectral] *= dr.select(tr_pdf > 0.0, tr / tr_pdf, 0.0)
-            # A collision beyond the emitter: the emitter is reached.
-            total_dist[act_medium & (mei.t > remaining) & mei.is_valid()] = dist
-            mei.t[act_medium & (mei.t > remaining)] = dr.inf
-            escaped_medium = act_medium & ~mei.is_valid()
-            act_medium &= mei.is_valid()
-            is_spectral &= act_medium
-            not_spectral &= act_medium
-            total_dist[act_medium] += mei.t
-            ray.o[act_medium] = mei.p
-            si.t[act_medium] = si.t - mei.t
-            transmittance[is_spectral] *= mei.sigma_n
-            transmittance[not_spectral] *= mei.sigma_n / mei.combined_extinction
+                mei.t[act_medium & (si.t < mei.t)] = dr.inf
+                is_spectral = act_medium & medium.has_spectral_extinction()
+                not_spectral = act_medium & ~is_spectral
+                t = dr.minimum(remaining, dr.minimum(mei.t, si.t)) - mei.mint
+                tr = dr.exp(-t * mei.combined_extinction)
+                free_flight_pdf = dr.select((si.t < mei.t) | (mei.t > remaining), tr, tr * mei.combined_extinction)
+                tr_pdf = _channel_value(free_flight_pdf, channel)
+                transmittance[is_spectral] *= dr.select(tr_pdf > 0.0, tr / tr_pdf, 0.0)
+                # A collision beyond the emitter: the emitter is reached.
+                total_dist[act_medium & (mei.t > remaining) & mei.is_valid()] = dist
+                mei.t[act_medium & (mei.t > remaining)] = dr.inf
+                escaped_medium = act_medium & ~mei.is_valid()
+                act_medium &= mei.is_valid()
+                is_spectral &= act_medium
+                not_spectral &= act_medium
+                total_dist[act_medium] += mei.t
+                ray.o[act_medium] = mei.p
+                si.t[act_medium] = si.t - mei.t
+                transmittance[is_spectral] *= mei.sigma_n
+                transmittance[not_spectral] *= mei.sigma_n / mei.combined_extinction
 
-            # A surface: null BSDFs let light through, others block it.
-            act_surface |= escaped_medium
-            total_dist[act_surface] += si.t
-            act_surface &= si.is_valid() & ~act_medium
-            bsdf = si.bsdf(ray)
-            transmittance[act_surface] *= bsdf.eval_null_transmission(si, act_surface)
-            ray[act_surface] = si.spawn_ray(ray.d)
-            needs_intersection |= act_surface
-            active &= (act_medium | act_surface) & dr.any(transmittance != 0.0)
-            medium[act_surface & si.is_medium_transition()] = si.target_medium(ray.d)
+                # A surface: null BSDFs let light through, others block it.
+                act_surface |= escaped_medium
+                total_dist[act_surface] += si.t
+                act_surface &= si.is_valid() & ~act_medium
+                bsdf = si.bsdf(ray)
+                transmittance[act_surface] *= bsdf.eval_null_transmission(si, act_surface)
+                ray[act_surface] = si.spawn_ray(ray.d)
+                needs_intersection |= act_surface
+                active &= (act_medium | act_surface) & dr.any(transmittance != 0.0)
+                medium[act_surface & si.is_medium_transition()] = si.target_medium(ray.d)
 
         return transmittance

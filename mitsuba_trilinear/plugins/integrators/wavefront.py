@@ -227,7 +227,8 @@ def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, 
             first = (mi.UInt32(sy) * mi.UInt32(lw) + mi.UInt32(sx)) * per_pixel
             sums = list(totals)
             k = mi.UInt32(0)
-            while inside & (k < per_pixel):
+            # (what the loop only reads stays out of its state: drjit would trace it twice)
+            while dr.hint(inside & (k < per_pixel), exclude=[channels, first, inside, per_pixel, weights_x, weights_y]):
                 sample = first + k
                 weight = mi.Float(1.0)
                 if dr.hint(r > 0, mode="scalar"):
