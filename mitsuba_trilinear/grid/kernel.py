@@ -329,12 +329,12 @@ def intersect_grid(
     # The loops (and the branches in them) leave out of their state what they only read:
     # drjit would trace a loop body a second time to drop such variables (and the loops
     # nested in it, again).
-    while dr.hint(active, exclude=[d, grid, p0, positive, solver, speed, t_span]):
+    while dr.hint(active, label="intersect_grid", exclude=[d, grid, p0, positive, solver, speed, t_span]):
         # -- Stage 2: walk to the next occupied cell ------------------------
         # A tight inner loop that carries only (cell, t_in, axis_in): empty
         # space is crossed a cube of bricks or a cell per step.
         walking = active & ~searching
-        while dr.hint(walking, exclude=[d, grid, p0, positive, solver, speed, t_span]):
+        while dr.hint(walking, label="intersect_grid walk", exclude=[d, grid, p0, positive, solver, speed, t_span]):
             clearance, hop, occupied, word = _locate(grid, cell, walking & ~leaving)
             occupied &= ~leaving
             # The box to leave: the cell; or the cube of empty bricks around an

@@ -321,7 +321,7 @@ def intersect_tets(data: TetData, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float,
     tries = mi.UInt32(0)  # restarts with a jittered ray
 
     # (what the loop only reads stays out of its state: drjit would trace the body twice)
-    while dr.hint(active, exclude=[data, nudge, tmax, tmin]):
+    while dr.hint(active, label="intersect_tets", exclude=[data, nudge, tmax, tmin]):
         # -- Stage 1: entry query against the active region's boundary --------
         querying = active & (tet < 0)
         if dr.hint(querying, exclude=[data, nudge, tmax, tmin]):

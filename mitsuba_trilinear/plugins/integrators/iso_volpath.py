@@ -196,7 +196,8 @@ class IsoVolpathIntegrator(common.PathIntegrator):
 
                 # Emitter sampling (one sample, at a surface or a medium vertex), with
                 # transmittance through media and null boundaries.
-                active_e_surface = act_surface & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth) & (depth + 1 < max_depth)
+                active_e_surface = (act_surface & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+                                    & (depth + 1 < max_depth))
                 active_e_medium = act_scatter & sample_emitters
                 active_e = active_e_surface | active_e_medium
                 ref = dr.select(act_scatter, _as_interaction(mei), _as_interaction(si))
