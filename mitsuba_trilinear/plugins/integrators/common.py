@@ -19,6 +19,7 @@ the base of the path tracers.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import drjit as dr
@@ -169,7 +170,7 @@ def check_variant(plugin: str) -> None:
         )
 
 
-def loops_traced_once():
+def loops_traced_once() -> contextlib.AbstractContextManager:
     """Scope for an integrator's loops (``with loops_traced_once(): while ...``): with
     ``OptimizeLoops`` drjit traces a loop body a second time to drop loop state that stays
     the same (a sampler's stream increment, the path's time), and every loop nested in it
