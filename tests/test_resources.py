@@ -41,20 +41,23 @@ PREFIX = "mitsuba-trilinear: error: "
 # N more times; what the process holds after minus what it held before is its growth:
 #   rss      resident memory, MiB (glibc told to map large blocks on their own, so that
 #            a freed block leaves the process: MALLOC_MMAP_THRESHOLD_);
-#   python   Python and numpy memory allocated in the window and still held, MiB
-#            (tracemalloc);
+#   heap     what malloc has handed out and not had back, MiB (glibc's mallinfo2): numpy
+#            buffers, drjit's host arrays (its cache of freed blocks flushed), C++ objects.
+#            Not tracemalloc: on CPython 3.11 its hook races with allocations of threads
+#            that have no Python thread state -- drjit's thread that releases imported
+#            numpy arrays is one -- and crashed this child (SIGSEGV, 2 runs in some 90);
 #   jit      live drjit variables (dr.whos);
 #   objects  objects the cycle collector tracks.
 # The volume is 96^3 float32: 3.4 MiB on the host and 6.8 MiB of stored bricks, so that
 # keeping one volume per iteration -- the leak a rebuild could have -- grows rss and
-# python by over 40 MiB in 12 iterations (the control loop measures 126 MiB). A set_iso
+# heap by over 40 MiB in 12 iterations (the control loop measures 127 MiB). A set_iso
 # that kept its per-iso data (cell bits and brick words: two drjit arrays and some
-# 70 KiB of numpy arrays) would add 200 jit variables and 7 MiB of python memory in
+# 70 KiB of numpy arrays) would add 200 jit variables and 7 MiB of heap in
 # 100 iterations.
 # Measured (2 cores, llvm_ad_rgb): rss <= 1.6 MiB (17.6 MiB once without the glibc
-# setting), python <= 1.3 MiB (one array of the last rebuild: the same after 40), jit
-# <= 12 (made once: 400 iterations add no more), objects <= 3.
-BOUNDS = {"rss": 16.0, "python": 3.0, "jit": 16, "objects": 50}
+# setting), heap <= 0.8 MiB (0.5-0.7 MiB for rebuilds), jit <= 12 (made once: 400
+# iterations add no more), objects <= 15.
+BOUNDS = {"rss": 16.0, "heap": 3.0, "jit": 16, "objects": 50}
 
 MEMORY = """
     import ctypes
@@ -62,7 +65,6 @@ MEMORY = """
     import json
     import os
     import re
-    import tracemalloc
 
     import drjit as dr
     import mitsuba as mi
@@ -72,10 +74,15 @@ MEMORY = """
     from mitsuba_trilinear.grid import samples
     from tests.helpers.scenes import blob_scene
 
-    try:
-        trim = ctypes.CDLL(None).malloc_trim  # glibc: give freed heap pages back
-    except AttributeError:
-        trim = None
+    libc = ctypes.CDLL(None)
+    trim = getattr(libc, "malloc_trim", None)  # glibc: give freed heap pages back
+
+    class MallInfo2(ctypes.Structure):  # glibc's struct mallinfo2
+        _fields_ = [(name, ctypes.c_size_t) for name in
+                    ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks",
+                     "uordblks", "fordblks", "keepcost")]
+
+    libc.mallinfo2.restype = MallInfo2
 
     def held():
         gc.collect()
@@ -84,20 +91,19 @@ MEMORY = """
             trim(0)
         with open("/proc/self/statm") as f:
             rss = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+        heap = libc.mallinfo2()
         jit = len(re.findall(r"^\\s+\\d+\\s+(?:LLVM|CUDA)\\s", dr.whos(True), re.M))
-        return {"rss": rss / 2**20, "jit": jit, "objects": len(gc.get_objects())}
+        return {"rss": rss / 2**20, "heap": (heap.uordblks + heap.hblkhd) / 2**20, "jit": jit,
+                "objects": len(gc.get_objects())}
 
     def growth(body, n, warmup=4):
         for k in range(warmup):
             body(k)
         before = held()
-        tracemalloc.start()  # counts what the window allocates and keeps
         for k in range(n):
             body(k)
-        python = tracemalloc.get_traced_memory()[0] / 2**20
-        tracemalloc.stop()
         after = held()
-        return {"python": python, **{key: after[key] - before[key] for key in before}}
+        return {key: after[key] - before[key] for key in before}
 
     values = mt.data.blobs("cube", n=96).values
     rng = np.random.default_rng(0)
@@ -164,7 +170,7 @@ def test_rebuilt_volumes_leave_no_device_store_behind(memory):
 def test_the_measures_see_a_leak_of_one_volume_per_iteration(memory):
     """The control: keeping one volume per iteration breaks every bound many times over."""
     leak = memory["leak"]
-    assert leak["rss"] > 4 * BOUNDS["rss"] and leak["python"] > 4 * BOUNDS["python"], leak
+    assert leak["rss"] > 4 * BOUNDS["rss"] and leak["heap"] > 4 * BOUNDS["heap"], leak
     assert leak["jit"] > 4 * BOUNDS["jit"] and leak["objects"] > 4 * BOUNDS["objects"], leak
 
 
