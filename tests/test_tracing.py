@@ -1,4 +1,4 @@
-"""Each loop of the kernels and of the sampling integrators is traced once per call.
+"""Each loop of the kernels and of the integrators (primal passes and replays) is traced once per call.
 
 drjit traces a loop body a second time when the first trace leaves some loop state
 unchanged (to drop it), and every loop nested in it again: the Python cost of a render
@@ -33,6 +33,18 @@ SETUP = """
 
     def render(integrator):
         dr.eval(mi.render(scene, integrator=mt.load_dict(integrator), spp=2, seed=1))
+
+    def differentiate(integrator, forward=False):  # the primal pass and a replay
+        params = mi.traverse(scene)
+        key = next(k for k in params.keys() if k.endswith(".iso"))
+        dr.enable_grad(params[key])
+        params.update()
+        image = mi.render(scene, params, integrator=mt.load_dict(integrator), spp=2, seed=1)
+        if forward:
+            dr.forward(params[key])
+            dr.eval(dr.grad(image))
+        else:
+            dr.backward(dr.mean(image))
 """
 
 CASES = {
@@ -43,6 +55,8 @@ CASES = {
     "iso_direct": "render({'type': 'iso_direct'})",
     "iso_volpath": "render({'type': 'iso_volpath', 'max_depth': 3})",
     "iso_aov": "render({'type': 'iso_aov', 'aovs': 'dd:depth', 'integrator': {'type': 'iso_path', 'max_depth': 3}})",
+    "iso_prb backward": "differentiate({'type': 'iso_prb', 'max_depth': 3})",
+    "iso_prb forward": "differentiate({'type': 'iso_prb', 'max_depth': 3}, forward=True)",
 }
 
 

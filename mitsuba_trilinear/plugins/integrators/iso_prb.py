@@ -75,122 +75,125 @@ class IsoPathReplay:
         depth = mi.UInt32(depth)
         depth_init = mi.UInt32(depth)
         L = mi.Spectrum(0.0 if primal else state_in)  # radiance so far (primal) / still to replay
-        δL = mi.Spectrum(δL if δL is not None else 0.0)
+        # Adjoint radiance: read by a backward replay, accumulated by a forward one (None
+        # where unused: loop state that stays the same makes drjit trace the body twice).
+        δL_in = mi.Spectrum(δL if δL is not None else 0.0)
+        δL = mi.Spectrum(δL_in) if mode == dr.ADMode.Forward else None
         β = mi.Spectrum(1.0)  # path throughput
         η = mi.Float(1.0)
         prev_si = dr.zeros(mi.Interaction3f)
         prev_bsdf_pdf = mi.Float(1.0)
         prev_bsdf_delta = mi.Bool(True)
         shaded = si_shade is not None
-        seed_count = mi.UInt32(0)
-        ray_seed = dr.zeros(mi.Ray3f)
-        active_seed = mi.Bool(False)
+        seed_count, ray_seed, active_seed = (mi.UInt32(0), dr.zeros(mi.Ray3f), mi.Bool(False)) if project \
+            else (None, None, None)
 
         hit = common.intersect_preliminary(scene, shapes, ray, active & ~mi.Bool(shaded), coherent=True)
         if dr.hint(self.hide and not shaded, mode="scalar"):
             ray, hit = common.skip_area_emitters(scene, shapes, ray, hit, active)
         hit_prev = hit
 
-        # (what the loop only reads stays out of its state, as in Mitsuba's prb: drjit would
-        # trace the body a second time to drop it; see common.loops_traced_once)
-        while dr.hint(active, max_iterations=max_depth, label=f"{self.PLUGIN} ({mode.name})",
-                      exclude=[bsdf_ctx, scene, self, shapes]):
-            active_next = mi.Bool(active)
+        with common.loops_traced_once():
+            # (what the loop only reads stays out of its state, as in Mitsuba's prb: drjit would
+            # trace the body a second time to drop it; see common.loops_traced_once)
+            while dr.hint(active, max_iterations=max_depth, label=f"{self.PLUGIN} ({mode.name})",
+                          exclude=[bsdf_ctx, depth_init, scene, self, shapes, si_shade, δL_in]):
+                active_next = mi.Bool(active)
 
-            # Interaction, attached to the scene parameters in the replay: the vertex
-            # slides along its ray as surfaces move, and with the ray's origin (the
-            # previous vertex, recomputed attached) as that one moves.
-            with dr.resume_grad(when=not primal):
-                ray_att = mi.Ray3f(ray)
-                later = depth > depth_init
+                # Interaction, attached to the scene parameters in the replay: the vertex
+                # slides along its ray as surfaces move, and with the ray's origin (the
+                # previous vertex, recomputed attached) as that one moves.
+                with dr.resume_grad(when=not primal):
+                    ray_att = mi.Ray3f(ray)
+                    later = depth > depth_init
+                    if dr.hint(not primal, mode="scalar"):
+                        si_prev = common.interaction(scene, shapes, ray_prev, hit_prev, later, mi.RayFlags.Minimal)
+                        ray_att.o = dr.select(later, dr.replace_grad(ray.o, si_prev.p), ray.o)
+                    si = common.interaction(scene, shapes, ray_att, hit)
+                if dr.hint(shaded, mode="scalar"):
+                    si = dr.select(later, si, si_shade)
+                bsdf = si.bsdf(ray)
+
+                # Emission seen by the previous BSDF sample (or the camera).
+                if dr.hint(self.hide, mode="scalar"):
+                    active_next &= ~((depth == 0) & ~si.is_valid())
+                ds = mi.DirectionSample3f(scene, si=si, ref=prev_si)
+                em_pdf = scene.pdf_emitter_direction(prev_si, ds, ~prev_bsdf_delta)
+                mis = common.mis_weight(prev_bsdf_pdf, dr.select(prev_bsdf_delta, 0.0, em_pdf))
+                with dr.resume_grad(when=not primal):
+                    Le = β * mis * ds.emitter.eval(si, active_next)
+
+                # Emitter sampling, with our own shadow ray (Mitsuba's cannot see isosurfaces).
+                active_next &= (depth + 1 < max_depth) & si.is_valid()
+                active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+                ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False, active_em)
+                active_em &= ds.pdf != 0.0
+                active_em &= ~common.ray_test(scene, shapes, common.spawn_shadow_ray(si, ds), active_em)
+                with dr.resume_grad(when=not primal):
+                    if dr.hint(not primal, mode="scalar"):
+                        ds, em_weight = self._attached_emitter_sample(scene, si, ds, em_weight, active_em)
+                    wo = si.to_local(ds.d)
+                    bsdf_val_em, bsdf_pdf_em = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
+                    mis_em = dr.select(ds.delta, 1.0, common.mis_weight(ds.pdf, bsdf_pdf_em))
+                    Lr_dir = dr.select(active_em, β * mis_em * bsdf_val_em * em_weight, 0.0)
+
+                # Detached BSDF sampling.
+                bsdf_sample, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(), sampler.next_2d(), active_next)
+                L = (L + Le + Lr_dir) if primal else (L - Le - Lr_dir)
+                ray_next = si.spawn_ray(si.to_world(bsdf_sample.wo))
+                η *= bsdf_sample.eta
+                β *= bsdf_weight
+                prev_si = dr.detach(mi.Interaction3f(si), True)
+                prev_bsdf_pdf = bsdf_sample.pdf
+                prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
+
+                if dr.hint(project, mode="scalar"):
+                    # One segment of the path for Mitsuba's projection of silhouettes, chosen
+                    # uniformly among the vertices (reservoir of one); which ray follows
+                    # Mitsuba's ``project_seed``: the BSDF sample, the emitter sample, or either.
+                    kind = getattr(self, "project_seed", "bsdf")
+                    seed = mi.Ray3f(ray_next)
+                    if dr.hint(kind != "bsdf", mode="scalar"):
+                        to_em = si.spawn_ray_to(ds.p)
+                        to_em.maxt = dr.largest(mi.Float)
+                        usable = active_em & ((dr.dot(si.n, to_em.d) > 0) | mi.has_flag(bsdf.flags(), mi.BSDFFlags.Transmission))
+                        if dr.hint(kind == "both", mode="scalar"):
+                            usable &= sampler.next_1d(active_next) < 0.5
+                        seed = dr.select(usable, to_em, seed)
+                    candidate = active_next if kind != "emitter" else active_next & usable
+                    seed_count[candidate] += 1
+                    take = candidate & (sampler.next_1d(candidate) * mi.Float(seed_count) <= 1.0)
+                    ray_seed[take] = seed
+                    active_seed |= take
+
+                # Stopping: zero throughput, Russian roulette.
+                β_max = dr.max(β)
+                active_next &= β_max != 0.0
+                rr_prob = dr.minimum(β_max * dr.square(η), 0.95)
+                rr_active = depth >= rr_depth
+                β[rr_active] *= dr.rcp(rr_prob)
+                active_next &= ~rr_active | (sampler.next_1d() < rr_prob)
+
+                hit_next = common.intersect_preliminary(scene, shapes, ray_next, active_next)
+
+                # Replay only: this vertex's differentiable contributions, propagated. The
+                # sampled direction is fixed in world space (detached sampling): the radiance
+                # L arriving along it changes here through the BSDF value in the moving frame.
                 if dr.hint(not primal, mode="scalar"):
-                    si_prev = common.interaction(scene, shapes, ray_prev, hit_prev, later, mi.RayFlags.Minimal)
-                    ray_att.o = dr.select(later, dr.replace_grad(ray.o, si_prev.p), ray.o)
-                si = common.interaction(scene, shapes, ray_att, hit)
-            if dr.hint(shaded, mode="scalar"):
-                si = dr.select(later, si, si_shade)
-            bsdf = si.bsdf(ray)
+                    with dr.resume_grad():
+                        bsdf_val = bsdf.eval(bsdf_ctx, si, si.to_local(ray_next.d), active_next)
+                        Lo = Le + Lr_dir + L * dr.relative_grad(bsdf_val)
+                        if dr.hint(mode == dr.ADMode.Backward, mode="scalar"):
+                            dr.backward_from(δL_in * Lo)
+                        else:
+                            δL += dr.forward_to(Lo)
 
-            # Emission seen by the previous BSDF sample (or the camera).
-            if dr.hint(self.hide, mode="scalar"):
-                active_next &= ~((depth == 0) & ~si.is_valid())
-            ds = mi.DirectionSample3f(scene, si=si, ref=prev_si)
-            em_pdf = scene.pdf_emitter_direction(prev_si, ds, ~prev_bsdf_delta)
-            mis = common.mis_weight(prev_bsdf_pdf, dr.select(prev_bsdf_delta, 0.0, em_pdf))
-            with dr.resume_grad(when=not primal):
-                Le = β * mis * ds.emitter.eval(si, active_next)
+                depth[si.is_valid()] += 1
+                active = active_next
+                ray_prev, hit_prev = ray, hit
+                ray, hit = ray_next, hit_next
 
-            # Emitter sampling, with our own shadow ray (Mitsuba's cannot see isosurfaces).
-            active_next &= (depth + 1 < max_depth) & si.is_valid()
-            active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False, active_em)
-            active_em &= ds.pdf != 0.0
-            active_em &= ~common.ray_test(scene, shapes, common.spawn_shadow_ray(si, ds), active_em)
-            with dr.resume_grad(when=not primal):
-                if dr.hint(not primal, mode="scalar"):
-                    ds, em_weight = self._attached_emitter_sample(scene, si, ds, em_weight, active_em)
-                wo = si.to_local(ds.d)
-                bsdf_val_em, bsdf_pdf_em = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
-                mis_em = dr.select(ds.delta, 1.0, common.mis_weight(ds.pdf, bsdf_pdf_em))
-                Lr_dir = dr.select(active_em, β * mis_em * bsdf_val_em * em_weight, 0.0)
-
-            # Detached BSDF sampling.
-            bsdf_sample, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(), sampler.next_2d(), active_next)
-            L = (L + Le + Lr_dir) if primal else (L - Le - Lr_dir)
-            ray_next = si.spawn_ray(si.to_world(bsdf_sample.wo))
-            η *= bsdf_sample.eta
-            β *= bsdf_weight
-            prev_si = dr.detach(mi.Interaction3f(si), True)
-            prev_bsdf_pdf = bsdf_sample.pdf
-            prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
-
-            if dr.hint(project, mode="scalar"):
-                # One segment of the path for Mitsuba's projection of silhouettes, chosen
-                # uniformly among the vertices (reservoir of one); which ray follows
-                # Mitsuba's ``project_seed``: the BSDF sample, the emitter sample, or either.
-                kind = getattr(self, "project_seed", "bsdf")
-                seed = mi.Ray3f(ray_next)
-                if dr.hint(kind != "bsdf", mode="scalar"):
-                    to_em = si.spawn_ray_to(ds.p)
-                    to_em.maxt = dr.largest(mi.Float)
-                    usable = active_em & ((dr.dot(si.n, to_em.d) > 0) | mi.has_flag(bsdf.flags(), mi.BSDFFlags.Transmission))
-                    if dr.hint(kind == "both", mode="scalar"):
-                        usable &= sampler.next_1d(active_next) < 0.5
-                    seed = dr.select(usable, to_em, seed)
-                candidate = active_next if kind != "emitter" else active_next & usable
-                seed_count[candidate] += 1
-                take = candidate & (sampler.next_1d(candidate) * mi.Float(seed_count) <= 1.0)
-                ray_seed[take] = seed
-                active_seed |= take
-
-            # Stopping: zero throughput, Russian roulette.
-            β_max = dr.max(β)
-            active_next &= β_max != 0.0
-            rr_prob = dr.minimum(β_max * dr.square(η), 0.95)
-            rr_active = depth >= rr_depth
-            β[rr_active] *= dr.rcp(rr_prob)
-            active_next &= ~rr_active | (sampler.next_1d() < rr_prob)
-
-            hit_next = common.intersect_preliminary(scene, shapes, ray_next, active_next)
-
-            # Replay only: this vertex's differentiable contributions, propagated. The
-            # sampled direction is fixed in world space (detached sampling): the radiance
-            # L arriving along it changes here through the BSDF value in the moving frame.
-            if dr.hint(not primal, mode="scalar"):
-                with dr.resume_grad():
-                    bsdf_val = bsdf.eval(bsdf_ctx, si, si.to_local(ray_next.d), active_next)
-                    Lo = Le + Lr_dir + L * dr.relative_grad(bsdf_val)
-                    if dr.hint(mode == dr.ADMode.Backward, mode="scalar"):
-                        dr.backward_from(δL * Lo)
-                    else:
-                        δL += dr.forward_to(Lo)
-
-            depth[si.is_valid()] += 1
-            active = active_next
-            ray_prev, hit_prev = ray, hit
-            ray, hit = ray_next, hit_next
-
-        return (L if primal else δL), depth != 0, [], ([dr.detach(ray_seed), active_seed] if project else L)
+        return (L if primal else δL_in if δL is None else δL), depth != 0, [], ([dr.detach(ray_seed), active_seed] if project else L)
 
     @staticmethod
     def _attached_emitter_sample(scene, si, ds, em_weight, active):
