@@ -18,7 +18,9 @@ def test_gradient_bench_measures_both_modes(tmp_path, capsys):
     assert record["n"] == 16 and record["integrator"] == "iso_prb"
     for mode in ("primal", "gradient"):
         assert record[mode]["median_s"] > 0 and record[mode]["rss_after_load"] > 0
-        assert record[mode]["step_memory"] == record[mode]["rss_after"] - record[mode]["rss_after_load"]
+        # the calls' peak over the loaded scene: never below what they hold at the end
+        assert record[mode]["step_memory"] == record[mode]["peak_rss_calls"] - record[mode]["rss_after_load"]
+        assert record[mode]["peak_rss_calls"] >= record[mode]["rss_after"]
     # the adjoint replay is more work than the primal render alone
     assert record["time_ratio"] == pytest.approx(record["gradient"]["median_s"] / record["primal"]["median_s"])
     assert record["time_ratio"] > 1.0

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from ..checks import as_int
-from .common import BenchError, json_bytes, machine_info, write_results
+from .common import BenchError, json_bytes, machine_info, machine_label, write_results
 
 SIZES = (64, 256)
 #: (image side, spp, timed rounds), full and quick.
@@ -26,7 +26,7 @@ SETTINGS = ((128, 16, 3), (48, 4, 2))
 INTEGRATORS = ("iso_prb", "iso_prb_projective")
 
 _SCRIPT = textwrap.dedent("""
-    import json, resource, statistics, sys, time
+    import ctypes, gc, json, resource, statistics, sys, time
     import drjit as dr, mitsuba as mi
     import mitsuba_trilinear as mt
     from mitsuba_trilinear import data
@@ -40,10 +40,24 @@ _SCRIPT = textwrap.dedent("""
     if mode == "gradient":
         dr.enable_grad(params["blobs.data"])
         params.update()
-    def rss():  # resident now (drjit keeps freed JIT memory for reuse, so this holds the step's high-water mark)
+    def rss():  # resident now
         with open("/proc/self/statm") as f:
             return int(f.read().split()[1]) * resource.getpagesize()
+    def peak():  # the resident high-water mark (VmHWM) since the last reset
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:"))
+    # The loaded scene's own footprint: the load's garbage freed and given back to the system.
+    gc.collect()
+    dr.flush_malloc_cache()
+    trim = getattr(ctypes.CDLL(None), "malloc_trim", None)  # glibc
+    if trim is not None:
+        trim(0)
     base = rss()
+    # The calls' own peak: the scene load's peak reset (Linux: "5" sets VmHWM to the resident
+    # set). Resident memory after the calls can fall below ``base`` where glibc gives the
+    # load's temporaries back meanwhile.
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
     times = []
     for k in range(rounds + 1):  # the first call traces and compiles
         start = time.perf_counter()
@@ -58,9 +72,9 @@ _SCRIPT = textwrap.dedent("""
             dr.eval(image)
         dr.sync_thread()
         times.append(time.perf_counter() - start)
-    after = rss()
+    top = peak()
     print(json.dumps({"first_s": times[0], "median_s": statistics.median(times[1:]), "rss_after_load": base,
-                      "rss_after": after, "step_memory": after - base,
+                      "rss_after": rss(), "peak_rss_calls": top, "step_memory": top - base,
                       "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
 """)
 
@@ -106,7 +120,7 @@ def run_gradient(out=None, quick: bool = False, sizes=None, rounds: int | None =
 
 def gradient_markdown(results: dict) -> str:
     m = results["machine"]
-    lines = [f"# Gradient step vs primal render ({m['cpu']}, {m['usable_cores']} cores, {m['variant']})", "",
+    lines = [f"# Gradient step vs primal render ({machine_label(m)}, {m['usable_cores']} cores, {m['variant']})", "",
              "| grid | image | spp | integrator | primal s | gradient s | time ratio | primal MiB | gradient MiB |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in results["records"]:
@@ -114,8 +128,8 @@ def gradient_markdown(results: dict) -> str:
                      f"{r['gradient']['median_s']:.3f} | {r['time_ratio']:.2f} | {r['primal']['step_memory'] / 2**20:.0f} | "
                      f"{r['gradient']['step_memory'] / 2**20:.0f} |")
     lines += ["", f"Median of {results['settings']['rounds']} rounds after a first (compiling) call; each "
-              "measurement in a fresh process. Memory: resident memory after the calls minus that of the loaded "
-              "scene (drjit keeps freed JIT memory for reuse, so this is the calls' high-water mark)."]
+              "measurement in a fresh process. Memory: the calls' peak resident memory (the high-water mark, "
+              "reset once the scene is loaded) minus the loaded scene's."]
     return "\n".join(lines) + "\n"
 
 
