@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
-from mitsuba_trilinear.grid import accel
+from mitsuba_trilinear.grid import accel, layout
 
 
 def _random_volume(rng, shape=(7, 9, 11), nan_fraction=0.02):
@@ -263,3 +263,48 @@ def test_too_many_bricks_is_refused_before_the_samples_are_read(monkeypatch):
                                          "use larger macrocells or a narrower iso_range"):
         mt.Isosurface(mt.data.blobs("cube", 17), 0.25, macrocell=1)
     assert read == []
+
+
+@pytest.mark.parametrize("size", [1, 3, 4, 5])
+def test_gradient_records_are_the_whole_grids_central_differences(rng, size):
+    """Smooth normals read gradients per stored brick: each record sample holds the
+    whole grid's central-difference gradient at that sample (one-sided on the grid's
+    boundary, NaN next to NaN data), made a layer of bricks at a time."""
+    z, y, x = np.meshgrid(*(np.arange(n, dtype=np.float32) for n in (16, 19, 23)), indexing="ij")
+    v = np.sqrt((x - 3) ** 2 + (y - 4) ** 2 + (z - 5) ** 2) + 0.5 * rng.random(x.shape, dtype=np.float32)
+    v[rng.random(v.shape) < 0.01] = np.nan
+    surf = mt.Isosurface(mt.Volume(v), 7.0, macrocell=size, iso_range="iso", normals="smooth")
+    pool = surf._pool
+    assert 0 < pool.count < pool.slot_of.size  # some bricks stored, not all
+    dense = accel.vertex_gradients(v)
+    side, stride = layout.record_side(size), layout.record_stride(size)
+    records = np.array(surf.grid.gradients).reshape(pool.count, stride, 3)
+    assert records.shape[0] * stride * 3 == len(np.array(surf.grid.gradients))  # stored bricks only
+    nbx, nby, nbz = surf.grid.brick_res
+    nz, ny, nx = v.shape
+    for flat in np.flatnonzero(pool.slot_of >= 0):
+        bz, by, bx = flat // (nbx * nby), (flat // nbx) % nby, flat % nbx
+        record = records[pool.slot_of[flat], :side**3].reshape(side, side, side, 3)
+        z, y, x = bz * size, by * size, bx * size
+        inside = dense[z:z + side, y:y + side, x:x + side]  # the samples of the grid
+        np.testing.assert_array_equal(record[:inside.shape[0], :inside.shape[1], :inside.shape[2]], inside)
+
+
+def test_smooth_normals_follow_a_new_set_of_stored_bricks(rng):
+    """A value whose bricks were not stored makes a new pool: the gradient records follow
+    it, and the normals equal those of an isosurface built at that value."""
+    z, y, x = np.meshgrid(*(np.arange(n, dtype=np.float64) for n in (30, 26, 34)), indexing="ij")
+    v = np.sqrt((x - 16) ** 2 + (y - 12) ** 2 + (z - 14) ** 2) + 0.3 * rng.random((30, 26, 34))
+    surf = mt.Isosurface(v, 5.0, iso_range="iso", normals="smooth")
+    before = surf.stored_bricks
+    o = rng.normal(size=(3000, 3)) * 30 + (16, 12, 14)
+    d = (16, 12, 14) - o + rng.normal(size=(3000, 3))
+    surf.intersect(o, d)
+    surf.set_iso(11.0)  # other bricks
+    assert surf.stored_bricks != before
+    assert len(np.array(surf.grid.gradients)) == surf.stored_bricks * layout.record_stride(surf.grid.brick) * 3
+    got = surf.intersect(o, d)
+    want = mt.Isosurface(v, 11.0, iso_range="iso", normals="smooth").intersect(o, d)
+    assert np.isfinite(got.t).sum() > 1000
+    np.testing.assert_array_equal(got.t, want.t)
+    np.testing.assert_array_equal(got.normal, want.normal)

@@ -110,11 +110,9 @@ class Isosurface:
             if iso_range is None:
                 iso_range = _samples.ALL if self.volume.values.size <= _samples.ALL_BRICKS_SAMPLES else "iso"
             self._iso_range = iso_range
-            gradients = shared.gradients() if normals == "smooth" else None
             self.grid = kernel.GridData(res=self.volume.resolution, values=mi.Float(0.0),
                                         iso=dr.opaque(mi.Float, self._kernel_iso(self._iso), 1), brick=brick,
-                                        bricks=mi.UInt32(0), bits=mi.UInt32(0), gradients=gradients,
-                                        dtype=str(shared.dtype))
+                                        bricks=mi.UInt32(0), bits=mi.UInt32(0), dtype=str(shared.dtype))
             self._brick_min, self._brick_max = shared.kernel_ranges(brick)
             self._pool = None
             self._table = None  # (pool, occupied bricks, crop region) of the brick words in use
@@ -193,6 +191,8 @@ class Isosurface:
                                                   crop_lo, crop_shape)
         self.grid.iso = iso
         self.grid.values = pool.samples
+        if self.normals == "smooth":
+            self.grid.gradients = self._shared.gradient_records(pool, self.grid.brick)
         self.grid.bricks = bricks
         if self.solver.uses_field:
             self.grid.slots = mi.UInt32(pool.slot_of.astype(np.uint32))  # -1 -> kernel.NOT_STORED
@@ -250,7 +250,7 @@ class Isosurface:
     def memory_bytes(self) -> int:
         """Bytes held beyond the stored samples (:attr:`sample_bytes`): brick ranges, brick
         words, cell bits of the stored bricks, the bricks' record slots (for solvers
-        that need them), and per-sample gradients if smooth normals."""
+        that need them), and the stored bricks' sample gradients if smooth normals."""
         extra = self._brick_min.nbytes + self._brick_max.nbytes
         extra += 4 * dr.width(self.grid.bricks) + 4 * dr.width(self.grid.bits)
         if self.grid.slots is not None:

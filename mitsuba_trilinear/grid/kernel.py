@@ -93,7 +93,7 @@ class GridData:
     cell of the stored bricks, set for the occupied ones (see
     :mod:`mitsuba_trilinear.grid.accel`).
     ``iso`` is a one-element opaque array, so a new iso value reuses compiled
-    kernels. ``gradients`` (x, y, z interleaved per sample) backs smooth normals.
+    kernels. ``gradients`` (x, y, z interleaved per sample of each record) backs smooth normals.
     """
 
     res: tuple[int, int, int]  # (nx, ny, nz)
@@ -486,27 +486,21 @@ def interpolant(values: mi.Float, res, cell: mi.Vector3i, local: mi.Vector3f, ac
 
 
 def smooth_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
-    """Trilinear interpolation of per-sample central-difference gradients (grid units).
+    """Trilinear interpolation of per-sample central-difference gradients (grid units),
+    read from the gradient records of the hit brick (``grid.gradients``, see
+    :meth:`~mitsuba_trilinear.grid.samples.SharedSamples.gradient_records`).
 
     Falls back to the analytic gradient where the sample gradients are not
     finite (next to NaN data).
     """
-    nx, ny, _ = grid.res
     cell = cell_coordinates(grid.res, hit.cell)
-    base = mi.UInt32((cell.z * ny + cell.y) * nx + cell.x)
+    word = _word(grid, cell, active)
+    stored = mi.Bool(active) & (word >= OCCUPIED)  # a hit's brick brackets the iso value
+    local = cell - _brick_of(grid.brick, cell) * grid.brick
     u, v, w = hit.local.x, hit.local.y, hit.local.z
-    g = []
-    for corner in range(8):
-        dx, dy, dz = corner & 1, (corner >> 1) & 1, corner >> 2
-        index = (base + (dz * ny + dy) * nx + dx) * 3
-        g.append(
-            mi.Vector3f(
-                dr.gather(mi.Float, grid.gradients, index, active),
-                dr.gather(mi.Float, grid.gradients, index + 1, active),
-                dr.gather(mi.Float, grid.gradients, index + 2, active),
-            )
-        )
+    g = [mi.Vector3f(*(dr.gather(mi.Float, grid.gradients, index * 3 + axis, stored) for axis in range(3)))
+         for index in layout.corner_indices(grid.brick, (word >> 8) & 0x7FFFFF, local)]
     ex = [lerp(g[2 * e], g[2 * e + 1], u) for e in range(4)]
     grad = lerp(lerp(ex[0], ex[1], v), lerp(ex[2], ex[3], v), w)
-    fallback = ~dr.all(dr.isfinite(grad)) | (dr.squared_norm(grad) == 0)
+    fallback = ~stored | ~dr.all(dr.isfinite(grad)) | (dr.squared_norm(grad) == 0)
     return dr.select(fallback, analytic_gradient(grid, hit, active), grad)

@@ -71,7 +71,7 @@ class SharedSamples:
         # resolved even for values like 1e6 +- 1e-2, and a new iso value does not touch
         # them. Integer and float16 samples are exact in float32 as they are.
         self._centred = self.dtype == np.float32
-        # brick ranges by brick size, and the gradients: made on first use, kept
+        # brick ranges by brick size: made on first use, kept
         self._derived: SharedCache[object, object] = SharedCache(weak=False)
         lo, hi = self.ranges(accel.DEFAULT_BRICK)
         if np.issubdtype(lo.dtype, np.floating) and np.isnan(lo).all():  # NaN: a brick without finite samples
@@ -80,6 +80,7 @@ class SharedSamples:
         self.centre = float(0.5 * (self.finite_range[0] + self.finite_range[1])) if self._centred else 0.0
         self._lock = threading.Lock()
         self._pools: dict[int, Pool] = {}
+        self._gradients: dict[int, tuple] = {}  # brick size -> (slot_of of its pool, gradient records)
         self._users: dict[int, weakref.WeakSet] = {}
 
     # -- units -------------------------------------------------------------
@@ -175,11 +176,45 @@ class SharedSamples:
         for_each_slab(values, side, size, layer_records, only=layers)
         return records, slot_of
 
-    def gradients(self):
+    def gradient_records(self, pool: Pool, size: int):
+        """Per stored brick of ``pool`` (bricks of ``size``), the central-difference gradients
+        of its record's samples (:func:`accel.vertex_gradients` of the whole grid, x, y, z
+        interleaved per sample, in the records' order): the device array behind smooth
+        normals. Made on first use for each set of stored bricks; the last one per size is kept."""
         import mitsuba as mi
 
-        return self._derived.get_or_make(
-            "gradients", lambda: mi.Float(accel.vertex_gradients(self._volume().values).ravel()))
+        with self._lock:
+            kept = self._gradients.get(size)
+            if kept is not None and kept[0] is pool.slot_of:
+                return kept[1]
+        records = mi.Float(self._gradient_records(size, pool.slot_of, pool.count).ravel())
+        with self._lock:
+            self._gradients[size] = (pool.slot_of, records)
+        return records
+
+    def _gradient_records(self, size: int, slot_of: np.ndarray, count: int) -> np.ndarray:
+        """(records, stride, 3) float32: :meth:`gradient_records` on the host, a layer of
+        bricks at a time (its rows, one more on either side for the differences across it)."""
+        values = self._volume().values
+        nz, ny, nx = values.shape
+        nbz, nby, nbx = accel.brick_shape((nx, ny, nz), size)[::-1]
+        stored = slot_of.reshape(nbz, nby, nbx) >= 0
+        side, stride = layout.record_side(size), layout.record_stride(size)
+        out = np.zeros((max(count, 1), stride, 3), np.float32)
+        for bz in np.flatnonzero(stored.reshape(nbz, -1).any(axis=1)):
+            z0 = int(bz) * size
+            lo, hi = max(z0 - 1, 0), min(z0 + side + 1, nz)
+            # rows z0 .. z0 + side - 1 of the whole grid's gradients: inside the slab each
+            # has both neighbours, or it is a row on the grid's boundary (one-sided there too)
+            g = accel.vertex_gradients(values[lo:hi])[z0 - lo:min(z0 + side, nz) - lo]
+            padded = np.zeros((side, nby * size + 1, nbx * size + 1, 3), np.float32)  # zeros beyond the grid
+            padded[:g.shape[0], :ny, :nx] = g
+            sz, sy, sx, sc = padded.strides
+            view = np.lib.stride_tricks.as_strided(padded, (nby, nbx, side, side, side, 3),
+                                                   (size * sy, size * sx, sz, sy, sx, sc), writeable=False)
+            by, bx = np.nonzero(stored[bz])
+            out[slot_of[(bz * nby + by) * nbx + bx], :side**3] = view[by, bx].reshape(by.size, side**3, 3)
+        return out
 
 
 # One entry per Volume object (Volumes compare by identity) while an Isosurface
