@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
-from mitsuba_trilinear.grid import accel, layout
+from mitsuba_trilinear.grid import accel, distances, layout
 
 
 def _random_volume(rng, shape=(7, 9, 11), nan_fraction=0.02):
@@ -63,13 +63,13 @@ def _crop(surf):
 
 
 def _word_of_brick(surf, bz, by, bx):
-    """The kernel's word for bricks [z, y, x] of the whole grid (1 = empty outside the crop)."""
+    """The kernel's word for bricks [z, y, x] of the whole grid (clearance 1 outside the crop)."""
     (z0, y0, x0), (cz, cy, cx) = _crop(surf)
     words = np.array(surf.grid.bricks)
     lz, ly, lx = np.asarray(bz) - z0, np.asarray(by) - y0, np.asarray(bx) - x0
     inside = (lz >= 0) & (lz < cz) & (ly >= 0) & (ly < cy) & (lx >= 0) & (lx < cx)
     index = np.where(inside, (lz * cy + ly) * cx + lx, 0)
-    return np.where(inside, words[index], 1)
+    return np.where(inside, words[index], 1 << distances.CLEARANCE_SHIFT)
 
 
 def _sub_brick_masks(surf, cell_bits):
@@ -103,14 +103,56 @@ def test_brick_ranges_match_brute_force(rng, size):
 def test_brick_clearance_is_chebyshev_distance(rng):
     occupied = rng.random((9, 10, 11)) < 0.01
     occupied[4, 5, 6] = True
-    dist = accel.brick_clearance(occupied)
+    dist = distances.brick_clearance(occupied)
     occ = np.argwhere(occupied)
     for idx in itertools.product(*(range(n) for n in occupied.shape)):
         expected = np.min(np.max(np.abs(occ - np.array(idx)), axis=1))
         assert dist[idx] == expected, idx
-    assert np.all(accel.brick_clearance(np.zeros((3, 4, 5), bool)) == accel.MAX_CLEARANCE)
-    capped = accel.brick_clearance(occupied, cap=2)
+    assert np.all(distances.brick_clearance(np.zeros((3, 4, 5), bool)) == distances.MAX_CLEARANCE)
+    capped = distances.brick_clearance(occupied, cap=2)
     assert set(np.unique(capped)) <= {0, 1, 2} and np.all(capped[dist >= 2] == 2)
+
+
+def _brute_distance_ahead(occupied):
+    """Per brick and octant, the largest empty cube (side <= MAX_AHEAD) with the brick at
+    its corner towards the octant; bricks outside the array are empty."""
+    nz, ny, nx = occupied.shape
+    out = np.zeros(occupied.shape + (8,), np.uint8)
+    for z, y, x in itertools.product(range(nz), range(ny), range(nx)):
+        for o in range(8):
+            side = 0
+            for k in range(1, distances.MAX_AHEAD + 1):
+                lo = [c - (k - 1) if (o >> a) & 1 else c for a, c in enumerate((x, y, z))]
+                cube = occupied[max(lo[2], 0):lo[2] + k, max(lo[1], 0):lo[1] + k, max(lo[0], 0):lo[0] + k]
+                if cube.any():
+                    break
+                side = k
+            out[z, y, x, o] = side
+    return out
+
+
+@pytest.mark.parametrize("shape, density", [((6, 7, 9), 0.03), ((3, 4, 70), 0.01), ((2, 3, 130), 0.004),
+                                            ((1, 1, 1), 1.0), ((4, 5, 3), 0.0)])
+def test_distance_ahead_is_the_largest_empty_cube(rng, shape, density):  # rows of more than 64 bricks
+    occupied = rng.random(shape) < density
+    np.testing.assert_array_equal(distances.distance_ahead(occupied), _brute_distance_ahead(occupied))
+
+
+def test_brick_words_hold_clearance_and_distance_ahead(rng):
+    occupied = rng.random((7, 9, 75)) < 0.01
+    occupied[0, 0, 0] = occupied[-1, -1, -1] = True  # the crop region is the whole array
+    slot_of = np.full(occupied.size, -1, np.int64)
+    slot_of[np.flatnonzero(occupied)] = np.arange(int(occupied.sum()))
+    words, flat, lo, shape = accel.brick_table(occupied, 4, slot_of)
+    assert lo == (0, 0, 0) and shape == occupied.shape
+    words = np.array(words).reshape(shape)
+    np.testing.assert_array_equal(words[occupied], accel.OCCUPIED | (np.arange(occupied.sum()) << 8))
+    empty = ~occupied
+    np.testing.assert_array_equal(words[empty] >> distances.CLEARANCE_SHIFT, distances.brick_clearance(occupied)[empty])
+    ahead = distances.distance_ahead(occupied)
+    for o in range(8):  # octant o's distance is in bits 3 o .. 3 o + 2
+        decoded = (words >> (3 * o)) & 7
+        np.testing.assert_array_equal(decoded[empty], ahead[..., o][empty])
 
 
 #: The two ways of computing cell bits (accel.occupied_cell_bits): a lane per run of cells,
@@ -137,7 +179,8 @@ def test_cell_bits_are_the_corner_test(rng, size, lanes, monkeypatch):  # 9 and 
         words = _word_of_brick(surf, bz, by, bx)
         occupied = words >= accel.OCCUPIED
         assert occupied.sum() == surf.occupied_bricks
-        assert np.all((words[~occupied] >= 1) & (words[~occupied] <= accel.MAX_CLEARANCE))
+        clearance = words[~occupied] >> distances.CLEARANCE_SHIFT
+        assert np.all((clearance >= 1) & (clearance <= distances.MAX_CLEARANCE))
         # the crop region is the bounding box of the occupied bricks, and only it has words
         (z0, y0, x0), (cz, cy, cx) = _crop(surf)
         where = np.argwhere(occupied)

@@ -9,8 +9,9 @@ samples it covers. So the structure has two parts:
   (8 bytes per brick, 1 bit per cell at the default brick of 4^3 cells), which
   also decides which bricks' samples are stored (:mod:`.layout`);
 * per iso value, :func:`brick_table` and :func:`occupied_cell_bits`: one
-  32-bit word per brick (empty bricks hold their clearance, occupied ones an
-  index into the cell bits and which of their 8 half-size sub-bricks hold an
+  32-bit word per brick (empty bricks hold their clearance and, per octant of
+  ray directions, how far ahead the bricks stay empty; occupied ones an index
+  into the cell bits and which of their 8 half-size sub-bricks hold an
   occupied cell) and one bit per cell of the occupied bricks only.
 
 A new iso value only recomputes the second part; nothing is kept for cells in
@@ -29,11 +30,10 @@ import mitsuba as mi
 import numpy as np
 
 from . import layout
+from .distances import CLEARANCE_SHIFT, empty_words
 
 #: Default brick (macrocell) side in cells.
 DEFAULT_BRICK = 4
-#: Largest clearance stored per empty brick (in bricks; it fits the word's low byte).
-MAX_CLEARANCE = 255
 #: An occupied brick's word: this flag, its slot in bits 8..30, its sub-brick mask in bits 0..7.
 OCCUPIED = 1 << 31
 #: The sub-brick mask bits of an occupied brick's word (see :func:`brick_table`).
@@ -117,61 +117,15 @@ def brick_occupancy(brick_min: np.ndarray, brick_max: np.ndarray, iso: float) ->
     return (brick_min <= iso32) & (iso32 <= brick_max)
 
 
-def brick_clearance(occupied: np.ndarray, cap: int = MAX_CLEARANCE) -> np.ndarray:
-    """Chebyshev distance (in bricks) from every brick to the nearest occupied one, capped.
-
-    0 for occupied bricks. An empty brick at distance ``k`` is the centre of a
-    cube of ``(2k - 1)^3`` empty bricks, which a ray crosses in one step.
-    Computed by repeated 3x3x3 dilation, stopping once everything is reached, on
-    bits: rows along x are packed 64 bricks to a word (a dilation is a few shifts
-    and ORs per word, not per brick), and the distance ``sum over k of [not yet
-    reached after k dilations]`` is counted in bit planes, unpacked once at the end.
-    """
-    occupied = np.asarray(occupied, dtype=bool)
-    dist = np.full(occupied.shape, cap, dtype=np.uint8)
-    if occupied.size == 0 or not occupied.any() or cap == 0:
-        dist[occupied] = 0
-        return dist
-    nz, ny, nx = occupied.shape
-    words = -(-nx // 64)
-    packed = np.zeros((nz, ny, words * 8), np.uint8)
-    packed[:, :, :-(-nx // 8)] = np.packbits(occupied, axis=2, bitorder="little")
-    # bit i of word w: brick 64 w + i (little-endian); words first, so that every
-    # operation below runs over whole (z, y) planes, not over rows of a few words
-    reach = np.ascontiguousarray(np.moveaxis(packed.view(np.uint64), 2, 0))
-    row = np.zeros(words * 64, bool)
-    row[:nx] = True
-    inside = np.packbits(row, bitorder="little").view(np.uint64)[:, None, None]  # the bits that are bricks
-    one, top = np.uint64(1), np.uint64(63)
-    planes: list = []  # bit planes of the distance, least significant first
-    for k in range(cap):
-        missing = ~reach & inside
-        if not missing.any():
-            break
-        carry = missing  # add one where not reached yet (ripple carry through the planes)
-        for plane in planes:
-            carry, plane[...] = plane & carry, plane ^ carry
-        if carry.any():
-            planes.append(carry)
-        if k + 1 == cap:
-            break
-        grown = reach | (reach << one) | (reach >> one)  # along x, then across words
-        grown[1:] |= reach[:-1] >> top
-        grown[:-1] |= reach[1:] << top
-        for axis in (1, 2):  # z, y
-            lead, tail = [slice(None)] * 3, [slice(None)] * 3
-            lead[axis], tail[axis] = slice(1, None), slice(None, -1)
-            src = grown.copy()
-            grown[tuple(lead)] |= src[tuple(tail)]
-            grown[tuple(tail)] |= src[tuple(lead)]
-        reach = grown & inside
-    # at most ``cap`` additions: the count is the capped distance (shifts and minima of uint8
-    # arrays are slow in numpy, products and ORs are not)
-    count = np.zeros((nz, ny, words * 64), np.uint8)
-    for j, plane in enumerate(planes):
-        rows = np.ascontiguousarray(np.moveaxis(plane, 0, 2)).view(np.uint8)
-        count |= np.unpackbits(rows, axis=2, bitorder="little") * np.uint8(1 << j)
-    return np.ascontiguousarray(count[:, :, :nx])
+def _aligned_uint32(a: np.ndarray) -> mi.UInt32:
+    """``a`` as a device array that kernels may load: drjit imports numpy arrays in place,
+    and compiles a kernel that loads one for its address's alignment, which numpy's
+    allocations leave to chance (a new kernel each time it changes); a copy on 64 bytes keeps it."""
+    buffer = np.empty(a.size * 4 + 64, np.uint8)
+    start = -buffer.ctypes.data % 64
+    out = buffer[start:start + a.size * 4].view(np.uint32)
+    out[...] = np.asarray(a).ravel()
+    return mi.UInt32(out)
 
 
 def crop(occupied: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
@@ -203,9 +157,11 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray,
     words_per_brick`` of :func:`occupied_cell_bits`, which fills ``mask``: bit
     ``sx | sy << 1 | sz << 2`` for the sub-brick of side ``size / 2`` at ``(sx,
     sy, sz)`` that holds an occupied cell; for odd sizes there are no
-    sub-bricks and the mask is all ones). An empty brick's word is its
-    clearance (1..255, see :func:`brick_clearance`). ``flat``: the occupied
-    bricks' flat indices, if already known.
+    sub-bricks and the mask is all ones). An empty brick's word holds its
+    clearance (1..127, see :func:`~.distances.brick_clearance`) from bit
+    :data:`~.distances.CLEARANCE_SHIFT` and its :func:`~.distances.distance_ahead` per octant ``o`` in
+    bits ``3 o`` to ``3 o + 2``. The words are a device array.
+    ``flat``: the occupied bricks' flat indices, if already known.
     """
     if flat is None:
         flat = np.flatnonzero(occupied.ravel())
@@ -215,11 +171,12 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray,
     lo, shape = crop(occupied)
     (z0, y0, x0), (cz, cy, cx) = lo, shape
     region = occupied[z0:z0 + cz, y0:y0 + cy, x0:x0 + cx]
-    words = brick_clearance(region).astype(np.uint32).ravel()
-    words[np.flatnonzero(region.ravel())] = (OCCUPIED | (slots.astype(np.uint32) << 8)
-                                            | (0 if size % 2 == 0 else SUB_MASKS))
-    if words.size == 0:
-        words = np.ones(1, np.uint32)  # nothing occupied: one empty word (drjit cannot gather from nothing)
+    if region.size == 0:  # nothing occupied: one empty word (drjit cannot gather from nothing)
+        return mi.UInt32(1 << CLEARANCE_SHIFT), flat.astype(np.uint32, copy=False), lo, shape
+    words = empty_words(region)
+    values = OCCUPIED | (slots.astype(np.uint32) << 8) | (0 if size % 2 == 0 else SUB_MASKS)
+    dr.scatter(words, _aligned_uint32(values), _aligned_uint32(np.flatnonzero(region.ravel())))
+    dr.eval(words)  # the scatters run now, before others (the sub-brick masks) are queued on the words
     return words, flat.astype(np.uint32, copy=False), lo, shape
 
 

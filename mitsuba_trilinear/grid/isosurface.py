@@ -182,8 +182,7 @@ class Isosurface:
                 bricks = dr.select(bricks >= accel.OCCUPIED, bricks & ~mi.UInt32(accel.SUB_MASKS), bricks)
                 dr.eval(bricks)  # an array of its own now, whether or not cell bits follow
         else:
-            words, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick, pool.slot_of, flat)
-            bricks = mi.UInt32(words)
+            bricks, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick, pool.slot_of, flat)
         self._table = (pool, flat, (crop_lo, crop_shape))
         self.occupied_bricks = int(flat.size)
         self.grid.bits = accel.occupied_cell_bits(pool.samples, pool.dtype, self.grid.res, self.grid.brick, flat,

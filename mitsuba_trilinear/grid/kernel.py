@@ -15,8 +15,10 @@ tight inner walk):
    the iso value) and ``[tmin, tmax]``; re-base it at the entry point so that
    cell-local coordinates stay small and exact.
 2. Walk the cells with a 3-D DDA whose loop carries only the cell, its entry
-   t and entry axis. An empty brick (macrocell) is left through the faces of
-   the cube of empty bricks its clearance guarantees, in one step; inside
+   t and entry axis. An empty brick (macrocell) is left in one step through
+   the far faces of a cube of empty bricks that starts at it and extends
+   towards the ray's octant (its word keeps, per octant, how far ahead the
+   bricks stay empty, and its distance to the nearest occupied brick); inside
    occupied bricks, an empty half-size sub-brick is left in one step and a
    cell whose bit is off is stepped over, and a solver
    with a cheap per-ray test (``prefilter``) drops cells that cannot hold a
@@ -47,6 +49,7 @@ import mitsuba as mi
 
 from . import layout
 from .accel import OCCUPIED, brick_shape, words_per_brick
+from .distances import AHEAD_BITS, CLEARANCE_SHIFT, MAX_AHEAD
 from .solvers import (
     IntervalSolver,
     Segment,
@@ -100,7 +103,8 @@ class GridData:
     values: object  # the stored brick records (:mod:`.layout`)
     iso: mi.Float
     brick: int  # brick side in cells
-    bricks: mi.UInt32  # per brick of the crop region: clearance (empty) or OCCUPIED | slot << 8 | mask
+    # per brick of the crop region: clearance and distances ahead (empty) or OCCUPIED | slot << 8 | mask
+    bricks: mi.UInt32
     bits: mi.UInt32  # cell bits of the occupied bricks, by slot
     gradients: mi.Float | None = None
     # The crop region, in bricks (x, y, z): the bounding box of the occupied
@@ -132,12 +136,18 @@ def _brick_of(size: int, cell: mi.Vector3i) -> mi.Vector3i:
 
 
 def _word(grid: GridData, cell: mi.Vector3i, active) -> mi.UInt32:
-    """The word of ``cell``'s brick (1, an empty brick's step, outside the crop region)."""
+    """The word of ``cell``'s brick (outside the crop region: an empty brick's, clearance 1)."""
     c = _brick_of(grid.brick, cell) - grid.crop_lo
     in_crop = dr.all((c >= 0) & (c < grid.crop_res))
     word = dr.gather(mi.UInt32, grid.bricks, mi.UInt32((c.z * grid.crop_res.y + c.y) * grid.crop_res.x + c.x),
                      active & in_crop)
-    return dr.select(in_crop, word, 1)
+    return dr.select(in_crop, word, 1 << CLEARANCE_SHIFT)
+
+
+def octant_of(d: mi.Vector3f) -> mi.UInt32:
+    """The octant of ray directions ``d`` as the brick words number them (bit 0: x not
+    positive, bit 1: y, bit 2: z; see :func:`~mitsuba_trilinear.grid.distances.distance_ahead`)."""
+    return dr.select(d.x > 0, 0, 1) | dr.select(d.y > 0, 0, 2) | dr.select(d.z > 0, 0, 4)
 
 
 def _corners_in(grid: GridData, slot: mi.UInt32, cell: mi.Vector3i, active) -> list:
@@ -160,18 +170,23 @@ def _cell_of(grid: GridData, p: mi.Point3f) -> mi.Vector3i:
     return dr.clip(mi.Vector3i(dr.floor(p)), 0, mi.Vector3i(nx - 2, ny - 2, nz - 2))
 
 
-def _locate(grid: GridData, cell: mi.Vector3i, active):
-    """Where ``cell`` sits in the acceleration words: ``(clearance, hop, occupied, word)``.
+def _locate(grid: GridData, cell: mi.Vector3i, ahead_at: mi.UInt32, active):
+    """Where ``cell`` sits in the acceleration words: ``(reach, hop, occupied, word)``.
 
-    ``clearance`` is 0 in a brick that brackets the iso value, otherwise the
-    brick's distance in bricks to the nearest one that does; ``hop``: the
-    cell's half-size sub-brick of an occupied brick holds no occupied cell;
+    ``reach`` is 0 in a brick that brackets the iso value, otherwise the side
+    in bricks of a cube of empty bricks that has the brick at its corner and
+    extends towards the ray's octant (:func:`octant_of`, whose distance ahead
+    is at bit ``ahead_at`` of empty bricks' words): the larger of
+    the brick's clearance and its distance ahead
+    (:func:`~mitsuba_trilinear.grid.accel.brick_table`); ``hop``: the cell's
+    half-size sub-brick of an occupied brick holds no occupied cell;
     ``occupied``: the cell's own bit; ``word``: the brick's word.
     """
     size = grid.brick
     word = _word(grid, cell, active)
     in_use = word >= OCCUPIED
-    clearance = dr.select(in_use, 0, word & 255)
+    ahead = (word >> ahead_at) & MAX_AHEAD
+    reach = dr.select(in_use, 0, dr.maximum(word >> CLEARANCE_SHIFT, ahead))
     local = cell - _brick_of(size, cell) * size
     hop = mi.Bool(False)
     if size % 2 == 0:
@@ -180,7 +195,7 @@ def _locate(grid: GridData, cell: mi.Vector3i, active):
     flat = mi.UInt32((local.z * size + local.y) * size + local.x)
     index = ((word >> 8) & 0x7FFFFF) * words_per_brick(size) + (flat >> 5)
     bit = dr.gather(mi.UInt32, grid.bits, index, active & in_use & ~hop)
-    return clearance, hop, in_use & ~hop & (((bit >> (flat & 31)) & 1) == 1), word
+    return reach, hop, in_use & ~hop & (((bit >> (flat & 31)) & 1) == 1), word
 
 
 def field_at(grid: GridData, p: mi.Point3f, active) -> mi.Float:
@@ -307,6 +322,7 @@ def intersect_grid(
         return u_in, u_out, t_out
 
     cell = _cell_of(grid, p0)
+    ahead_at = AHEAD_BITS * octant_of(d)
     t_in = mi.Float(0.0)
     # Axis through which the ray entered ``cell`` (3: it starts there, at p0).
     axis_in = mi.UInt32(3)
@@ -329,34 +345,37 @@ def intersect_grid(
     # The loops (and the branches in them) leave out of their state what they only read:
     # drjit would trace a loop body a second time to drop such variables (and the loops
     # nested in it, again).
-    while dr.hint(active, label="intersect_grid", exclude=[d, grid, p0, positive, solver, speed, t_span]):
+    while dr.hint(active, label="intersect_grid", exclude=[ahead_at, d, grid, p0, positive, solver, speed, t_span]):
         # -- Stage 2: walk to the next occupied cell ------------------------
         # A tight inner loop that carries only (cell, t_in, axis_in): empty
         # space is crossed a cube of bricks or a cell per step.
         walking = active & ~searching
-        while dr.hint(walking, label="intersect_grid walk", exclude=[d, grid, p0, positive, solver, speed, t_span]):
-            clearance, hop, occupied, word = _locate(grid, cell, walking & ~leaving)
+        while dr.hint(walking, label="intersect_grid walk",
+                      exclude=[ahead_at, d, grid, p0, positive, solver, speed, t_span]):
+            reach, hop, occupied, word = _locate(grid, cell, ahead_at, walking & ~leaving)
             occupied &= ~leaving
-            # The box to leave: the cell; or the cube of empty bricks around an
-            # empty brick (clearance k: k - 1 bricks on every side are empty too);
-            # or, in an occupied brick, an empty half-size sub-brick.
+            # The box to leave: the cell; or a cube of empty bricks from the cell's
+            # brick on, towards the ray's octant (it leaves only through the far faces,
+            # so the near ones may stay at the brick's); or, in an occupied brick, an
+            # empty half-size sub-brick.
             size = grid.brick
-            reach = mi.Int32(clearance) - 1
-            jump = ~leaving & (clearance > 0)
+            jump = ~leaving & (reach > 0)
+            side = dr.select(jump, mi.Int32(reach), 1)  # in boxes of the step's kind
             if dr.hint(size & (size - 1) == 0 and size > 1, mode="scalar"):
-                # Power-of-two bricks: one box of side (2 r + 1) 2^k around the cell's
-                # block of 2^k cells, k = log2(size) for a jump, one less for a hop,
-                # 0 for a cell: shifts, no divisions, no per-case boxes.
+                # Power-of-two bricks: a box of side ``side`` 2^k from the cell's block of
+                # 2^k cells, k = log2(size) for a jump, one less for a hop, 0 for a cell:
+                # shifts, no divisions, no per-case boxes.
                 hop &= ~leaving
                 k = dr.select(jump, mi.Int32(size.bit_length() - 1), dr.select(hop, mi.Int32(size.bit_length() - 2), 0))
-                r = dr.select(jump, reach, 0)
-                b_lo = ((cell >> k) - r) << k
+                block = cell >> k
+                b_lo = dr.select(positive, block, block - side + 1) << k
                 lo = dr.maximum(b_lo, 0)
-                hi = dr.minimum(b_lo + ((2 * r + 1) << k), cell_max + 1)
+                hi = dr.minimum(b_lo + (side << k), cell_max + 1)
             else:
-                b_lo = (_brick_of(size, cell) - reach) * size
+                brick = _brick_of(size, cell)
+                b_lo = dr.select(positive, brick, brick - side + 1) * size
                 lo = dr.select(jump, dr.maximum(b_lo, 0), cell)
-                hi = dr.select(jump, dr.minimum(b_lo + (2 * reach + 1) * size, cell_max + 1), cell + 1)
+                hi = dr.select(jump, dr.minimum(b_lo + side * size, cell_max + 1), cell + 1)
                 if dr.hint(size % 2 == 0, mode="scalar"):
                     hop &= ~leaving
                     s_lo = (cell // (size // 2)) * (size // 2)
@@ -379,7 +398,7 @@ def intersect_grid(
             )
             if dr.hint(solver.prefilter, mode="scalar"):
                 # Cheap per-ray test of an occupied cell, without leaving the walk.
-                if dr.hint(occupied, exclude=[d, grid, p0, positive, solver, speed, t_span]):
+                if dr.hint(occupied, exclude=[ahead_at, d, grid, p0, positive, solver, speed, t_span]):
                     u_a, u_b, _ = segment(cell, t_in, axis_in, t_face)  # the box is the cell here
                     bern = bernstein_coefficients(_gather_corners(grid, cell, occupied, word), u_a, u_b)
                     occupied &= solver.may_hold(bern)
@@ -397,7 +416,7 @@ def intersect_grid(
         active &= ~found
 
         # -- Stage 3: set up a newly reached occupied cell ------------------
-        if dr.hint(active & ~searching, exclude=[d, grid, p0, positive, solver, speed, t_span]):
+        if dr.hint(active & ~searching, exclude=[ahead_at, d, grid, p0, positive, solver, speed, t_span]):
             u_in, u_out, t_out = segment(cell, t_in, axis_in)
             corners = _gather_corners(grid, cell, active)
             c0, c1, c2, c3 = corners[0], corners[1], corners[2], corners[3]
@@ -417,7 +436,7 @@ def intersect_grid(
         active &= ~found
 
         # -- Stage 4: one solver step in the current cell -------------------
-        if dr.hint(active, exclude=[d, grid, p0, positive, solver, speed, t_span]):
+        if dr.hint(active, exclude=[ahead_at, d, grid, p0, positive, solver, speed, t_span]):
             seg = Segment([c0, c1, c2, c3, c4, c5, c6, c7], u_in, u_out, t_in, t_out, (b0, b1, b2, b3), field, speed)
             step = solver.step(seg, state)
             state, found, hit_s, hit_t = step.state, step.found, step.s_hit, step.t_hit

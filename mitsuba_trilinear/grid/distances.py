@@ -1,0 +1,259 @@
+"""How far a ray may skip through empty bricks: per brick, its clearance and its
+distances ahead, made for a new iso value on bits packed along x.
+
+* :func:`brick_clearance`: the Chebyshev distance to the nearest occupied brick
+  (the centre of a cube of empty bricks);
+* :func:`distance_ahead`: per octant of ray directions, the largest cube of empty
+  bricks that starts at the brick and extends towards the octant: right past a
+  surface, where the clearance is 1, the way ahead is often long.
+
+:func:`empty_words` packs both into the brick words of
+:func:`~mitsuba_trilinear.grid.accel.brick_table`, which the walk of
+:mod:`~mitsuba_trilinear.grid.kernel` reads.
+"""
+
+from __future__ import annotations
+
+import functools
+import operator
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+#: Bits per octant of ray directions of an empty brick's :func:`distance_ahead` (its
+#: word's bits 0..23, see :func:`brick_table`), and the largest distance they hold.
+AHEAD_BITS = 3
+MAX_AHEAD = (1 << AHEAD_BITS) - 1
+#: Where an empty brick's word keeps its clearance (bits 24..30), and the largest one kept.
+CLEARANCE_SHIFT = 8 * AHEAD_BITS
+MAX_CLEARANCE = (1 << (31 - CLEARANCE_SHIFT)) - 1
+
+
+def brick_clearance(occupied: np.ndarray, cap: int = MAX_CLEARANCE) -> np.ndarray:
+    """Chebyshev distance (in bricks) from every brick to the nearest occupied one, capped.
+
+    0 for occupied bricks. An empty brick at distance ``k`` is the centre of a
+    cube of ``(2k - 1)^3`` empty bricks, which a ray crosses in one step.
+    Computed by repeated 3x3x3 dilation, stopping once everything is reached, on
+    bits: rows along x are packed 64 bricks to a word (a dilation is a few shifts
+    and ORs per word, not per brick), and the distance ``sum over k of [not yet
+    reached after k dilations]`` is counted in bit planes, unpacked once at the end.
+    """
+    occupied = np.asarray(occupied, dtype=bool)
+    if occupied.size == 0 or not occupied.any() or cap == 0:
+        dist = np.full(occupied.shape, cap, dtype=np.uint8)
+        dist[occupied] = 0
+        return dist
+    nz, ny, nx = occupied.shape
+    # at most ``cap`` additions: the count is the capped distance (shifts and minima of uint8
+    # arrays are slow in numpy, products and ORs are not)
+    count = np.zeros((nz, ny, _row_words(nx) * 64), np.uint8)
+    for j, plane in enumerate(_clearance_planes(occupied, cap)):
+        rows = np.ascontiguousarray(np.moveaxis(plane, 0, 2)).view(np.uint8)
+        count |= np.unpackbits(rows, axis=2, bitorder="little") * np.uint8(1 << j)
+    return np.ascontiguousarray(count[:, :, :nx])
+
+
+def _row_words(nx: int) -> int:
+    """uint64 words per row of ``nx`` bricks packed a bit each."""
+    return -(-nx // 64)
+
+
+def _pack_rows(bits: np.ndarray, spare: int = 0) -> np.ndarray:
+    """Bools ``[z, y, x]`` packed along x into uint64 words, words first: ``[w, z, y]``,
+    bit ``i`` of word ``w`` is x = ``64 w + i``; ``spare`` zero words end each row. Words
+    first, so that every operation on them runs over whole (z, y) planes, not over rows
+    of a few words."""
+    nz, ny, nx = bits.shape
+    packed = np.zeros((nz, ny, (_row_words(nx) + spare) * 8), np.uint8)
+    packed[:, :, :-(-nx // 8)] = np.packbits(bits, axis=2, bitorder="little")
+    return np.ascontiguousarray(np.moveaxis(packed.view(np.uint64), 2, 0))
+
+
+def _clearance_planes(occupied: np.ndarray, cap: int) -> list:
+    """Bit planes (least significant first) of :func:`brick_clearance`, packed as
+    :func:`_pack_rows`; bits past a row's end are undefined."""
+    nz, ny, nx = occupied.shape
+    words = _row_words(nx)
+    reach = _pack_rows(occupied)
+    row = np.zeros(words * 64, bool)
+    row[:nx] = True
+    inside = np.packbits(row, bitorder="little").view(np.uint64)[:, None, None]  # the bits that are bricks
+    one, top = np.uint64(1), np.uint64(63)
+    planes: list = []  # bit planes of the distance, least significant first
+    for k in range(cap):
+        missing = ~reach & inside
+        if not missing.any():
+            break
+        carry = missing  # add one where not reached yet (ripple carry through the planes)
+        for plane in planes:
+            carry, plane[...] = plane & carry, plane ^ carry
+        if carry.any():
+            planes.append(carry)
+        if k + 1 == cap:
+            break
+        grown = reach | (reach << one) | (reach >> one)  # along x, then across words
+        grown[1:] |= reach[:-1] >> top
+        grown[:-1] |= reach[1:] << top
+        for axis in (1, 2):  # z, y
+            lead, tail = [slice(None)] * 3, [slice(None)] * 3
+            lead[axis], tail[axis] = slice(1, None), slice(None, -1)
+            src = grown.copy()
+            grown[tuple(lead)] |= src[tuple(tail)]
+            grown[tuple(tail)] |= src[tuple(lead)]
+        reach = grown & inside
+    return planes
+
+
+def _device_rows(packed: np.ndarray) -> mi.UInt32:
+    """Packed rows (:func:`_pack_rows`, ``[w, z, y]`` uint64) on the device as uint32
+    words ``[z, y, q]``: bit ``i`` of word ``q`` is x = ``32 q + i``."""
+    return mi.UInt32(np.ascontiguousarray(np.moveaxis(packed, 0, 2)).view(np.uint32).ravel())
+
+
+class _Rows:
+    """Device bit rows ``[z, y, q]`` of a ``(nz, ny, words)`` array, sizes opaque (the
+    arrays change with the iso value, the kernels do not)."""
+
+    def __init__(self, nz: int, ny: int, words: int):
+        self.nz, self.ny, self.words = (dr.opaque(mi.UInt32, v, 1) for v in (nz, ny, words))
+        self.inverse = [dr.opaque(mi.Float64, 1.0 / v, 1) for v in (ny, words)]
+        self.count = nz * ny * words
+
+    @staticmethod
+    def _divmod(n: mi.UInt32, d: mi.UInt32, inverse: mi.Float64):
+        """``(n // d, n % d)`` by a float64 product, corrected by one: CPUs divide
+        integer vectors a lane at a time."""
+        quotient = mi.UInt32(mi.Float64(n) * inverse)
+        rest = mi.Int32(n) - mi.Int32(quotient * d)
+        quotient = dr.select(rest < 0, quotient - 1, dr.select(rest >= mi.Int32(d), quotient + 1, quotient))
+        return quotient, n - quotient * d
+
+    def lanes(self):
+        """A lane per word: ``(z, y, q)``."""
+        row, q = self._divmod(dr.arange(mi.UInt32, self.count), self.words, self.inverse[1])
+        z, y = self._divmod(row, self.ny, self.inverse[0])
+        return z, y, q
+
+    def at(self, rows: mi.UInt32, z, y, q, outside: int | None = None) -> mi.UInt32:
+        """Word ``(z, y, q)`` of ``rows``; ``outside`` past the array's ends (None: never past)."""
+        index = (z * self.ny + y) * self.words + q
+        if outside is None:
+            return dr.gather(mi.UInt32, rows, index)
+        inside = (z < self.nz) & (y < self.ny) & (q < self.words)
+        return dr.select(inside, dr.gather(mi.UInt32, rows, index, inside), outside)
+
+
+def transpose32(rows: list) -> list:
+    """The 32 x 32 bit matrix ``rows`` (bit ``c`` of ``rows[r]``, 32 uint32 arrays of
+    numpy or drjit) transposed, lane by lane: bit ``r`` of ``out[c]``. Blocks of half
+    the bits are swapped, then of a quarter, and so on."""
+    a = list(rows)
+    width, mask = 16, 0x0000FFFF
+    while width:
+        for k in range(32):
+            if not k & width:
+                t = ((a[k] >> width) ^ a[k + width]) & mask
+                a[k] = a[k] ^ (t << width)
+                a[k + width] = a[k + width] ^ t
+        width >>= 1
+        mask ^= mask << width
+    return a
+
+
+def empty_words(occupied: np.ndarray) -> mi.UInt32:
+    """Device words (``[z, y, x]`` flat) of the bricks of ``occupied`` as if all were
+    empty: :func:`distance_ahead` in bits 0..23 (octant ``o``'s in bits ``3 o`` to
+    ``3 o + 2``) and :func:`brick_clearance` from bit :data:`CLEARANCE_SHIFT` on.
+
+    Bits packed along x, 32 bricks to a word, a lane per word. ``E_k``, the bricks at
+    the low corner of an empty cube of side ``k``, is ``E_(k-1)`` eroded by a cube of
+    side 2 (a kernel per ``k``); octant ``o``'s cube of side ``k`` at ``b`` has its low
+    corner ``k - 1`` bricks back along the octant's negative axes, so the array is
+    padded by ``MAX_AHEAD - 1`` empty bricks before it on each axis. Cubes nest: the
+    ``k`` whose cube is empty run from 1 up, and the distance is read off where that
+    run ends. The clearance's bit planes come from the host (:func:`_clearance_planes`).
+    A last kernel transposes each word's 32 bit planes into its 32 bricks' words.
+    """
+    nz, ny, nx = occupied.shape
+    back = MAX_AHEAD - 1
+    padded = np.zeros((nz + back, ny + back, nx + back), bool)
+    padded[back:, back:, back:] = occupied
+    # a spare word ends each row: the words a row's last brick needs stay in the row
+    rows = _Rows(nz + back, ny + back, 2 * (_row_words(nx + back) + 1))
+    z, y, q = rows.lanes()
+    levels = [_device_rows(~_pack_rows(padded, spare=1))]  # past a row's end: empty, as beyond the array
+    for _ in range(1, MAX_AHEAD):  # E_k: E_(k-1) at b and its 7 neighbours towards +x, +y, +z
+        prev = levels[-1]
+        ends = [functools.reduce(operator.and_, (rows.at(prev, z + dz, y + dy, q + dq, 0xFFFFFFFF)
+                                                 for dz in (0, 1) for dy in (0, 1)))
+                for dq in (0, 1)]
+        level = ends[0] & ((ends[0] >> 1) | (ends[1] << 31))
+        dr.eval(level)
+        levels.append(level)
+
+    out_rows = _Rows(nz, ny, -(-nx // 32))
+    z, y, q = out_rows.lanes()
+    planes = []  # bit p of the words, as 32-brick plane words
+    for octant in range(8):
+        neg_x, neg_y, neg_z = octant & 1, (octant >> 1) & 1, (octant >> 2) & 1
+        empty = [None]  # empty[k]: is the octant's cube of side k empty (k = 1..MAX_AHEAD)?
+        for k, level in enumerate(levels):
+            zp, yp = z + (back - k * neg_z), y + (back - k * neg_y)
+            shift = back - k * neg_x  # padded x of the word's first brick, past 32 q
+            word = rows.at(level, zp, yp, q)
+            if shift:
+                word = (word >> shift) | (rows.at(level, zp, yp, q + 1) << (32 - shift))
+            empty.append(word)
+        for bit in range(AHEAD_BITS):
+            plane = mi.UInt32(0)
+            k = 1
+            while k <= MAX_AHEAD:  # each run [a, k] of distances with this bit set: cube a empty, k + 1 not
+                if (k >> bit) & 1:
+                    a = k
+                    while k < MAX_AHEAD and ((k + 1) >> bit) & 1:
+                        k += 1
+                    plane |= empty[a] & ~empty[k + 1] if k < MAX_AHEAD else empty[a]
+                k += 1
+            planes.append(plane)
+    # as many clearance planes as it has bits, whatever the data: one kernel for all
+    zero = np.zeros((_row_words(nx), nz, ny), np.uint64)
+    if occupied.any():
+        clearance = _clearance_planes(occupied, MAX_CLEARANCE)
+    else:  # the capped clearance everywhere
+        clearance = [~zero if (MAX_CLEARANCE >> j) & 1 else zero for j in range(MAX_CLEARANCE.bit_length())]
+    clearance += [zero] * (MAX_CLEARANCE.bit_length() - len(clearance))
+    host_rows = _Rows(nz, ny, 2 * _row_words(nx))  # the host's rows: 64 bricks to a word
+    planes += [host_rows.at(_device_rows(c), z, y, q) for c in clearance]
+    planes.append(mi.UInt32(0))  # bit 31: not occupied
+    words = dr.zeros(mi.UInt32, nz * ny * nx)
+    dr.make_opaque(words)  # a buffer of its own first: a literal's size would end up in the kernel
+    x0 = q * 32
+    width = dr.opaque(mi.UInt32, nx, 1)
+    for i, word in enumerate(transpose32(planes)):
+        # added to zeros, each word once: plain scatters into one array would start a kernel each
+        dr.scatter_add(words, word, (z * out_rows.ny + y) * width + x0 + i, x0 + i < width,
+                       mode=dr.ReduceMode.NoConflicts)
+    return words
+
+
+def distance_ahead(occupied: np.ndarray) -> np.ndarray:
+    """Per brick and octant of ray directions: the side of the largest cube of empty bricks
+    that has the brick at a corner and extends towards the octant, capped at
+    :data:`MAX_AHEAD`; ``uint8 [z, y, x, octant]``, 0 for occupied bricks.
+
+    Octant ``o`` holds the directions whose x component is negative or zero if bit 0 of
+    ``o`` is set (y: bit 1, z: bit 2). A ray in an empty brick heading into octant ``o``
+    stays in empty bricks until it leaves that cube, which only the cube's far faces
+    allow, so the walk crosses it in one step. Right past a surface, where the
+    :func:`brick_clearance` is 1, the way ahead is often long. Bricks outside the array
+    count as empty. Read back from the brick words (:func:`brick_table`), which hold them.
+    """
+    occupied = np.asarray(occupied, dtype=bool)
+    if occupied.size == 0:
+        return np.zeros(occupied.shape + (8,), np.uint8)
+    words = np.array(empty_words(occupied)).reshape(occupied.shape)
+    ahead = np.stack([(words >> (AHEAD_BITS * o)) & MAX_AHEAD for o in range(8)], axis=-1).astype(np.uint8)
+    ahead[occupied] = 0
+    return ahead
