@@ -146,9 +146,9 @@ class _Rows:
 
 
 def transpose32(rows: list) -> list:
-    """The 32 x 32 bit matrix ``rows`` (bit ``c`` of ``rows[r]``, 32 uint32 arrays of
-    numpy or drjit) transposed, lane by lane: bit ``r`` of ``out[c]``. Blocks of half
-    the bits are swapped, then of a quarter, and so on."""
+    """The 32 x 32 bit matrix ``rows`` (bit ``c`` of ``rows[r]``, 32 ``mi.UInt32``)
+    transposed, lane by lane: bit ``r`` of ``out[c]``. Blocks of half the bits are
+    swapped, then of a quarter, and so on."""
     a = list(rows)
     width, mask = 16, 0x0000FFFF
     while width:
