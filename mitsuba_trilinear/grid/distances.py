@@ -218,12 +218,8 @@ def empty_words(occupied: np.ndarray) -> mi.UInt32:
                 k += 1
             planes.append(plane)
     # as many clearance planes as it has bits, whatever the data: one kernel for all
-    zero = np.zeros((_row_words(nx), nz, ny), np.uint64)
-    if occupied.any():
-        clearance = _clearance_planes(occupied, MAX_CLEARANCE)
-    else:  # the capped clearance everywhere
-        clearance = [~zero if (MAX_CLEARANCE >> j) & 1 else zero for j in range(MAX_CLEARANCE.bit_length())]
-    clearance += [zero] * (MAX_CLEARANCE.bit_length() - len(clearance))
+    clearance = _clearance_planes(occupied, MAX_CLEARANCE)
+    clearance += [np.zeros((_row_words(nx), nz, ny), np.uint64)] * (MAX_CLEARANCE.bit_length() - len(clearance))
     host_rows = _Rows(nz, ny, 2 * _row_words(nx))  # the host's rows: 64 bricks to a word
     planes += [host_rows.at(_device_rows(c), z, y, q) for c in clearance]
     planes.append(mi.UInt32(0))  # bit 31: not occupied
