@@ -46,8 +46,10 @@ class Hits:
         Grids: hit coordinates inside the cell, in [0, 1]^3; tetrahedral
         meshes: barycentric coordinates 1..3 in the tetrahedron. Zeros on a miss.
 
-    ``normal`` and ``local`` are column-major (Fortran order: each component is
-    contiguous), as the kernels write them; ``np.ascontiguousarray`` gives rows.
+    ``normal`` and ``local`` are views of one ``(N, PACKET)`` float32 buffer that the
+    kernels write a row per ray (columns 0..2 and 3..5): each row's three
+    components are adjacent, rows are :data:`PACKET` floats apart;
+    ``np.ascontiguousarray`` gives a compact copy.
     """
 
     t: np.ndarray
@@ -179,9 +181,38 @@ def check_ray_faults(faults) -> None:
             raise ValueError(f"{name}: {what}")
 
 
-def device_hits(t, normal, cell, local, valid) -> tuple:
+#: Floats per ray in the buffer that kernels write normals and local coordinates into
+#: (:func:`hit_buffers`): a power of two, so that drjit writes each ray's row with
+#: vector stores (a packet scatter) in one kernel, where three scatters per vector
+#: would start three, and numpy reads the rows in place, with no copy to interleave them.
+PACKET = 8
+
+
+def hit_buffers(n: int) -> tuple:
+    """Made outside kernels for :func:`device_hits`: the uninitialized row buffer of ``n``
+    rays (flat, ``PACKET * n`` float32) and the rays' lane index ``0 .. n - 1`` (in
+    memory: a frozen kernel may not size anything by the rays; kept for the last ``n``)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    lanes = _LANES.get(n)
+    if lanes is None:
+        lanes = dr.arange(mi.UInt32, n)
+        dr.make_opaque(lanes)
+        _LANES.clear()
+        _LANES[n] = lanes
+    # not made opaque: drjit then copies it before the first scatter into it (drjit 1.5)
+    return dr.empty(mi.Float, PACKET * n), lanes
+
+
+_LANES: dict = {}
+
+
+def device_hits(t, normal, cell, local, valid, rows, lanes) -> tuple:
     """In a kernel: the fields of :class:`Hits` for :func:`hits_from_device` (misses get
     ``inf``, zeros and cell -1; non-finite normals become zeros; cells as int64).
+    ``normal`` and ``local`` are written into row ``lanes`` of ``rows`` (:func:`hit_buffers`);
+    returns ``(t, cell, rows)``.
 
     Element-wise only: a frozen replay for another number of rays reuses the recording,
     so nothing here may be sized by the rays (``dr.ravel`` would be)."""
@@ -189,18 +220,14 @@ def device_hits(t, normal, cell, local, valid) -> tuple:
     import mitsuba as mi
 
     normal = dr.select(valid & dr.isfinite(normal), normal, 0.0)
-    return (dr.select(valid, t, dr.inf), normal, dr.select(valid, mi.Int64(mi.Int32(cell)), -1),
-            dr.select(valid, local, 0.0))
+    local = dr.select(valid, local, 0.0)
+    row = [normal.x, normal.y, normal.z, local.x, local.y, local.z] + [mi.Float(0.0)] * (PACKET - 6)
+    dr.scatter(rows, mi.ArrayXf(*row), lanes)  # one packet per lane
+    return dr.select(valid, t, dr.inf), dr.select(valid, mi.Int64(mi.Int32(cell)), -1), rows
 
 
-def hits_from_device(t, normal, cell, local) -> Hits:
-    """:class:`Hits` from the evaluated arrays of :func:`device_hits`: ``t`` and ``cell``
-    are views of the device arrays on the CPU; each vector is one contiguous copy of
-    its three components, (3, N), handed out as its (N, 3) transpose: interleaving
-    them into rows took up to a tenth of a call."""
-    t = t.numpy()
-
-    def rows(v):
-        return np.stack([v[axis].numpy() for axis in range(3)]).T
-
-    return Hits(t=t, normal=rows(normal), cell=cell.numpy(), local=rows(local))
+def hits_from_device(t, cell, rows) -> Hits:
+    """:class:`Hits` from the evaluated arrays of :func:`device_hits`: views of the
+    device arrays on the CPU, no copies."""
+    packed = rows.numpy().reshape(-1, PACKET)
+    return Hits(t=t.numpy(), normal=packed[:, 0:3], cell=cell.numpy(), local=packed[:, 3:6])

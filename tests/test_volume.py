@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import mitsuba_trilinear as mt
+from mitsuba_trilinear.hits import PACKET
 from mitsuba_trilinear.io.formats import write_vol
 from mitsuba_trilinear.io.volumes import VolumeFileError
 from tests.helpers.dicom import ct_slice, dicom_dataset
@@ -119,9 +120,12 @@ def test_hits_have_the_documented_fields(kind):
     assert hits.cell.dtype == np.int64 and hits.cell[1] == -1 and np.all(hits.cell[[0, 2]] >= 0)
     assert hits.hit.tolist() == [True, False, True]
     for field in (hits.normal, hits.local):
-        # column-major, as documented: each component contiguous
-        assert field.dtype == np.float32 and field.shape == (3, 3) and field.flags.f_contiguous
+        # rows of one buffer, as documented: a row's components adjacent, rows PACKET floats apart
+        assert field.dtype == np.float32 and field.shape == (3, 3)
+        assert field.strides == (4 * PACKET, 4)
         assert np.all(field[1] == 0)
+    address = lambda a: a.__array_interface__["data"][0]  # noqa: E731
+    assert address(hits.local) == address(hits.normal) + 12  # columns 3..5 of the normals' rows
     np.testing.assert_allclose(np.linalg.norm(hits.normal[[0, 2]], axis=1), 1.0, rtol=1e-5)
     # the sphere's normal points inward, toward lower values
     assert hits.normal[0, 0] > 0.9 and hits.normal[2, 2] < -0.9

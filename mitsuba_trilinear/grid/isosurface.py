@@ -18,8 +18,8 @@ import numpy as np
 from . import accel, kernel, layout, solvers
 from .. import clipping
 from ..checks import as_int
-from ..hits import (Hits, check_ray_faults, device_hits, device_rays, hits_from_device, kernel_rays, ray_faults,
-                    validated_normals, validated_rays)
+from ..hits import (Hits, check_ray_faults, device_hits, device_rays, hit_buffers, hits_from_device, kernel_rays,
+                    ray_faults, validated_normals, validated_rays)
 from . import samples as _samples
 from .samples import shared_samples
 from ..volume import Volume, as_volume, validate_iso, warn_if_empty
@@ -116,6 +116,7 @@ class Isosurface:
             self._brick_min, self._brick_max = shared.kernel_ranges(brick)
             self._pool = None
             self._table = None  # (pool, occupied bricks, crop region) of the brick words in use
+            self._transform = None  # (volume geometry, device arrays) of _world_transform
             self.clip = clipping.ClipData()
             # Held while the kernel's data are replaced or read (see the class docstring).
             self._lock = threading.Lock()
@@ -302,19 +303,30 @@ class Isosurface:
         if o.shape[0] == 0:
             return Hits.empty()
 
-        # World -> grid: x_grid = L^-1 (x - offset); normals take L^-T (gradients are covectors).
-        inv_linear = np.linalg.inv(self.volume.linear)
         rays = device_rays(o, d, lo, hi)
         faults = ray_faults()
+        rows, lanes = hit_buffers(o.shape[0])
         with self._changing():  # one iso value and cut for the whole call (see the class docstring)
             clip = self.clip
-            out = _frozen_world_hits(
-                self.grid, clip, (clip.has_plane, clip.has_box), *rays,
-                mi.Matrix3d(inv_linear), mi.Point3d(*(float(v) for v in self.volume.offset)),
-                mi.Matrix3f(inv_linear.T.astype(np.float32)), faults, self.solver, self.normals)
+            out = _frozen_world_hits(self.grid, clip, (clip.has_plane, clip.has_box), *rays, *self._world_transform(),
+                                     faults, rows, lanes, self.solver, self.normals)
         dr.eval(out)
         check_ray_faults(faults)
         return hits_from_device(*out)
+
+    def _world_transform(self) -> tuple:
+        """World -> grid ``x_grid = L^-1 (x - offset)`` (float64) and the normals' ``L^-T``
+        (gradients are covectors) as device arrays, made once per volume geometry: as
+        literals, each call would copy their 21 values to the device one by one."""
+        linear, offset = self.volume.linear, np.asarray(self.volume.offset, dtype=np.float64)
+        key = (linear.tobytes(), offset.tobytes())
+        if self._transform is None or self._transform[0] != key:
+            inv_linear = np.linalg.inv(linear)
+            arrays = (mi.Matrix3d(inv_linear), mi.Point3d(*(float(v) for v in offset)),
+                      mi.Matrix3f(inv_linear.T.astype(np.float32)))
+            dr.make_opaque(*arrays)
+            self._transform = (key, arrays)
+        return self._transform[1]
 
 
 def _iso_range(value):
@@ -363,7 +375,8 @@ def _frozen_hits(grid, clip, cuts, o, d, tmin, tmax, active, solver, any_hit):
 
 
 @frozen_kernel(limit=16, warn_after=_NO_WARNING)
-def _frozen_world_hits(grid, clip, cuts, o, d, tmin, tmax, to_grid, offset, normal_matrix, faults, solver, normals):
+def _frozen_world_hits(grid, clip, cuts, o, d, tmin, tmax, to_grid, offset, normal_matrix, faults, rows, lanes, solver,
+                       normals):
     o, d, tmin, tmax, good = kernel_rays(o, d, tmin, tmax, to_grid, offset, faults)
     hit = _clipped_hits(grid, clip, o, d, tmin, tmax, good, solver, False)
     valid = hit.is_valid()
@@ -373,7 +386,7 @@ def _frozen_world_hits(grid, clip, cuts, o, d, tmin, tmax, to_grid, offset, norm
         return mi.Vector3f(normal_matrix @ _grid_gradient(grid, hit, valid, normals))
 
     grad_world = dr.if_stmt((grid, hit, valid), valid, gradient, lambda grid, hit, valid: mi.Vector3f(0.0))
-    return device_hits(hit.t, -dr.normalize(grad_world), hit.cell, hit.local, valid)
+    return device_hits(hit.t, -dr.normalize(grad_world), hit.cell, hit.local, valid, rows, lanes)
 
 
 #: The cell sizes (world units) the kernel takes: it walks in float32 grid coordinates, where

@@ -15,8 +15,8 @@ import numpy as np
 
 from . import kernel as tet_kernel
 from .. import clipping
-from ..hits import (Hits, check_ray_faults, device_hits, device_rays, hits_from_device, kernel_rays, ray_faults,
-                    validated_normals, validated_rays)
+from ..hits import (Hits, check_ray_faults, device_hits, device_rays, hit_buffers, hits_from_device, kernel_rays,
+                    ray_faults, validated_normals, validated_rays)
 from .mesh import TetMesh, tet_mesh
 from ..volume import validate_iso, warn_if_empty
 from ..frozen import frozen_kernel, package_call
@@ -230,7 +230,8 @@ class TetIsosurface:
             valid = hit.is_valid()
             g = self.gradient_kernel(o_mi, d_mi, hit, valid)
             bary = tet_kernel.barycentric(self.data, o_mi + hit.t * d_mi, hit.tet, valid)
-        out = device_hits(hit.t, -dr.normalize(g), hit.tet, mi.Vector3f(bary[1], bary[2], bary[3]), valid)
+        out = device_hits(hit.t, -dr.normalize(g), hit.tet, mi.Vector3f(bary[1], bary[2], bary[3]), valid,
+                          *hit_buffers(o.shape[0]))
         dr.eval(out)
         check_ray_faults(faults)  # read by the trace itself: the rays are read once
         return hits_from_device(*out)
