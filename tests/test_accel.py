@@ -155,25 +155,52 @@ def test_brick_words_hold_clearance_and_distance_ahead(rng):
         np.testing.assert_array_equal(decoded[empty], ahead[..., o][empty])
 
 
-#: The two ways of computing cell bits (accel.occupied_cell_bits): a lane per run of cells,
-#: and, for bricks of up to BRICK_LANE_MAX cells a side, a lane per word of a brick.
-_LANES = {"rows": 2**62, "words": 0}  # accel.LLVM_BLOCK: lanes needed per thread for words
+def _brute_level_brackets(surf, iso):
+    """Cells [z, y, x] whose range's levels in their brick's range bracket the level of
+    ``iso`` (accel.cell_ranges and occupied_cell_bits in numpy float32): the cell bits."""
+    v = surf._shared.kernel_value(surf.volume.values)
+    kiso = np.float32(surf._kernel_iso(iso))
+    size = surf.grid.brick
+    c = np.stack([v[dz: v.shape[0] - 1 + dz, dy: v.shape[1] - 1 + dy, dx: v.shape[2] - 1 + dx]
+                  for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
+    finite = np.all(np.isfinite(c), axis=0)
+    k, j, i = np.meshgrid(*(np.arange(n) for n in finite.shape), indexing="ij")
+    brick = (k // size, j // size, i // size)
+    scales = accel.range_scales(surf._brick_min, surf._brick_max)  # [z, y, x, 2]
+    low, scale = scales[..., 0][brick], scales[..., 1][brick]
+    top = np.float32(accel.RANGE_LEVELS)
+    with np.errstate(invalid="ignore", over="ignore"):
+        lo = np.clip(np.floor((c.min(axis=0) - low) * scale), 0, top)
+        hi = np.clip(np.ceil((c.max(axis=0) - low) * scale), 0, top)
+        level = np.clip((kiso - low) * scale, 0, top)
+    wide = scale == 0
+    lo, hi, level = np.where(wide, 0, lo), np.where(wide, top, hi), np.where(wide, 0, level)
+    occupied = accel.brick_occupancy(surf._brick_min, surf._brick_max, kiso)[brick]
+    return finite & occupied & (lo <= level) & (level <= hi)
 
 
-@pytest.mark.parametrize("size, lanes", [(1, "rows"), (1, "words"), (3, "rows"), (3, "words"), (4, "rows"),
-                                         (4, "words"), (5, "rows"), (9, "rows"), (12, "rows"), (40, "rows")])
-def test_cell_bits_are_the_corner_test(rng, size, lanes, monkeypatch):  # 9 and up: rows in more than one run
-    monkeypatch.setattr(accel, "LLVM_BLOCK", _LANES[lanes])
+def _check_cell_bits(surf, iso):
+    """The cell bits are the level test, hold every cell whose corners bracket ``iso``, and
+    few others (those within a level of it)."""
+    exact = _brute_cell_brackets(surf._shared.kernel_value(surf.volume.values), np.float32(surf._kernel_iso(iso)))
+    expected = _brute_level_brackets(surf, iso)
+    assert exact.any() and not np.any(exact & ~expected)
+    assert expected.sum() <= 1.5 * exact.sum() + 8
+    got = _decode_cell_bits(surf)
+    np.testing.assert_array_equal(got, expected)
+    return got
+
+
+@pytest.mark.parametrize("size", [1, 3, 4, 5, 9, 12, 40])  # 9 and up: a brick's bits in more than one word
+def test_cell_bits_are_the_level_test(rng, size):
     v = _random_volume(rng, shape=(9, 12, 14))
     for iso in (0.5, 0.97, float(v[3, 4, 5])):  # the last: a sample value exactly
         surf = mt.Isosurface(mt.Volume(v), iso, macrocell=size, iso_range="iso")
-        expected = _brute_cell_brackets(surf._shared.kernel_value(surf.volume.values),
-                                        np.float32(surf._kernel_iso(iso)))
-        assert expected.any()
-        np.testing.assert_array_equal(_decode_cell_bits(surf), expected)
+        expected = _check_cell_bits(surf, iso)
         # every bracketing cell lies in an occupied brick, and only those bricks are stored
         assert surf.occupied_bricks == surf.stored_bricks
         assert surf.stored_bricks * accel.words_per_brick(size) == len(np.array(surf.grid.bits))
+        assert len(np.array(surf._pool.ranges)) == surf.stored_bricks * accel.range_words(size)
         nbx, nby, nbz = surf.grid.brick_res
         bz, by, bx = np.meshgrid(np.arange(nbz), np.arange(nby), np.arange(nbx), indexing="ij")
         words = _word_of_brick(surf, bz, by, bx)
@@ -192,6 +219,22 @@ def test_cell_bits_are_the_corner_test(rng, size, lanes, monkeypatch):  # 9 and 
                 assert words[tuple(idx)] & 0xFF == masks[tuple(idx)], (size, idx)
         else:
             assert np.all(words[occupied] & 0xFF == 0xFF)
+
+
+def test_cell_levels_of_a_flat_or_unbounded_brick_take_every_finite_cell():
+    """A brick whose samples all equal the iso value (an empty range) or whose range is
+    infinite (finite data beyond float32 after centring) has no levels: every cell with
+    finite corners is a candidate, and the walk's exact test decides."""
+    v = np.full((9, 9, 9), 2.0, np.float32)
+    v[6:, :, :] = 3.0
+    surf = mt.Isosurface(v, 2.0, iso_range="iso")
+    assert accel.range_scales(surf._brick_min, surf._brick_max)[0, 0, 0, 1] == 0  # the flat brick
+    _check_cell_bits(surf, 2.0)
+    big = np.full((5, 5, 5), 1.0)
+    big[0, 0, 0], big[4, 4, 4] = -1e300, 1e300
+    surf = mt.Isosurface(big, 1.0, iso_range="iso")
+    assert np.all(accel.range_scales(surf._brick_min, surf._brick_max)[..., 1] == 0)
+    assert np.array_equal(_decode_cell_bits(surf), _brute_level_brackets(surf, 1.0))
 
 
 def test_set_iso_rebuilds_what_a_fresh_build_has(rng):
@@ -243,8 +286,11 @@ def test_memory_is_a_few_bits_per_cell():
     vol = mt.data.blobs("cube", 64)
     surf = mt.Isosurface(vol, 0.25)
     cells = 63**3
+    # the stored bricks' cell ranges: 2 bytes per cell, and a scale per brick
+    ranges = surf.stored_bricks * (4 * accel.range_words(4) + 8)
+    assert surf._pool.range_bytes == ranges
     # brick ranges (1 bit per cell at 4^3), brick words (0.5), cell bits of the stored bricks (1)
-    assert surf.memory_bytes * 8 / cells < 2.7
+    assert (surf.memory_bytes - ranges) * 8 / cells < 2.7
     # every brick's record: (4 + 1)^3 samples padded to 128, float32
     assert surf.stored_bricks == 16**3 and surf.sample_bytes == 4 * 128 * 16**3
     surf.set_iso(5.0)  # nothing occupied: no cell bit is set (the stored bricks keep theirs)
@@ -252,21 +298,16 @@ def test_memory_is_a_few_bits_per_cell():
 
 
 @pytest.mark.parametrize("dtype", ["float16", "uint8", "int8", "uint16", "int16"])
-@pytest.mark.parametrize("size, lanes", [(2, "rows"), (2, "words"), (3, "rows"), (3, "words"), (4, "rows"),
-                                         (4, "words"), (9, "rows")])
-def test_cell_bits_of_packed_samples_are_the_corner_test(rng, size, lanes, dtype, monkeypatch):
-    """The cell bits read packed samples a run of words at a time (layout.sample_run):
-    every alignment of a run in its words, and runs cut short at a brick's end."""
-    monkeypatch.setattr(accel, "LLVM_BLOCK", _LANES[lanes])
+@pytest.mark.parametrize("size", [2, 3, 4, 9])
+def test_cell_bits_of_packed_samples_are_the_level_test(rng, size, dtype):
+    """The cell ranges read packed samples (several to a word): every place of a sample in
+    its word, and bricks cut short at the grid's end."""
     info = np.iinfo(dtype) if np.issubdtype(np.dtype(dtype), np.integer) else None
     raw = rng.random((11, 10, 13))
     values = (info.min + raw * (int(info.max) - int(info.min))).astype(dtype) if info else raw.astype(dtype)
     for iso in (float(np.median(values)), float(values[3, 4, 5])):
         surf = mt.Isosurface(values, iso, macrocell=size, iso_range="iso")
-        expected = _brute_cell_brackets(surf._shared.kernel_value(surf.volume.values),
-                                        np.float32(surf._kernel_iso(iso)))
-        assert expected.any() and not expected.all()
-        np.testing.assert_array_equal(_decode_cell_bits(surf), expected)
+        assert not _check_cell_bits(surf, iso).all()
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64", "float16", "uint8", "int8", "uint16", "int16"])

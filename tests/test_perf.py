@@ -48,7 +48,9 @@ def test_outputs_and_schema(tiny):
         assert change["changes"] >= 3 and change["vs_steady"] == pytest.approx(change["ours_s"] / change["steady_s"])
         public = r["public_intersect"]
         assert public["kernel_s"] > 0 and public["ratio"] == pytest.approx(public["public_s"] / public["kernel_s"])
-        assert 0 < r["bits_per_cell"] < 4 and r["triangles"] > 100
+        # a few bits per cell, and the stored bricks' cell ranges: 2 bytes per cell and 8 per brick (at
+        # most all 4^3-cell bricks)
+        assert 0 < r["bits_per_cell"] < 4 + (16 * 64 + 64) * r["bricks"] / r["cells"] and r["triangles"] > 100
         assert 0 < r["occupied_bricks"] <= r["bricks"]
     assert data["records"][-1]["occupied_bricks"] < data["records"][-1]["bricks"]
     assert set(data["scaling"]) >= {"ours_primary", "mesh_primary", "sdfgrid_secondary", "ours_setup"}

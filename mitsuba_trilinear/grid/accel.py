@@ -8,14 +8,19 @@ samples it covers. So the structure has two parts:
 * once per volume, :func:`brick_ranges`: the value range of every brick
   (8 bytes per brick, 1 bit per cell at the default brick of 4^3 cells), which
   also decides which bricks' samples are stored (:mod:`.layout`);
+* once per set of stored bricks, :func:`cell_ranges`: each cell's range as two
+  8-bit levels of its brick's range (2 bytes per cell);
 * per iso value, :func:`brick_table` and :func:`occupied_cell_bits`: one
   32-bit word per brick (empty bricks hold their clearance and, per octant of
   ray directions, how far ahead the bricks stay empty; occupied ones an index
   into the cell bits and which of their 8 half-size sub-bricks hold an
-  occupied cell) and one bit per cell of the occupied bricks only.
+  occupied cell) and one bit per cell of the occupied bricks only, from the
+  levels: every cell that brackets the value, and the few within a level of
+  it, in which the walk's solver finds no crossing.
 
-A new iso value only recomputes the second part; nothing is kept for cells in
-empty bricks, and brick words only for the bounding box of the occupied bricks
+A new iso value only recomputes the last part, from the levels (a quarter of
+the bytes of the samples, or less); nothing is kept for cells in empty bricks,
+and brick words only for the bounding box of the occupied bricks
 (:func:`crop`), to which rays are clipped. Cells touching a non-finite sample
 never get their bit.
 """
@@ -194,52 +199,125 @@ def words_per_brick(size: int) -> int:
     return -(-(size**3) // 32)
 
 
-#: Cells of a brick row that one lane of :func:`occupied_cell_bits` tests: a run of at most
-#: 8, so that their bits straddle at most one word boundary.
-ROW_CHUNK = 8
-
-#: Largest brick side whose bits a lane computes a word at a time, reading each of the
-#: word's samples once (75 per word at side 4, where the lanes per row read 160), so
-#: that the kernel, unrolled over them, stays small.
-BRICK_LANE_MAX = 4
-
-#: drjit's LLVM backend hands a kernel's lanes to its threads in blocks of this many:
-#: the lanes per word pay (30 % at 512^3) only with a block for every thread, and
-#: with fewer (the CT stent, 64^3 blobs) the more numerous row lanes are quicker.
-LLVM_BLOCK = 16384
+#: A cell's value range is kept per stored brick as two 8-bit levels of its brick's range
+#: (:func:`cell_ranges`): a new iso value reads 2 bytes per cell, not the samples.
+RANGE_LEVELS = 255
+#: Range words of one lane of :func:`occupied_cell_bits`: the 32 cells of one word of bits.
+RANGES_PER_BITS = 16
 
 
-def occupied_cell_bits(pool, dtype, res: tuple[int, int, int], size: int, occupied_flat: np.ndarray,
+def range_words(size: int) -> int:
+    """32-bit words of cell ranges per stored brick: two cells (16 bits each) to a word."""
+    return -(-(size**3) // 2)
+
+
+def range_scales(brick_min: np.ndarray, brick_max: np.ndarray) -> np.ndarray:
+    """Per brick ``(min, scale)``, float32, shape ``brick_min.shape + (2,)``: a value ``v`` of the brick is at level
+    ``(v - min) * scale`` of :data:`RANGE_LEVELS` (``scale = RANGE_LEVELS / (max - min)``;
+    0 where the range is empty or not finite: every cell of such a brick is a candidate)."""
+    lo, hi = np.asarray(brick_min, np.float32), np.asarray(brick_max, np.float32)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        span = hi - lo
+        scale = np.where(np.isfinite(span) & (span > 0), np.float32(RANGE_LEVELS) / span, np.float32(0))
+    return np.stack([np.where(np.isfinite(lo), lo, 0), scale], axis=-1).astype(np.float32)
+
+
+def cell_ranges(pool, dtype, res: tuple[int, int, int], size: int, bricks: np.ndarray, scales: np.ndarray):
+    """Per stored brick, each cell's value range as two levels of its brick's range: the
+    device words behind :func:`occupied_cell_bits`, made once per set of stored bricks.
+
+    ``pool``, ``dtype``: the stored samples (:mod:`.layout`); ``bricks``: the flat brick
+    index of each record; ``scales``: their :func:`range_scales`. Cell ``l`` (bit order
+    of :func:`occupied_cell_bits`) of record ``s`` is the 16 bits ``(l & 1) * 16`` of word
+    ``s * range_words(size) + (l >> 1)``: ``low | high << 8``, ``low = floor((min - m) * k)``
+    and ``high = ceil((max - m) * k)`` of its 8 corners (``(m, k)`` the brick's scale),
+    clamped to ``[0, RANGE_LEVELS]``; ``low = RANGE_LEVELS, high = 0`` (never a candidate)
+    for a cell with a non-finite corner or beyond the grid. Rounding is monotonic, so a
+    cell whose corners bracket a value has levels that bracket the value's level computed
+    the same way: the test of :func:`occupied_cell_bits` keeps every such cell.
+
+    Returns ``(words, scales)`` as device arrays.
+    """
+    count = int(bricks.size)
+    per = range_words(size)
+    lane = dr.arange(mi.UInt32, max(count, 1) * per)
+    slot = lane // per
+    pair = lane - slot * per
+    brick = dr.gather(mi.UInt32, mi.UInt32(bricks.astype(np.uint32) if count else np.zeros(1, np.uint32)), slot)
+    scale_of = mi.Float(scales.ravel() if count else np.zeros(2, np.float32))
+    low_of, k = dr.gather(mi.Float, scale_of, 2 * slot), dr.gather(mi.Float, scale_of, 2 * slot + 1)
+    nbx, nby, _ = brick_shape(res, size)
+    origin = (brick % nbx * size, (brick // nbx) % nby * size, brick // (nbx * nby) * size)
+    word = mi.UInt32(0)
+    for half in (0, 1):
+        cell = 2 * pair + half
+        local = mi.Vector3i(mi.Int32(cell % size), mi.Int32((cell // size) % size), mi.Int32(cell // (size * size)))
+        valid = cell < size**3
+        for axis in range(3):
+            valid &= origin[axis] + mi.UInt32(local[axis]) < res[axis] - 1
+        corners = [layout.sample(pool, dtype, index, valid) for index in layout.corner_indices(size, slot, local)]
+        lo = functools.reduce(dr.minimum, corners)
+        hi = functools.reduce(dr.maximum, corners)
+        valid &= functools.reduce(operator.and_, (dr.isfinite(c) for c in corners))
+        level_lo = dr.clip(dr.floor((lo - low_of) * k), 0, RANGE_LEVELS)
+        level_hi = dr.clip(dr.ceil((hi - low_of) * k), 0, RANGE_LEVELS)
+        level_lo = dr.select(k == 0, 0, level_lo)
+        level_hi = dr.select(k == 0, RANGE_LEVELS, level_hi)
+        levels = dr.select(valid, mi.UInt32(level_lo) | (mi.UInt32(level_hi) << 8), mi.UInt32(RANGE_LEVELS))
+        word |= levels << (16 * half)
+    dr.make_opaque(word, scale_of)
+    return word, scale_of
+
+
+def occupied_cell_bits(ranges, scales, res: tuple[int, int, int], size: int, occupied_flat: np.ndarray,
                        slots: np.ndarray, stored: int, iso, bricks: mi.UInt32,
                        crop_lo: tuple[int, int, int], crop_shape: tuple[int, int, int]) -> mi.UInt32:
-    """One bit per cell of the occupied bricks, computed on the device; sets the
-    sub-brick masks of ``bricks`` (the words of :func:`brick_table`, over the crop
-    region ``crop_lo``, ``crop_shape``, ``[z, y, x]``) on the way.
+    """One bit per cell of the occupied bricks, computed on the device from the cell ranges
+    (:func:`cell_ranges`); sets the sub-brick masks of ``bricks`` (the words of
+    :func:`brick_table`, over the crop region ``crop_lo``, ``crop_shape``, ``[z, y, x]``)
+    on the way.
 
     Cell ``(lx, ly, lz)`` of the brick stored in record ``s`` is bit ``l & 31`` of
     word ``s * words_per_brick(size) + (l >> 5)``, ``l = (lz*size + ly)*size + lx``;
     there are ``stored`` records, ``slots`` those of ``occupied_flat``. A cell's bit
-    is set when its 8 corners are finite and bracket ``iso``. ``pool``, ``dtype``:
-    the stored samples (:mod:`.layout`); ``iso`` the kernel's iso value (a drjit
-    array, so the kernel is reused for new values).
-
-    With many occupied bricks of up to :data:`BRICK_LANE_MAX` cells a side, a lane
-    tests the cells of one word of a brick (reading each of their samples once and
-    writing the word); otherwise a lane takes a run of up to :data:`ROW_CHUNK`
-    cells along x: it reads the four rows of samples around them once (each sample
-    serves two cells) and writes their bits with one or two ORs.
+    is set when its range's levels bracket the level of ``iso``: every cell whose
+    8 finite corners bracket ``iso``, and the few others within a level of it, in
+    which the walk's solver finds no crossing. ``iso`` is the kernel's iso value (a
+    drjit array, so the kernel is reused for new values). A lane takes one word of a
+    brick's bits and reads its cells' 16 range words (2 bytes per cell, where the
+    samples take 4 per sample and more): this is what a new iso value costs.
     """
     n_occ = int(occupied_flat.size)
-    bits = dr.zeros(mi.UInt32, max(stored * words_per_brick(size), 1))
+    wpb = words_per_brick(size)
+    bits = dr.zeros(mi.UInt32, max(stored * wpb, 1))
     if n_occ == 0:
         return bits
     dr.make_opaque(bits)  # a buffer of its own first: a literal's size would end up in the kernel
-    slots = mi.UInt32(slots.astype(np.uint32))
-    occupied_flat = mi.UInt32(occupied_flat)
-    if size <= BRICK_LANE_MAX and n_occ * words_per_brick(size) >= LLVM_BLOCK * dr.thread_count():
-        sub_mask, brick = _brick_lane_bits(pool, dtype, res, size, occupied_flat, slots, iso, bits)
-    else:
-        sub_mask, brick = _row_lane_bits(pool, dtype, res, size, occupied_flat, slots, iso, bits)
+    lane = dr.arange(mi.UInt32, n_occ * wpb)
+    index = lane // wpb
+    part = lane - index * wpb  # the word of the brick's bits
+    brick = dr.gather(mi.UInt32, mi.UInt32(occupied_flat), index)
+    slot = dr.gather(mi.UInt32, mi.UInt32(slots.astype(np.uint32)), index)
+    low_of, k = dr.gather(mi.Float, scales, 2 * slot), dr.gather(mi.Float, scales, 2 * slot + 1)
+    level = dr.select(k == 0, 0.0, dr.clip((iso - low_of) * k, 0, RANGE_LEVELS))
+    per = range_words(size)
+    word = mi.UInt32(0)
+    sub_mask = mi.UInt32(0)
+    half = size // 2
+    for i in range(RANGES_PER_BITS):
+        pair = part * RANGES_PER_BITS + i
+        there = pair < per
+        levels = dr.gather(mi.UInt32, ranges, slot * per + pair, there)
+        for h in (0, 1):
+            q = levels >> (16 * h)
+            on = there & (mi.Float(q & 0xFF) <= level) & (level <= mi.Float((q >> 8) & 0xFF))
+            word |= dr.select(on, mi.UInt32(1 << (2 * i + h)), 0)
+            if size % 2 == 0:
+                cell = 2 * pair + h
+                lx, ly, lz = cell % size, (cell // size) % size, cell // (size * size)
+                sub = lx // half | (ly // half) << 1 | (lz // half) << 2
+                sub_mask |= dr.select(on, mi.UInt32(1) << sub, 0)
+    dr.scatter(bits, word, slot * wpb + part)
     if size % 2 == 0:
         nbx, nby, _ = brick_shape(res, size)
         bx, by, bz = brick % nbx, (brick // nbx) % nby, brick // (nbx * nby)
@@ -251,112 +329,6 @@ def occupied_cell_bits(pool, dtype, res: tuple[int, int, int], size: int, occupi
     # ``bits`` or ``bricks`` before it runs fails ("remains dirty"). Run it now.
     dr.eval(bits, bricks)
     return bits
-
-
-def _brick_lane_bits(pool, dtype, res, size: int, occupied: mi.UInt32, slots: mi.UInt32, iso, bits: mi.UInt32):
-    """:func:`occupied_cell_bits` with a lane per word of an occupied brick's bits (its
-    z layers of cells, or the whole brick where one word holds it); returns its sub-brick
-    masks and bricks. The corner tests are reduced along x, then y, then z, so that each
-    sample's test is made once per lane. One word per lane: a second scatter into the
-    same array would start a second kernel, which reads the samples again."""
-    nbx, nby, _ = brick_shape(res, size)
-    side = layout.record_side(size)
-    wpb = words_per_brick(size)
-    layers = size if wpb == 1 else 32 // (size * size)  # z layers of cells per word
-    assert wpb == 1 or layers * size * size == 32, size  # a word holds whole layers
-    lane = dr.arange(mi.UInt32, dr.width(occupied) * wpb)
-    index = lane // wpb if wpb > 1 else lane
-    part = lane - index * wpb  # the word of the brick
-    brick = dr.gather(mi.UInt32, occupied, index)
-    slot = dr.gather(mi.UInt32, slots, index)
-    z0 = part * layers  # the lane's first layer of cells
-    origin = (brick % nbx * size, (brick // nbx) % nby * size, brick // (nbx * nby) * size + z0)
-    # the planes of samples around the lane's layers: one run in the record's order (x fastest)
-    count = (layers + 1) * side * side
-    samples = layout.sample_run(pool, dtype, slot * layout.record_stride(size) + z0 * side * side, count, count,
-                                True)
-    tests = [(v <= iso, v >= iso, dr.isfinite(v)) for v in samples]
-
-    def pairs(a, b):  # any below, any above, all finite over two sets of corners
-        return a[0] | b[0], a[1] | b[1], a[2] & b[2]
-
-    at = lambda x, y, z: tests[(z * side + y) * side + x]  # noqa: E731
-    along_x = {(x, y, z): pairs(at(x, y, z), at(x + 1, y, z))
-               for z in range(layers + 1) for y in range(side) for x in range(size)}
-    along_y = {(x, y, z): pairs(along_x[x, y, z], along_x[x, y + 1, z])
-               for z in range(layers + 1) for y in range(size) for x in range(size)}
-    inside = [[origin[axis] + k < n - 1 for k in range(size)] for axis, n in enumerate(res)]
-    word = mi.UInt32(0)
-    sub_mask = mi.UInt32(0)
-    half = size // 2
-    for z in range(layers):
-        subs: dict = {}
-        for y in range(size):
-            for x in range(size):
-                below, above, finite = pairs(along_y[x, y, z], along_y[x, y, z + 1])
-                on = below & above & finite & inside[0][x] & inside[1][y] & inside[2][z]
-                word |= dr.select(on, mi.UInt32(1 << ((z * size + y) * size + x)), 0)
-                if size % 2 == 0:
-                    sub = x // half | (y // half) << 1
-                    subs[sub] = subs[sub] | on if sub in subs else on
-        for sub, on in subs.items():  # the layer's half-size sub-bricks
-            sub_mask |= dr.select(on, mi.UInt32(1) << (sub | ((z0 + z) // half) << 2), 0)
-    dr.scatter(bits, word, slot * wpb + part)
-    return sub_mask, brick
-
-
-def _row_lane_bits(pool, dtype, res, size: int, occupied: mi.UInt32, slots: mi.UInt32, iso, bits: mi.UInt32):
-    """:func:`occupied_cell_bits` with a lane per run of cells along x; returns the
-    runs' sub-brick masks and bricks."""
-    nx, ny, nz = res
-    nbx, nby, _ = brick_shape(res, size)
-    chunk = min(size, ROW_CHUNK)
-    chunks = -(-size // chunk)
-    per = size * size * chunks  # lanes per brick: rows of the brick, times chunks per row
-    wpb = words_per_brick(size)
-    lane = dr.arange(mi.UInt32, dr.width(occupied) * per)
-    index = lane // per
-    local = lane - index * per
-    brick = dr.gather(mi.UInt32, occupied, index)
-    slot = dr.gather(mi.UInt32, slots, index)
-    bx = brick % nbx
-    by = (brick // nbx) % nby
-    bz = brick // (nbx * nby)
-    run = (local % chunks) * chunk  # local x of the run's first cell
-    ly = (local // chunks) % size
-    lz = local // (chunks * size)
-    row_ok = (by * size + ly < ny - 1) & (bz * size + lz < nz - 1)
-    # the four sample rows around the cells (y, z) .. (y + 1, z + 1), from the run on; a
-    # brick's last run ends at its row's last sample where runs do not divide the side
-    side = layout.record_side(size)
-    base = slot * layout.record_stride(size) + (lz * side + ly) * side + run
-    starts = [base + dy * side + dz * side * side for dz in (0, 1) for dy in (0, 1)]
-    rows = [layout.sample_run(pool, dtype, start, chunk + 1, mi.UInt32(size + 1) - run, row_ok) for start in starts]
-    below, above, finite = [], [], []
-    for k in range(chunk + 1):  # sample column k: the tests of its 4 samples
-        column = [r[k] for r in rows]
-        below.append(functools.reduce(operator.or_, (c <= iso for c in column)))
-        above.append(functools.reduce(operator.or_, (c >= iso for c in column)))
-        finite.append(functools.reduce(operator.and_, (dr.isfinite(c) for c in column)))
-    mask = mi.UInt32(0)
-    half = size // 2
-    sub_mask = mi.UInt32(0)
-    for k in range(chunk):
-        lx = run + k
-        on = (row_ok & (lx < size) & (bx * size + lx < nx - 1) & (below[k] | below[k + 1]) & (above[k] | above[k + 1])
-              & finite[k] & finite[k + 1])
-        mask |= dr.select(on, mi.UInt32(1 << k), 0)
-        if size % 2 == 0:
-            sub = (lx // half) | ((ly // half) << 1) | ((lz // half) << 2)
-            sub_mask |= dr.select(on, mi.UInt32(1) << sub, 0)
-    first = (lz * size + ly) * size + run  # the run's first cell, in the brick's bit order
-    word = slot * wpb + (first >> 5)
-    shift = first & 31
-    dr.scatter_reduce(dr.ReduceOp.Or, bits, mask << shift, word, mask != 0, mode=dr.ReduceMode.Local)
-    spill = shift + chunk > 32  # bits past the word boundary (then shift > 0: no shift by 32 is used)
-    dr.scatter_reduce(dr.ReduceOp.Or, bits, mask >> (32 - shift), word + 1, (mask != 0) & spill,
-                      mode=dr.ReduceMode.Local)
-    return sub_mask, brick
 
 
 def vertex_gradients(values: np.ndarray) -> np.ndarray:

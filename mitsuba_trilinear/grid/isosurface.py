@@ -15,7 +15,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import accel, kernel, layout, solvers
+from . import accel, kernel, solvers
 from .. import clipping
 from ..checks import as_int
 from ..hits import (Hits, check_ray_faults, device_hits, device_rays, hit_buffers, hits_from_device, kernel_rays,
@@ -186,7 +186,7 @@ class Isosurface:
             bricks, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick, pool.slot_of, flat)
         self._table = (pool, flat, (crop_lo, crop_shape))
         self.occupied_bricks = int(flat.size)
-        self.grid.bits = accel.occupied_cell_bits(pool.samples, pool.dtype, self.grid.res, self.grid.brick, flat,
+        self.grid.bits = accel.occupied_cell_bits(pool.ranges, pool.scales, self.grid.res, self.grid.brick, flat,
                                                   pool.slot_of[flat], pool.count, iso, bricks,
                                                   crop_lo, crop_shape)
         self.grid.iso = iso
@@ -249,9 +249,9 @@ class Isosurface:
     @package_call()
     def memory_bytes(self) -> int:
         """Bytes held beyond the stored samples (:attr:`sample_bytes`): brick ranges, brick
-        words, cell bits of the stored bricks, the bricks' record slots (for solvers
-        that need them), and the stored bricks' sample gradients if smooth normals."""
-        extra = self._brick_min.nbytes + self._brick_max.nbytes
+        words, cell bits and cell ranges of the stored bricks, the bricks' record slots (for
+        solvers that need them), and the stored bricks' sample gradients if smooth normals."""
+        extra = self._brick_min.nbytes + self._brick_max.nbytes + self._pool.range_bytes
         extra += 4 * dr.width(self.grid.bricks) + 4 * dr.width(self.grid.bits)
         if self.grid.slots is not None:
             extra += 4 * dr.width(self.grid.slots)

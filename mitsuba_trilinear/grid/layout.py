@@ -76,35 +76,6 @@ def sample(pool, dtype: np.dtype, index: mi.UInt32, active) -> mi.Float:
     return dr.gather(mi.Float, pool, index, active)
 
 
-def sample_run(pool, dtype: np.dtype, start: mi.UInt32, count: int, length, active) -> list:
-    """Samples ``start .. start + count - 1`` of the pool as float32, for runs along x;
-    only the first ``length`` (per lane, at most ``count``) are read, the others are 0.
-    Packed integers are unpacked from the words that hold the run, each gathered
-    once (about ``count / samples per word`` gathers, where :func:`sample` makes one
-    per sample)."""
-    dtype = np.dtype(dtype)
-    if dtype not in PACKED:
-        return [sample(pool, dtype, start + k, active & (k < length)) for k in range(count)]
-    bits, signed = PACKED[dtype]
-    per_word = 32 // bits
-    first = start // per_word
-    lead = start - first * per_word  # the run's first sample in the first word
-    words = [dr.gather(mi.UInt32, pool, first + j, active & (j * per_word < lead + length))
-             for j in range(-(-(count + per_word - 1) // per_word))]
-    out = []
-    for k in range(count):
-        q = lead + k  # the sample's place from the first word on: word k // per_word or the next
-        j = k // per_word
-        word = dr.select(q >= (j + 1) * per_word, words[min(j + 1, len(words) - 1)], words[j])
-        shift = (q % per_word) * bits
-        if signed:
-            value = mi.Float(mi.Int32(word << (32 - bits - shift)) >> (32 - bits))
-        else:
-            value = mi.Float((word >> shift) & ((1 << bits) - 1))
-        out.append(dr.select(k < length, value, 0.0))
-    return out
-
-
 def corner_indices(size: int, slot: mi.UInt32, local: mi.Vector3i) -> list:
     """Pool indices of the 8 corners (bits x | y << 1 | z << 2) of the cell at ``local``
     (``0 <= local < size``) of the brick stored in record ``slot``."""

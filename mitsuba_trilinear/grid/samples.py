@@ -36,7 +36,8 @@ class Pool:
     ``samples``: the device records (:mod:`.layout`; one of zeros when no brick is
     stored), ``dtype`` their storage type; ``slot_of``: per brick (flat ``[z, y, x]``)
     its record, -1 if not stored; ``count``: the stored bricks;
-    ``covers``: the value intervals (kernel units, or :data:`ALL`) it was made for.
+    ``covers``: the value intervals (kernel units, or :data:`ALL`) it was made for;
+    ``ranges``, ``scales``: the records' cell ranges (:func:`accel.cell_ranges`).
     """
 
     samples: object
@@ -44,10 +45,19 @@ class Pool:
     slot_of: np.ndarray
     count: int
     covers: tuple
+    ranges: object
+    scales: object
 
     @property
     def nbytes(self) -> int:
         return layout.pool_bytes(self.samples)
+
+    @property
+    def range_bytes(self) -> int:
+        """Device bytes of the cell ranges and their scales."""
+        import drjit as dr
+
+        return 4 * (dr.width(self.ranges) + dr.width(self.scales))
 
     def covered(self, interval) -> bool:
         if ALL in self.covers:
@@ -146,9 +156,14 @@ class SharedSamples:
         accel.check_stored_count(int(np.count_nonzero(stored)))  # before reading anything
         if current is not None and np.array_equal(stored.ravel(), current.slot_of >= 0):
             # the same bricks: keep their records (nothing is read again)
-            return Pool(current.samples, current.dtype, current.slot_of, current.count, tuple(covers))
+            return Pool(current.samples, current.dtype, current.slot_of, current.count, tuple(covers),
+                        current.ranges, current.scales)
         records, slot_of = self._records(brick, stored)
-        return Pool(layout.upload(records), self.dtype, slot_of, int(np.count_nonzero(stored)), tuple(covers))
+        samples = layout.upload(records)
+        flat = np.flatnonzero(stored.ravel())  # the records' bricks, in slot order
+        scales = accel.range_scales(lo.ravel()[flat], hi.ravel()[flat])
+        ranges, scales = accel.cell_ranges(samples, self.dtype, self._volume().resolution, brick, flat, scales)
+        return Pool(samples, self.dtype, slot_of, int(flat.size), tuple(covers), ranges, scales)
 
     def _records(self, size: int, stored: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The records of the ``stored`` bricks (flat order) and every brick's slot."""
