@@ -34,6 +34,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..frozen import frozen_kernel
 from . import layout
 from .distances import CLEARANCE_SHIFT, empty_words
 
@@ -122,17 +123,6 @@ def brick_occupancy(brick_min: np.ndarray, brick_max: np.ndarray, iso: float) ->
     return (brick_min <= iso32) & (iso32 <= brick_max)
 
 
-def _aligned_uint32(a: np.ndarray) -> mi.UInt32:
-    """``a`` as a device array that kernels may load: drjit imports numpy arrays in place,
-    and compiles a kernel that loads one for its address's alignment, which numpy's
-    allocations leave to chance (a new kernel each time it changes); a copy on 64 bytes keeps it."""
-    buffer = np.empty(a.size * 4 + 64, np.uint8)
-    start = -buffer.ctypes.data % 64
-    out = buffer[start:start + a.size * 4].view(np.uint32)
-    out[...] = np.asarray(a).ravel()
-    return mi.UInt32(out)
-
-
 def crop(occupied: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
     """Bounding box of the occupied bricks: ``(lo, shape)``, both ``[z, y, x]`` in bricks
     (shape ``(0, 0, 0)`` when none is occupied)."""
@@ -180,7 +170,7 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray,
         return mi.UInt32(1 << CLEARANCE_SHIFT), flat.astype(np.uint32, copy=False), lo, shape
     words = empty_words(region)
     values = OCCUPIED | (slots.astype(np.uint32) << 8) | (0 if size % 2 == 0 else SUB_MASKS)
-    dr.scatter(words, _aligned_uint32(values), _aligned_uint32(np.flatnonzero(region.ravel())))
+    dr.scatter(words, layout.device_uint32(values), layout.device_uint32(np.flatnonzero(region.ravel())))
     dr.eval(words)  # the scatters run now, before others (the sub-brick masks) are queued on the words
     return words, flat.astype(np.uint32, copy=False), lo, shape
 
@@ -243,7 +233,7 @@ def cell_ranges(pool, dtype, res: tuple[int, int, int], size: int, bricks: np.nd
     lane = dr.arange(mi.UInt32, max(count, 1) * per)
     slot = lane // per
     pair = lane - slot * per
-    brick = dr.gather(mi.UInt32, mi.UInt32(bricks.astype(np.uint32) if count else np.zeros(1, np.uint32)), slot)
+    brick = dr.gather(mi.UInt32, layout.device_uint32(bricks), slot)
     scale_of = mi.Float(scales.ravel() if count else np.zeros(2, np.float32))
     low_of, k = dr.gather(mi.Float, scale_of, 2 * slot), dr.gather(mi.Float, scale_of, 2 * slot + 1)
     nbx, nby, _ = brick_shape(res, size)
@@ -269,13 +259,28 @@ def cell_ranges(pool, dtype, res: tuple[int, int, int], size: int, bricks: np.nd
     return word, scale_of
 
 
+@functools.lru_cache(maxsize=8)
+def _sub_brick_cells(size: int) -> np.ndarray:
+    """Per word of a brick's cell bits and half-size sub-brick (``[part, sub]``, sub
+    ``sx | sy << 1 | sz << 2``): the bits of the word's cells that lie in the sub-brick."""
+    cell = np.arange(words_per_brick(size) * 32)
+    lx, ly, lz = cell % size, cell // size % size, cell // (size * size)
+    half = size // 2
+    sub = np.where(cell < size**3, lx // half | (ly // half) << 1 | (lz // half) << 2, 8)
+    bits = np.uint64(1) << (cell % 32).astype(np.uint64)
+    table = np.zeros((words_per_brick(size), 8), np.uint64)
+    for s in range(8):
+        table[:, s] = np.where(sub == s, bits, 0).reshape(-1, 32).sum(axis=1)
+    return table.astype(np.uint32)
+
+
 def occupied_cell_bits(ranges, scales, res: tuple[int, int, int], size: int, occupied_flat: np.ndarray,
                        slots: np.ndarray, stored: int, iso, bricks: mi.UInt32,
-                       crop_lo: tuple[int, int, int], crop_shape: tuple[int, int, int]) -> mi.UInt32:
+                       crop_lo: tuple[int, int, int], crop_shape: tuple[int, int, int]) -> tuple:
     """One bit per cell of the occupied bricks, computed on the device from the cell ranges
-    (:func:`cell_ranges`); sets the sub-brick masks of ``bricks`` (the words of
-    :func:`brick_table`, over the crop region ``crop_lo``, ``crop_shape``, ``[z, y, x]``)
-    on the way.
+    (:func:`cell_ranges`), and the words ``bricks`` of :func:`brick_table` (over the crop
+    region ``crop_lo``, ``crop_shape``, ``[z, y, x]``) with their sub-brick masks set:
+    ``(bits, bricks)``.
 
     Cell ``(lx, ly, lz)`` of the brick stored in record ``s`` is bit ``l & 31`` of
     word ``s * words_per_brick(size) + (l >> 5)``, ``l = (lz*size + ly)*size + lx``;
@@ -285,25 +290,34 @@ def occupied_cell_bits(ranges, scales, res: tuple[int, int, int], size: int, occ
     which the walk's solver finds no crossing. ``iso`` is the kernel's iso value (a
     drjit array, so the kernel is reused for new values). A lane takes one word of a
     brick's bits and reads its cells' 16 range words (2 bytes per cell, where the
-    samples take 4 per sample and more): this is what a new iso value costs.
+    samples take 4 per sample and more): this is what a new iso value costs, with
+    the kernel replayed, not traced again.
     """
     n_occ = int(occupied_flat.size)
     wpb = words_per_brick(size)
-    bits = dr.zeros(mi.UInt32, max(stored * wpb, 1))
+    bits = dr.zeros(mi.UInt32, max(stored * wpb, 1))  # not opaque: drjit would copy it before the scatter
     if n_occ == 0:
-        return bits
-    dr.make_opaque(bits)  # a buffer of its own first: a literal's size would end up in the kernel
-    lane = dr.arange(mi.UInt32, n_occ * wpb)
+        return bits, bricks
+    table = layout.device_uint32(_sub_brick_cells(size)) if size % 2 == 0 else mi.UInt32(0)
+    # opaque: the crop region changes with the iso value and the samples, the kernel does not
+    crop = tuple(dr.opaque(mi.UInt32, v, 1) for v in (*crop_lo, *crop_shape[1:]))
+    return _cell_bits(ranges, scales, dr.arange(mi.UInt32, n_occ * wpb), layout.device_uint32(occupied_flat),
+                      layout.device_uint32(slots), iso, bits, bricks, table, crop, res, size)
+
+
+@frozen_kernel(limit=8, warn_after=2**31 - 1)
+def _cell_bits(ranges, scales, lane, occupied, slots, iso, bits, bricks, table, crop, res, size):
+    """The kernel of :func:`occupied_cell_bits` (``lane``: one per word of bits to make;
+    ``table``: :func:`_sub_brick_cells` for even sizes; ``crop``: ``z0, y0, x0, cy, cx``)."""
+    wpb = words_per_brick(size)
     index = lane // wpb
     part = lane - index * wpb  # the word of the brick's bits
-    brick = dr.gather(mi.UInt32, mi.UInt32(occupied_flat), index)
-    slot = dr.gather(mi.UInt32, mi.UInt32(slots.astype(np.uint32)), index)
+    brick = dr.gather(mi.UInt32, occupied, index)
+    slot = dr.gather(mi.UInt32, slots, index)
     low_of, k = dr.gather(mi.Float, scales, 2 * slot), dr.gather(mi.Float, scales, 2 * slot + 1)
     level = dr.select(k == 0, 0.0, dr.clip((iso - low_of) * k, 0, RANGE_LEVELS))
     per = range_words(size)
     word = mi.UInt32(0)
-    sub_mask = mi.UInt32(0)
-    half = size // 2
     for i in range(RANGES_PER_BITS):
         pair = part * RANGES_PER_BITS + i
         there = pair < per
@@ -312,23 +326,19 @@ def occupied_cell_bits(ranges, scales, res: tuple[int, int, int], size: int, occ
             q = levels >> (16 * h)
             on = there & (mi.Float(q & 0xFF) <= level) & (level <= mi.Float((q >> 8) & 0xFF))
             word |= dr.select(on, mi.UInt32(1 << (2 * i + h)), 0)
-            if size % 2 == 0:
-                cell = 2 * pair + h
-                lx, ly, lz = cell % size, (cell // size) % size, cell // (size * size)
-                sub = lx // half | (ly // half) << 1 | (lz // half) << 2
-                sub_mask |= dr.select(on, mi.UInt32(1) << sub, 0)
     dr.scatter(bits, word, slot * wpb + part)
-    if size % 2 == 0:
+    if size % 2 == 0:  # the sub-bricks holding a set bit: the word against each one's cells
+        sub_mask = mi.UInt32(0)
+        cells = _sub_brick_cells(size)
+        for sub in range(8):
+            mask = dr.gather(mi.UInt32, table, part * 8 + sub) if wpb > 1 else int(cells[0, sub])
+            sub_mask |= dr.select((word & mask) != 0, mi.UInt32(1 << sub), 0)
         nbx, nby, _ = brick_shape(res, size)
         bx, by, bz = brick % nbx, (brick // nbx) % nby, brick // (nbx * nby)
-        # opaque: the crop region changes with the iso value and the samples, the kernel does not
-        (z0, y0, x0), (_, cy, cx) = ((dr.opaque(mi.UInt32, v, 1) for v in t) for t in (crop_lo, crop_shape))
+        z0, y0, x0, cy, cx = crop
         in_crop = ((bz - z0) * cy + (by - y0)) * cx + (bx - x0)
         dr.scatter_reduce(dr.ReduceOp.Or, bricks, sub_mask, in_crop, sub_mask != 0, mode=dr.ReduceMode.Local)
-    # A pending scatter belongs to this thread's drjit state: another thread reading
-    # ``bits`` or ``bricks`` before it runs fails ("remains dirty"). Run it now.
-    dr.eval(bits, bricks)
-    return bits
+    return bits, bricks
 
 
 def vertex_gradients(values: np.ndarray) -> np.ndarray:

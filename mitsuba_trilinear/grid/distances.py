@@ -21,6 +21,9 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..frozen import frozen_kernel
+from .layout import device_uint32
+
 #: Bits per octant of ray directions of an empty brick's :func:`distance_ahead` (its
 #: word's bits 0..23, see :func:`brick_table`), and the largest distance they hold.
 AHEAD_BITS = 3
@@ -109,17 +112,23 @@ def _clearance_planes(occupied: np.ndarray, cap: int) -> list:
 def _device_rows(packed: np.ndarray) -> mi.UInt32:
     """Packed rows (:func:`_pack_rows`, ``[w, z, y]`` uint64) on the device as uint32
     words ``[z, y, q]``: bit ``i`` of word ``q`` is x = ``32 q + i``."""
-    return mi.UInt32(np.ascontiguousarray(np.moveaxis(packed, 0, 2)).view(np.uint32).ravel())
+    return device_uint32(np.ascontiguousarray(np.moveaxis(packed, 0, 2)).view(np.uint32))
 
 
 class _Rows:
     """Device bit rows ``[z, y, q]`` of a ``(nz, ny, words)`` array, sizes opaque (the
-    arrays change with the iso value, the kernels do not)."""
+    arrays change with the iso value, the kernels do not). A PyTree (drjit's loops and
+    frozen functions take it apart): ``lane`` numbers the words, made outside the
+    frozen kernel that reads it (a size made inside one would be replayed as recorded)."""
 
-    def __init__(self, nz: int, ny: int, words: int):
+    DRJIT_STRUCT = {"nz": mi.UInt32, "ny": mi.UInt32, "words": mi.UInt32, "inverse_ny": mi.Float64,
+                    "inverse_words": mi.Float64, "lane": mi.UInt32}
+
+    def __init__(self, nz: int = 1, ny: int = 1, words: int = 1, lanes: bool = False):
         self.nz, self.ny, self.words = (dr.opaque(mi.UInt32, v, 1) for v in (nz, ny, words))
-        self.inverse = [dr.opaque(mi.Float64, 1.0 / v, 1) for v in (ny, words)]
-        self.count = nz * ny * words
+        self.inverse_ny, self.inverse_words = (dr.opaque(mi.Float64, 1.0 / v, 1) for v in (ny, words))
+        self.lane = dr.arange(mi.UInt32, nz * ny * words) if lanes else mi.UInt32(0)
+        dr.make_opaque(self.lane)  # in memory: a counter would enter a frozen kernel with its recorded size
 
     @staticmethod
     def _divmod(n: mi.UInt32, d: mi.UInt32, inverse: mi.Float64):
@@ -131,9 +140,9 @@ class _Rows:
         return quotient, n - quotient * d
 
     def lanes(self):
-        """A lane per word: ``(z, y, q)``."""
-        row, q = self._divmod(dr.arange(mi.UInt32, self.count), self.words, self.inverse[1])
-        z, y = self._divmod(row, self.ny, self.inverse[0])
+        """A lane per word: ``(z, y, q)`` (made with ``lanes=True``)."""
+        row, q = self._divmod(self.lane, self.words, self.inverse_words)
+        z, y = self._divmod(row, self.ny, self.inverse_ny)
         return z, y, q
 
     def at(self, rows: mi.UInt32, z, y, q, outside: int | None = None) -> mi.UInt32:
@@ -181,9 +190,28 @@ def empty_words(occupied: np.ndarray) -> mi.UInt32:
     padded = np.zeros((nz + back, ny + back, nx + back), bool)
     padded[back:, back:, back:] = occupied
     # a spare word ends each row: the words a row's last brick needs stay in the row
-    rows = _Rows(nz + back, ny + back, 2 * (_row_words(nx + back) + 1))
+    rows = _Rows(nz + back, ny + back, 2 * (_row_words(nx + back) + 1), lanes=True)
+    empty = _device_rows(~_pack_rows(padded, spare=1))  # past a row's end: empty, as beyond the array
+    # as many clearance planes as it has bits, whatever the data: the same kernels for all
+    clearance = _clearance_planes(occupied, MAX_CLEARANCE)
+    clearance += [np.zeros((_row_words(nx), nz, ny), np.uint64)] * (MAX_CLEARANCE.bit_length() - len(clearance))
+    host_rows = _Rows(nz, ny, 2 * _row_words(nx))  # the host's rows: 64 bricks to a word
+    words = dr.zeros(mi.UInt32, nz * ny * nx)  # not opaque: drjit would copy it before the scatters
+    planes = [_device_rows(c) for c in clearance]
+    words = _distance_words(empty, planes, rows, _Rows(nz, ny, -(-nx // 32), lanes=True), host_rows,
+                            dr.opaque(mi.UInt32, nx, 1), words)
+    return words
+
+
+@frozen_kernel(limit=4, warn_after=2**31 - 1)
+def _distance_words(empty: mi.UInt32, clearance: list, rows: _Rows, out_rows: _Rows, host_rows: _Rows,
+                    width: mi.UInt32, words: mi.UInt32) -> mi.UInt32:
+    """The device part of :func:`empty_words` (``empty``: the padded array's empty bits,
+    ``clearance``: the clearance's bit planes from the host, ``words``: zeros), replayed:
+    tracing its kernels cost more than running them for all but the largest arrays."""
+    back = MAX_AHEAD - 1
     z, y, q = rows.lanes()
-    levels = [_device_rows(~_pack_rows(padded, spare=1))]  # past a row's end: empty, as beyond the array
+    levels = [empty]
     for _ in range(1, MAX_AHEAD):  # E_k: E_(k-1) at b and its 7 neighbours towards +x, +y, +z
         prev = levels[-1]
         ends = [functools.reduce(operator.and_, (rows.at(prev, z + dz, y + dy, q + dq, 0xFFFFFFFF)
@@ -193,19 +221,18 @@ def empty_words(occupied: np.ndarray) -> mi.UInt32:
         dr.eval(level)
         levels.append(level)
 
-    out_rows = _Rows(nz, ny, -(-nx // 32))
     z, y, q = out_rows.lanes()
     planes = []  # bit p of the words, as 32-brick plane words
     for octant in range(8):
         neg_x, neg_y, neg_z = octant & 1, (octant >> 1) & 1, (octant >> 2) & 1
-        empty = [None]  # empty[k]: is the octant's cube of side k empty (k = 1..MAX_AHEAD)?
+        cube_empty = [None]  # cube_empty[k]: is the octant's cube of side k empty (k = 1..MAX_AHEAD)?
         for k, level in enumerate(levels):
             zp, yp = z + (back - k * neg_z), y + (back - k * neg_y)
             shift = back - k * neg_x  # padded x of the word's first brick, past 32 q
             word = rows.at(level, zp, yp, q)
             if shift:
                 word = (word >> shift) | (rows.at(level, zp, yp, q + 1) << (32 - shift))
-            empty.append(word)
+            cube_empty.append(word)
         for bit in range(AHEAD_BITS):
             plane = mi.UInt32(0)
             k = 1
@@ -214,19 +241,12 @@ def empty_words(occupied: np.ndarray) -> mi.UInt32:
                     a = k
                     while k < MAX_AHEAD and ((k + 1) >> bit) & 1:
                         k += 1
-                    plane |= empty[a] & ~empty[k + 1] if k < MAX_AHEAD else empty[a]
+                    plane |= cube_empty[a] & ~cube_empty[k + 1] if k < MAX_AHEAD else cube_empty[a]
                 k += 1
             planes.append(plane)
-    # as many clearance planes as it has bits, whatever the data: one kernel for all
-    clearance = _clearance_planes(occupied, MAX_CLEARANCE)
-    clearance += [np.zeros((_row_words(nx), nz, ny), np.uint64)] * (MAX_CLEARANCE.bit_length() - len(clearance))
-    host_rows = _Rows(nz, ny, 2 * _row_words(nx))  # the host's rows: 64 bricks to a word
-    planes += [host_rows.at(_device_rows(c), z, y, q) for c in clearance]
+    planes += [host_rows.at(c, z, y, q) for c in clearance]
     planes.append(mi.UInt32(0))  # bit 31: not occupied
-    words = dr.zeros(mi.UInt32, nz * ny * nx)
-    dr.make_opaque(words)  # a buffer of its own first: a literal's size would end up in the kernel
     x0 = q * 32
-    width = dr.opaque(mi.UInt32, nx, 1)
     for i, word in enumerate(transpose32(planes)):
         # added to zeros, each word once: plain scatters into one array would start a kernel each
         dr.scatter_add(words, word, (z * out_rows.ny + y) * width + x0 + i, x0 + i < width,

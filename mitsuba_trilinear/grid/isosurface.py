@@ -186,9 +186,9 @@ class Isosurface:
             bricks, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick, pool.slot_of, flat)
         self._table = (pool, flat, (crop_lo, crop_shape))
         self.occupied_bricks = int(flat.size)
-        self.grid.bits = accel.occupied_cell_bits(pool.ranges, pool.scales, self.grid.res, self.grid.brick, flat,
-                                                  pool.slot_of[flat], pool.count, iso, bricks,
-                                                  crop_lo, crop_shape)
+        self.grid.bits, bricks = accel.occupied_cell_bits(pool.ranges, pool.scales, self.grid.res, self.grid.brick,
+                                                          flat, pool.slot_of[flat], pool.count, iso, bricks,
+                                                          crop_lo, crop_shape)
         self.grid.iso = iso
         self.grid.values = pool.samples
         if self.normals == "smooth":

@@ -54,6 +54,22 @@ def upload(records: np.ndarray):
     return mi.Float(flat.astype(np.float32, copy=False))
 
 
+def device_uint32(a: np.ndarray) -> mi.UInt32:
+    """``a`` (any integer array, values in uint32) copied into a device array of drjit's own.
+
+    drjit imports a numpy array in place: a kernel that loads one is compiled for the
+    array's alignment (which numpy leaves to chance: a new kernel when it changes), and
+    a frozen kernel replayed on it may read it after numpy freed it (wrong words seen on
+    the CPU). A copy into memory that drjit allocated, and keeps, has neither problem."""
+    a = np.asarray(a).ravel()
+    if dr.backend_v(mi.UInt32) != dr.JitBackend.LLVM:  # the others copy anyway
+        return mi.UInt32(a.astype(np.uint32, copy=False))
+    out = dr.empty(mi.UInt32, max(a.size, 1))
+    dr.eval(out)
+    out.numpy()[:a.size] = a  # the CPU view of the device memory
+    return out if a.size else mi.UInt32(0)
+
+
 def pool_bytes(pool) -> int:
     """Device bytes of a pool made by :func:`upload`."""
     itemsize = 2 if dr.type_v(pool) == dr.VarType.Float16 else 4
