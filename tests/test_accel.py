@@ -155,6 +155,27 @@ def test_brick_words_hold_clearance_and_distance_ahead(rng):
         np.testing.assert_array_equal(decoded[empty], ahead[..., o][empty])
 
 
+def test_brick_words_of_one_isosurface_after_another(rng):
+    """The brick words' device part replays one recorded kernel for every array (set_iso,
+    new isosurfaces): each replay holds the words of its own occupancy, whatever came
+    before (a replay once read host arrays that numpy had freed meanwhile)."""
+    v = _random_volume(rng, shape=(9, 12, 14))
+    for size in (5, 3, 4, 5, 3):
+        for iso in (0.5, 0.97, float(v[3, 4, 5])):
+            surf = mt.Isosurface(mt.Volume(v), iso, macrocell=size, iso_range="iso")
+            (z0, y0, x0), (cz, cy, cx) = _crop(surf)
+            nbx, nby, nbz = surf.grid.brick_res
+            bz, by, bx = np.meshgrid(np.arange(nbz), np.arange(nby), np.arange(nbx), indexing="ij")
+            words = _word_of_brick(surf, bz, by, bx)[z0:z0 + cz, y0:y0 + cy, x0:x0 + cx]
+            occupied = words >= accel.OCCUPIED
+            empty = ~occupied
+            np.testing.assert_array_equal(words[empty] >> distances.CLEARANCE_SHIFT,
+                                          distances.brick_clearance(occupied)[empty])
+            ahead = _brute_distance_ahead(occupied)
+            for o in range(8):
+                np.testing.assert_array_equal((words[empty] >> (3 * o)) & 7, ahead[..., o][empty])
+
+
 def _brute_level_brackets(surf, iso):
     """Cells [z, y, x] whose range's levels in their brick's range bracket the level of
     ``iso`` (accel.cell_ranges and occupied_cell_bits in numpy float32): the cell bits."""
