@@ -191,7 +191,8 @@ PACKET = 8
 def hit_buffers(n: int) -> tuple:
     """Made outside kernels for :func:`device_hits`: the uninitialized row buffer of ``n``
     rays (flat, ``PACKET * n`` float32) and the rays' lane index ``0 .. n - 1`` (in
-    memory: a frozen kernel may not size anything by the rays; kept for the last ``n``)."""
+    memory: a frozen kernel may not size anything by the rays; kept for the last ``n``
+    up to :data:`KEPT_LANES`, so that no large call leaves its index behind)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -200,12 +201,15 @@ def hit_buffers(n: int) -> tuple:
         lanes = dr.arange(mi.UInt32, n)
         dr.make_opaque(lanes)
         _LANES.clear()
-        _LANES[n] = lanes
+        if n <= KEPT_LANES:
+            _LANES[n] = lanes
     # not made opaque: drjit then copies it before the first scatter into it (drjit 1.5)
     return dr.empty(mi.Float, PACKET * n), lanes
 
 
 _LANES: dict = {}
+#: The largest ray count whose lane index :func:`hit_buffers` keeps (4 bytes a ray).
+KEPT_LANES = 1 << 22
 
 
 def device_hits(t, normal, cell, local, valid, rows, lanes) -> tuple:

@@ -131,6 +131,24 @@ def test_hits_have_the_documented_fields(kind):
     assert hits.normal[0, 0] > 0.9 and hits.normal[2, 2] < -0.9
 
 
+
+def test_hit_rows_of_calls_with_other_ray_counts(monkeypatch):
+    """Every call writes its own rows (the frozen kernel is replayed for each ray count),
+    and only small calls leave their lane index behind."""
+    from mitsuba_trilinear import hits as mt_hits
+
+    monkeypatch.setattr(mt_hits, "KEPT_LANES", 100)
+    vol = mt.data.blobs("cube", 17)
+    surf = mt.Isosurface(vol, 0.25)
+    rng = np.random.default_rng(3)
+    o, d = rng.uniform(-2, 2, (300, 3)), rng.normal(size=(300, 3))
+    whole = surf.intersect(o, d)
+    for n in (300, 37, 100, 101, 300, 5):
+        part = surf.intersect(o[:n], d[:n])
+        for field in ("t", "normal", "cell", "local"):
+            np.testing.assert_array_equal(getattr(part, field), getattr(whole, field)[:n])
+        assert list(mt_hits._LANES) == ([n] if n <= 100 else [])
+
 def test_shared_cache_makes_outside_its_lock_and_keeps_the_first_value():
     """The one cache of loaded volumes, data sets and device copies: a thread making a value
     holds no lock (another thread is served meanwhile), the first value stored wins, and an
