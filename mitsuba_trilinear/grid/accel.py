@@ -202,9 +202,10 @@ def range_words(size: int) -> int:
 
 
 def range_scales(brick_min: np.ndarray, brick_max: np.ndarray) -> np.ndarray:
-    """Per brick ``(min, scale)``, float32, shape ``brick_min.shape + (2,)``: a value ``v`` of the brick is at level
-    ``(v - min) * scale`` of :data:`RANGE_LEVELS` (``scale = RANGE_LEVELS / (max - min)``;
-    0 where the range is empty or not finite: every cell of such a brick is a candidate)."""
+    """Per brick ``(min, scale)``, float32, shape ``brick_min.shape + (2,)``: a value ``v``
+    of the brick is at level ``(v - min) * scale`` of :data:`RANGE_LEVELS` (``scale =
+    RANGE_LEVELS / (max - min)``; 0 where the range is empty or not finite: every cell
+    of such a brick is a candidate)."""
     lo, hi = np.asarray(brick_min, np.float32), np.asarray(brick_max, np.float32)
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         span = hi - lo
@@ -234,7 +235,8 @@ def cell_ranges(pool, dtype, res: tuple[int, int, int], size: int, bricks: np.nd
     slot = lane // per
     pair = lane - slot * per
     brick = dr.gather(mi.UInt32, layout.device_uint32(bricks), slot)
-    scale_of = mi.Float(scales.ravel() if count else np.zeros(2, np.float32))
+    scales = np.ascontiguousarray(scales if count else np.zeros((1, 2)), np.float32)  # drjit cannot gather from nothing
+    scale_of = dr.reinterpret_array(mi.Float, layout.device_uint32(scales.view(np.uint32)))
     low_of, k = dr.gather(mi.Float, scale_of, 2 * slot), dr.gather(mi.Float, scale_of, 2 * slot + 1)
     nbx, nby, _ = brick_shape(res, size)
     origin = (brick % nbx * size, (brick // nbx) % nby * size, brick // (nbx * nby) * size)

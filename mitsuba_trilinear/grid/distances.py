@@ -128,7 +128,6 @@ class _Rows:
         self.nz, self.ny, self.words = (dr.opaque(mi.UInt32, v, 1) for v in (nz, ny, words))
         self.inverse_ny, self.inverse_words = (dr.opaque(mi.Float64, 1.0 / v, 1) for v in (ny, words))
         self.lane = dr.arange(mi.UInt32, nz * ny * words) if lanes else mi.UInt32(0)
-        dr.make_opaque(self.lane)  # in memory: a counter would enter a frozen kernel with its recorded size
 
     @staticmethod
     def _divmod(n: mi.UInt32, d: mi.UInt32, inverse: mi.Float64):
