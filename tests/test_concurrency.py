@@ -52,6 +52,7 @@ MIXED = """
         \"\"\"``readers`` threads intersect ``count`` times each while a setter walks through
         ``states``; returns the results and the state set last.\"\"\"
         reading = threading.Event()
+        changed = threading.Event()  # the setter has set a second state
         last = []
 
         def setter():
@@ -62,10 +63,14 @@ MIXED = """
                 surf.set_clip(plane=cut)
                 last[:] = [(iso, cut)]
                 k += 1
+                if k == 2:
+                    changed.set()
             return k
 
-        def reader():
-            return [key(surf.intersect(o, d)) for _ in range(count)]
+        def reader():  # half the calls, then the other half once the state has changed at least once
+            out = [key(surf.intersect(o, d)) for _ in range(count // 2)]
+            changed.wait(WAIT)
+            return out + [key(surf.intersect(o, d)) for _ in range(count - count // 2)]
 
         reading.set()
         with cf.ThreadPoolExecutor(readers + 1) as pool:
