@@ -74,8 +74,9 @@ def validated_rays(origins, directions, tmin, tmax,
     """(N, 3) origins and directions and (N,) tmin, tmax as float64, or ``ValueError`` naming the argument.
 
     ``for_kernel``: what :func:`device_rays` takes instead. Origins, directions and
-    bound arrays given as float32 stay so, scalar bounds become float32 arrays
-    (kernels convert exactly what they are given, saving copies), and the values of
+    bound arrays given as float32 stay so, scalar bounds stay 0-d float32 arrays
+    (one value for every ray: kernels convert exactly what they are given, saving
+    copies), and the values of
     the arrays are not looked at: the kernel reads them anyway and reports
     non-finite origins or directions and NaN bounds (:func:`kernel_rays`,
     :func:`check_ray_faults`), where a pass on the host costs up to a quarter of
@@ -95,7 +96,7 @@ def _ray_bound(name: str, value, n: int, default: float, for_kernel: bool = Fals
     if a.ndim == 0:
         if np.isnan(a):
             raise ValueError(f"{name}: contains NaN")
-        return np.full(n, a, np.float32 if for_kernel else np.float64)
+        return np.asarray(a, np.float32) if for_kernel else np.full(n, a, np.float64)
     if a.shape != (n,):
         raise ValueError(f"{name}: expected a number or an array of shape ({n},), got shape {a.shape}")
     if not for_kernel and a.size and np.isnan(a.max()):  # max propagates NaN
@@ -128,11 +129,14 @@ def _all_finite(a: np.ndarray) -> bool:
 def device_rays(o: np.ndarray, d: np.ndarray, tmin: np.ndarray, tmax: np.ndarray) -> tuple:
     """Rays of ``validated_rays(..., for_kernel=True)`` as device arrays, for
     :func:`kernel_rays`: origins and directions flat, everything in its type
-    (float32 or float64)."""
+    (float32 or float64); a 0-d bound is one opaque value for every ray (no array
+    of copies to write and read)."""
+    import drjit as dr
     import mitsuba as mi
 
     def flat(a):
-        return (mi.Float if a.dtype == np.float32 else mi.Float64)(a.ravel())
+        kind = mi.Float if a.dtype == np.float32 else mi.Float64
+        return dr.opaque(kind, float(a), 1) if a.ndim == 0 else kind(a.ravel())
 
     return flat(o), flat(d), flat(tmin), flat(tmax)
 

@@ -149,6 +149,26 @@ def test_hit_rows_of_calls_with_other_ray_counts(monkeypatch):
             np.testing.assert_array_equal(getattr(part, field), getattr(whole, field)[:n])
         assert list(mt_hits._LANES) == ([n] if n <= 100 else [])
 
+
+@pytest.mark.parametrize("kind", ["grid", "tetrahedral"])
+def test_a_number_for_a_bound_is_that_value_for_every_ray(kind):
+    """Scalar bounds reach the kernel as one value (no array of copies); the hits are
+    those of the same bounds given per ray, in calls of either kind in any order."""
+    from mitsuba_trilinear.tet.build import cube_grid_tets
+
+    vol = mt.data.blobs("cube", 13)
+    surf = mt.Isosurface(vol, 0.3) if kind == "grid" else mt.TetIsosurface(cube_grid_tets(vol.values, vol.spacing,
+                                                                                          vol.offset), 0.3)
+    rng = np.random.default_rng(4)
+    o, d = rng.uniform(-2, 2, (500, 3)), rng.normal(size=(500, 3))
+    for tmin, tmax in ((0.0, np.inf), (0.5, 2.5), (0.0, np.inf), (1.0, 1.5)):
+        scalar = surf.intersect(o, d, tmin=tmin, tmax=tmax)
+        per_ray = surf.intersect(o, d, tmin=np.full(500, tmin), tmax=np.full(500, tmax))
+        for field in ("t", "normal", "cell", "local"):
+            np.testing.assert_array_equal(getattr(scalar, field), getattr(per_ray, field))
+        hit = np.isfinite(scalar.t)
+        assert hit.any() and np.all((scalar.t[hit] >= tmin) & (scalar.t[hit] <= tmax))
+
 def test_shared_cache_makes_outside_its_lock_and_keeps_the_first_value():
     """The one cache of loaded volumes, data sets and device copies: a thread making a value
     holds no lock (another thread is served meanwhile), the first value stored wins, and an
