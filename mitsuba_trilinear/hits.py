@@ -76,11 +76,10 @@ def validated_rays(origins, directions, tmin, tmax,
     ``for_kernel``: what :func:`device_rays` takes instead. Origins, directions and
     bound arrays given as float32 stay so, scalar bounds stay 0-d float32 arrays
     (one value for every ray: kernels convert exactly what they are given, saving
-    copies), and the values of
-    the arrays are not looked at: the kernel reads them anyway and reports
-    non-finite origins or directions and NaN bounds (:func:`kernel_rays`,
-    :func:`check_ray_faults`), where a pass on the host costs up to a quarter of
-    the trace."""
+    copies), and the values of the arrays are not looked at: the kernel reads them
+    anyway and reports non-finite origins or directions and NaN bounds
+    (:func:`kernel_rays`, :func:`check_ray_faults`), where a pass on the host costs
+    up to a quarter of the trace."""
     o = _rays("origins", origins, for_kernel)
     d = _rays("directions", directions, for_kernel)
     if o.shape != d.shape:
@@ -207,7 +206,7 @@ def hit_buffers(n: int) -> tuple:
         _LANES.clear()
         if n <= KEPT_LANES:
             _LANES[n] = lanes
-    # not made opaque: drjit then copies it before the first scatter into it (drjit 1.5)
+    # left unevaluated: made opaque, drjit would copy it before the first scatter into it (drjit 1.5)
     return dr.empty(mi.Float, PACKET * n), lanes
 
 
