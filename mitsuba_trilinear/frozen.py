@@ -106,10 +106,18 @@ def collector_paused() -> Iterator[None]:
                     gc.enable()
 
 
+#: ``warn_after`` of :func:`frozen_kernel` unless given: never. The package's kernels
+#: record anew for new layouts of their inputs (a new iso value's occupancy, a tet
+#: boundary's new scene), which costs no more than tracing them plainly.
+NEVER_WARN = 2**31 - 1
+
+
 def frozen_kernel(**options) -> Callable[[Callable], Callable]:
     """``dr.freeze(**options)`` whose calls run with the collector paused, alone in the
     package (else traced, and evaluated, as plain drjit code; see the module docstring):
-    the decorator of every standalone launch of the package."""
+    the decorator of every standalone launch of the package. Re-recording is not warned
+    about unless ``warn_after`` says so (:data:`NEVER_WARN`)."""
+    options.setdefault("warn_after", NEVER_WARN)
 
     def wrap(fn: Callable) -> Callable:
         recorded = dr.freeze(**options)(fn)

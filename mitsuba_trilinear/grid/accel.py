@@ -307,7 +307,7 @@ def occupied_cell_bits(ranges, scales, res: tuple[int, int, int], size: int, occ
                       layout.device_uint32(slots), iso, bits, bricks, table, crop, res, size)
 
 
-@frozen_kernel(limit=8, warn_after=2**31 - 1)
+@frozen_kernel(limit=8)
 def _cell_bits(ranges, scales, lane, occupied, slots, iso, bits, bricks, table, crop, res, size):
     """The kernel of :func:`occupied_cell_bits` (``lane``: one per word of bits to make;
     ``table``: :func:`_sub_brick_cells` for even sizes; ``crop``: ``z0, y0, x0, cy, cx``)."""

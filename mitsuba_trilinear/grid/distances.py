@@ -197,12 +197,11 @@ def empty_words(occupied: np.ndarray) -> mi.UInt32:
     host_rows = _Rows(nz, ny, 2 * _row_words(nx))  # the host's rows: 64 bricks to a word
     words = dr.zeros(mi.UInt32, nz * ny * nx)  # not opaque: drjit would copy it before the scatters
     planes = [_device_rows(c) for c in clearance]
-    words = _distance_words(empty, planes, rows, _Rows(nz, ny, -(-nx // 32), lanes=True), host_rows,
-                            dr.opaque(mi.UInt32, nx, 1), words)
-    return words
+    return _distance_words(empty, planes, rows, _Rows(nz, ny, -(-nx // 32), lanes=True), host_rows,
+                           dr.opaque(mi.UInt32, nx, 1), words)
 
 
-@frozen_kernel(limit=4, warn_after=2**31 - 1)
+@frozen_kernel(limit=4)
 def _distance_words(empty: mi.UInt32, clearance: list, rows: _Rows, out_rows: _Rows, host_rows: _Rows,
                     width: mi.UInt32, words: mi.UInt32) -> mi.UInt32:
     """The device part of :func:`empty_words` (``empty``: the padded array's empty bits,

@@ -358,8 +358,7 @@ def _grid_gradient(grid, hit, active, normals: str) -> mi.Vector3f:
 # by the number of rays: a call with another number replays the same recording
 # (drjit 1.5), so nothing in these kernels may be sized by the rays (no
 # ``dr.ravel``, ``dr.arange(n)``, ``dr.full(..., n)``: the size recorded would be
-# replayed). Re-recording is not warned about: no dearer than plain tracing.
-_NO_WARNING = 2**31 - 1
+# replayed). Re-recording is not warned about (frozen.NEVER_WARN).
 
 
 def _clipped_hits(grid, clip, o, d, tmin, tmax, active, solver, any_hit):
@@ -369,12 +368,12 @@ def _clipped_hits(grid, clip, o, d, tmin, tmax, active, solver, any_hit):
 
 
 # ``cuts`` (which cut regions exist) is passed apart from ``clip`` so that it keys the recordings.
-@frozen_kernel(limit=16, warn_after=_NO_WARNING)
+@frozen_kernel(limit=16)
 def _frozen_hits(grid, clip, cuts, o, d, tmin, tmax, active, solver, any_hit):
     return _clipped_hits(grid, clip, o, d, tmin, tmax, active, solver, any_hit)
 
 
-@frozen_kernel(limit=16, warn_after=_NO_WARNING)
+@frozen_kernel(limit=16)
 def _frozen_world_hits(grid, clip, cuts, o, d, tmin, tmax, to_grid, offset, normal_matrix, faults, rows, lanes, solver,
                        normals):
     o, d, tmin, tmax, good = kernel_rays(o, d, tmin, tmax, to_grid, offset, faults)

@@ -245,10 +245,10 @@ def _clipped_hits(data, clip, o, d, tmin, tmax, active, any_hit):
 
 # As for grids (see grid/isosurface.py): a module-level function, so that no
 # isosurface owns a recording. The boundary's Embree scene is an input that
-# drjit traverses; a new iso value (a new scene) records anew (drjit 1.5), so
-# re-recording is not warned about. Another number of rays replays the same
+# drjit traverses; a new iso value (a new scene) records anew (drjit 1.5), which
+# frozen_kernel does not warn about. Another number of rays replays the same
 # recording: nothing in the kernel may be sized by the rays.
-@frozen_kernel(limit=16, warn_after=2**31 - 1)
+@frozen_kernel(limit=16)
 def _frozen_hits(data, clip, cuts, o, d, tmin, tmax, active, any_hit):
     return _clipped_hits(data, clip, o, d, tmin, tmax, active, any_hit)
 
