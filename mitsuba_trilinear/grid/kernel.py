@@ -521,5 +521,8 @@ def smooth_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:
          for index in layout.corner_indices(grid.brick, (word >> 8) & 0x7FFFFF, local)]
     ex = [lerp(g[2 * e], g[2 * e + 1], u) for e in range(4)]
     grad = lerp(lerp(ex[0], ex[1], v), lerp(ex[2], ex[3], v), w)
-    fallback = ~stored | ~dr.all(dr.isfinite(grad)) | (dr.squared_norm(grad) == 0)
-    return dr.select(fallback, analytic_gradient(grid, hit, active), grad)
+    fallback = mi.Bool(active) & (~stored | ~dr.all(dr.isfinite(grad)) | (dr.squared_norm(grad) == 0))
+    # A branch: packets where no lane falls back skip the corner gathers.
+    return dr.if_stmt((grid, hit, fallback, grad), fallback,
+                      lambda grid, hit, fallback, grad: analytic_gradient(grid, hit, fallback),
+                      lambda grid, hit, fallback, grad: grad)

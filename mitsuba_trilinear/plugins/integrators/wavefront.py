@@ -191,8 +191,10 @@ def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, 
     lanes per pixel, row by row. Each reaches the pixels within ``r`` of its own whose
     centres lie within the filter's radius, with Mitsuba's image-block weights (the
     filter at the pixel centre minus the sample position; weight 1 at its own pixel
-    for the box filter). Each output pixel gathers the samples of its neighbours
-    ``q - d`` (offsets row by row, each pixel's samples in order) in one kernel: so
+    for the box filter). Two kernels, each summing in a fixed order: one lane per
+    sampled pixel reads its samples once, in order, and sums them into one partial
+    sum per pixel it reaches (offsets row by row); then each output pixel adds the
+    partial sums its neighbours ``q - d`` sent it, in the same order of offsets. So
     every bit of a pixel depends on its samples only, whatever the threads, and a
     window sums exactly as the whole film does. A zero weight adds nothing (a NaN
     sample does not reach pixels its filter does not).
@@ -213,35 +215,40 @@ def _accumulate(film: mi.Film, put_at: mi.Point2f, channels: list, out: Window, 
                 weights.append(dr.select(dr.abs(rel) <= radius, rfilter.eval(rel), 0.0))
     dr.eval(channels, weights_x, weights_y)  # read by gathers below
 
-    # sizes as opaque values, so that another window, film or sample count reuses the kernel
+    # -- Partial sums: per sampled pixel, what its samples give each pixel they reach --
+    # (sizes as opaque values, so that another window, film or sample count reuses the kernels)
+    side = 2 * r + 1
+    offsets = side * side  # (dx, dy) = (i - r, j - r) is offset j * side + i
+    per_pixel = dr.opaque(mi.UInt32, spp)
+    first = dr.arange(mi.UInt32, lanes.width * lanes.height) * per_pixel
+    sums = [mi.Float(0.0) for _ in range(offsets * n_channels)]
+    k = mi.UInt32(0)
+    # (what the loop only reads stays out of its state: drjit would trace it twice)
+    while dr.hint(k < per_pixel, exclude=[channels, first, per_pixel, weights_x, weights_y]):
+        sample = first + k
+        values = [channels[c] if dr.width(channels[c]) == 1 else dr.gather(mi.Float, channels[c], sample)
+                  for c in range(n_channels)]
+        wx = [dr.gather(mi.Float, w, sample) for w in weights_x] or [mi.Float(1.0)]
+        wy = [dr.gather(mi.Float, w, sample) for w in weights_y] or [mi.Float(1.0)]
+        for o in range(offsets):
+            weight = wx[o % side] * wy[o // side]
+            for c in range(n_channels):
+                sums[o * n_channels + c] += dr.select(weight != 0.0, weight * values[c], 0.0)
+        k += 1
+    dr.eval(sums)  # read by gathers below
+
+    # -- Each output pixel: the partial sums of its neighbours, offsets in order --
     q = dr.arange(mi.UInt32, out.width * out.height)
     qx = mi.Int32(q % dr.opaque(mi.UInt32, out.width)) + dr.opaque(mi.Int32, out.x - lanes.x)
     qy = mi.Int32(q // dr.opaque(mi.UInt32, out.width)) + dr.opaque(mi.Int32, out.y - lanes.y)
     lw, lh = dr.opaque(mi.Int32, lanes.width), dr.opaque(mi.Int32, lanes.height)
-    per_pixel = dr.opaque(mi.UInt32, spp)
     totals = [mi.Float(0.0) for _ in range(n_channels)]
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            sx, sy = qx - dx, qy - dy  # the source pixel, in the lanes' grid
-            inside = (sx >= 0) & (sx < lw) & (sy >= 0) & (sy < lh)
-            first = (mi.UInt32(sy) * mi.UInt32(lw) + mi.UInt32(sx)) * per_pixel
-            sums = list(totals)
-            k = mi.UInt32(0)
-            # (what the loop only reads stays out of its state: drjit would trace it twice)
-            while dr.hint(inside & (k < per_pixel), exclude=[channels, first, inside, per_pixel, weights_x, weights_y]):
-                sample = first + k
-                weight = mi.Float(1.0)
-                if dr.hint(r > 0, mode="scalar"):
-                    weight = (dr.gather(mi.Float, weights_x[dx + r], sample)
-                              * dr.gather(mi.Float, weights_y[dy + r], sample))
-                for c in range(n_channels):
-                    value = channels[c] if dr.width(channels[c]) == 1 else dr.gather(mi.Float, channels[c], sample)
-                    sums[c] += dr.select(weight != 0.0, weight * value, 0.0)
-                k += 1
-            totals = sums
-    # One kernel for all the sums: scattered unevaluated, each channel's scatter would
-    # run the loops above again in a kernel of its own.
-    dr.eval(totals)
+    for o in range(offsets):
+        sx, sy = qx - (o % side - r), qy - (o // side - r)  # the source pixel, in the lanes' grid
+        inside = (sx >= 0) & (sx < lw) & (sy >= 0) & (sy < lh)
+        at = mi.UInt32(sy) * mi.UInt32(lw) + mi.UInt32(sx)
+        for c in range(n_channels):
+            totals[c] += dr.gather(mi.Float, sums[o * n_channels + c], at, inside)
     interleaved = dr.zeros(mi.Float, out.width * out.height * n_channels)
     for c, total in enumerate(totals):
         dr.scatter(interleaved, total, q * n_channels + c)
