@@ -5,8 +5,8 @@ that equal the same pixels of the whole render.
 Mitsuba's C++ ``SamplingIntegrator.render`` splats each sample into the film with atomic
 additions from every thread. With a filter wider than a pixel (the default gaussian) a
 pixel receives samples from several threads, whose order of addition changes from run to
-run, and so do the last bits of a few per cent of the pixels. Here each pixel gathers
-its samples in a fixed order (:func:`_accumulate`), so a render
+run, and so do the last bits of a few per cent of the pixels. Here the film is summed
+in a fixed order (:func:`_accumulate`), so a render
 depends only on its scene, seed and sample count, whatever the threads.
 
 A sample's random numbers come from the sensor's sampler as in Mitsuba. For the
