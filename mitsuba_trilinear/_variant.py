@@ -6,7 +6,9 @@ says what to install instead of letting the first render crash.
 
 On an AVX-512 CPU the LLVM backend can also be narrowed to AVX2 (8 lanes instead
 of 16), so that the kernels, the tests and the benchmarks run as they would on an
-AVX2-only CPU: set ``MITSUBA_TRILINEAR_LLVM_ISA=avx2`` or call :func:`set_llvm_isa`.
+AVX2-only CPU: set ``MITSUBA_TRILINEAR_LLVM_ISA=avx2`` or call :func:`set_llvm_isa`;
+or keep its AVX-512 code in packets of 8 (``avx512-8``), which renders faster where
+512-bit operations run as two halves (AMD Zen 4).
 """
 
 from __future__ import annotations
@@ -36,6 +38,10 @@ ISA_ENV = "MITSUBA_TRILINEAR_LLVM_ISA"
 #: even on 256-bit registers) is selected.
 LLVM_ISAS = {
     "avx2": ("x86-64-v3", "+avx,+avx2,+fma,+f16c,+bmi,+bmi2,+lzcnt,+movbe,+popcnt,+sse4.2", 8),
+    # The host's own CPU and features (None), in packets of 8: AVX-512 instructions on
+    # 256-bit vectors. Where a CPU executes 512-bit operations as two halves (AMD Zen 4),
+    # half as many lanes wait in each packet for its slowest ray, at the same work per lane.
+    "avx512-8": (None, "+avx512f,+avx512vl", 8),
 }
 
 
@@ -64,9 +70,9 @@ def llvm_target() -> dict:
     "isa": "AVX-512" | "AVX2" | ..., "host_isa": the same for what drjit chose for this
     CPU, "narrowed": whether :func:`set_llvm_isa` changed it}``."""
     get_cpu, get_features, get_lanes, _ = _jit_core()
-    cpu = get_cpu().decode()
-    return {"cpu": cpu, "lanes": int(get_lanes()), "isa": _widest(get_features().decode()),
-            "host_isa": _widest(_host()[1]), "narrowed": cpu != _host()[0]}
+    cpu, lanes = get_cpu().decode(), int(get_lanes())
+    return {"cpu": cpu, "lanes": lanes, "isa": _widest(get_features().decode()),
+            "host_isa": _widest(_host()[1]), "narrowed": (cpu, lanes) != (_host()[0], _host()[2])}
 
 
 #: x86 vector extensions, widest first: ``/proc/cpuinfo`` flag, name, float32 lanes LLVM packs.
@@ -106,6 +112,8 @@ def set_llvm_isa(isa: str) -> int:
     missing = [f[1:] for f in features.split(",") if f not in host]
     if missing:
         raise VariantError(f"this CPU lacks {', '.join(missing)}, which {isa!r} needs")
+    if cpu is None:  # the host's CPU and features, another packet width
+        cpu, features = _host()[:2]
     set_target(cpu.encode(), features.encode(), lanes)
     return lanes
 

@@ -73,6 +73,19 @@ def test_readme_avx2_tables_are_the_generated_ones():
         assert table in text, table.splitlines()[0]
 
 
+def test_readme_avx512_8_tables_are_the_generated_ones():
+    """The README's AVX-512-in-packets-of-8 tables are copied from the committed ``bench
+    --perf`` run with ``MITSUBA_TRILINEAR_LLVM_ISA=avx512-8``, whose machine line says so."""
+    perf = (README.parent / "docs" / "perf_avx512_8" / "perf.md").read_text()
+    text = README.read_text()
+    machine = next(line for line in perf.splitlines() if line.startswith("Machine: "))
+    assert "AVX-512 (8 lanes; LLVM narrowed" in machine and machine in text
+    tables = [block for block in perf.split("\n\n") if block.startswith("| ")]
+    assert tables[-1].startswith("| iso_path (ours)")
+    for table in tables[:3] + tables[-1:]:  # rays per second, the public call, a new iso value; the render
+        assert table in text, table.splitlines()[0]
+
+
 def test_readme_scale_table_is_the_generated_one():
     """The README's large-scan table is copied from the committed ``bench --perf --scale`` output."""
     md = (README.parent / "docs" / "scale" / "scale.md").read_text()

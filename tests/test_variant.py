@@ -58,20 +58,25 @@ def test_an_unknown_instruction_set_is_refused_by_name():
     assert "MITSUBA_TRILINEAR_LLVM_ISA='avx9'" in out.stderr and "one of: avx2" in out.stderr
 
 
-def test_the_llvm_kernels_can_be_narrowed_to_avx2_and_back():
+@pytest.mark.parametrize("isa, name, needs", [("avx2", "AVX2", ("AVX2", "AVX-512")), ("avx512-8", "AVX-512", ("AVX-512",))])
+def test_the_llvm_kernels_can_be_narrowed_and_back(isa, name, needs):
+    """``avx2``: AVX2 code in packets of 8; ``avx512-8``: the host's AVX-512 code in packets
+    of 8. A CPU without the instruction set refuses it by name, before any kernel runs."""
     from mitsuba_trilinear._variant import llvm_target
 
-    if not llvm_target()["host_isa"] in ("AVX2", "AVX-512"):
-        pytest.skip("this CPU has no AVX2")
     code = ("from mitsuba_trilinear._variant import llvm_target, set_llvm_isa\n"
             "print('narrowed', llvm_target())\n"
             "set_llvm_isa('native'); print('native', llvm_target())")
     run = subprocess.run([sys.executable, "-c", "import mitsuba as mi; mi.set_variant('llvm_ad_rgb')\n" + code],
                          capture_output=True, text=True, timeout=120,
-                         env={**os.environ, "MITSUBA_TRILINEAR_LLVM_ISA": "avx2"})
+                         env={**os.environ, "MITSUBA_TRILINEAR_LLVM_ISA": isa})
+    if llvm_target()["host_isa"] not in needs:
+        assert run.returncode != 0 and f"MITSUBA_TRILINEAR_LLVM_ISA={isa!r}" in run.stderr
+        assert "this CPU lacks" in run.stderr
+        return
     assert run.returncode == 0, run.stderr
     narrowed, native = (ast.literal_eval(line.split(" ", 1)[1]) for line in run.stdout.splitlines())
-    assert (narrowed["isa"], narrowed["lanes"], narrowed["narrowed"]) == ("AVX2", 8, True)
+    assert (narrowed["isa"], narrowed["lanes"], narrowed["narrowed"]) == (name, 8, True)
     assert native["narrowed"] is False and native["isa"] == narrowed["host_isa"]
     assert native["lanes"] == (16 if native["isa"] == "AVX-512" else 8)
 
