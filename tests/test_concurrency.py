@@ -99,6 +99,8 @@ MIXED = """
 GRID = """
     import mitsuba as mi
 
+    from mitsuba_trilinear.frozen import package_call
+
     vol = mt.data.blobs("cube", n=32)
     ISOS = (0.2, 0.3, 0.45, 0.6)
     CUTS = (None, ((0.5, 0.5, 0.5), (1.0, 0.0, 0.0)))
@@ -111,7 +113,11 @@ GRID = """
         return surf
 
     def frozen_t(surf):
-        return np.array(surf.intersect_kernel(grid_o, grid_d, 0.0, np.inf, frozen=True).t).tobytes()
+        # Reading the hits is drjit code of the test's own: inside package_call, as the
+        # frozen module asks, or it could spin on drjit's lock holding the GIL while
+        # another thread replays (both hung, once in a CI run)
+        with package_call():
+            return np.array(surf.intersect_kernel(grid_o, grid_d, 0.0, np.inf, frozen=True).t).tobytes()
 
     serial = {(iso, cut): key(build(iso, cut).intersect(o, d)) for iso in ISOS for cut in CUTS}
     assert len(set(serial.values())) == len(serial), "every state must give other hits"
