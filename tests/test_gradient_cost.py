@@ -21,9 +21,9 @@ def test_gradient_bench_measures_both_modes(tmp_path, capsys):
         # the calls' peak over the loaded scene: never below what they hold at the end
         assert record[mode]["step_memory"] == record[mode]["peak_rss_calls"] - record[mode]["rss_after_load"]
         assert record[mode]["peak_rss_calls"] >= record[mode]["rss_after"]
-    # the adjoint replay is more work than the primal render alone
+    # the ratio is what the two medians give; how large it is, the bench reports (one round
+    # on a shared host can put the two either way round: no timed assertion here)
     assert record["time_ratio"] == pytest.approx(record["gradient"]["median_s"] / record["primal"]["median_s"])
-    assert record["time_ratio"] > 1.0
     assert results["machine"]["cpu"]  # every figure names its machine
     assert "| 16^3 |" in (tmp_path / "gradient.md").read_text()
     assert "gradient.json" in capsys.readouterr().out
