@@ -71,8 +71,9 @@ def llvm_target() -> dict:
     CPU, "narrowed": whether :func:`set_llvm_isa` changed it}``."""
     get_cpu, get_features, get_lanes, _ = _jit_core()
     cpu, lanes = get_cpu().decode(), int(get_lanes())
+    host_cpu, host_features, host_lanes = _host()
     return {"cpu": cpu, "lanes": lanes, "isa": _widest(get_features().decode()),
-            "host_isa": _widest(_host()[1]), "narrowed": (cpu, lanes) != (_host()[0], _host()[2])}
+            "host_isa": _widest(host_features), "narrowed": (cpu, lanes) != (host_cpu, host_lanes)}
 
 
 #: x86 vector extensions, widest first: ``/proc/cpuinfo`` flag, name, float32 lanes LLVM packs.
