@@ -155,6 +155,24 @@ def test_brick_words_hold_clearance_and_distance_ahead(rng):
         np.testing.assert_array_equal(decoded[empty], ahead[..., o][empty])
 
 
+def test_uploads_filled_while_a_kernel_runs_hold_what_the_host_wrote():
+    import drjit as dr
+
+    uploads = layout.Uploads([5, 0, 3])
+    busy = dr.arange(mi.Float, 1 << 20)
+    for _ in range(20):
+        busy = dr.sin(busy) * 1.0001
+    dr.eval(busy)  # queued, not waited for
+    uploads.host[0][:] = np.arange(5) * 3
+    uploads.host[2][:] = [7, 8, 2**32 - 1]
+    read = dr.gather(mi.UInt32, uploads.device(0), mi.UInt32([4, 0, 2]))
+    np.testing.assert_array_equal(np.array(read), [12, 0, 6])
+    np.testing.assert_array_equal(np.array(uploads.device(2)), [7, 8, 2**32 - 1])
+    assert dr.width(uploads.device(1)) == 1 and uploads.host[1].size == 0  # drjit cannot gather from nothing
+    np.testing.assert_array_equal(np.array(layout.device_uint32(np.array([[1, 2], [3, 4]]))), [1, 2, 3, 4])
+    assert np.isfinite(np.array(busy)).all()
+
+
 def test_brick_words_of_one_isosurface_after_another(rng):
     """The brick words' device part replays one recorded kernel for every array (set_iso,
     new isosurfaces): each replay holds the words of its own occupancy, whatever came
@@ -178,7 +196,7 @@ def test_brick_words_of_one_isosurface_after_another(rng):
 
 def _brute_level_brackets(surf, iso):
     """Cells [z, y, x] whose range's levels in their brick's range bracket the level of
-    ``iso`` (accel.cell_ranges and occupied_cell_bits in numpy float32): the cell bits."""
+    ``iso`` (accel.cell_ranges and CellBits in numpy float32): the cell bits."""
     v = surf._shared.kernel_value(surf.volume.values)
     kiso = np.float32(surf._kernel_iso(iso))
     size = surf.grid.brick
@@ -288,8 +306,8 @@ def test_a_new_value_with_the_same_occupied_bricks_reuses_their_words(size, monk
                  and not np.array_equal(np.array(getattr(mt.Isosurface(vol, iso, macrocell=size).grid, changed)),
                                         np.array(getattr(surf.grid, changed))))
     built = []
-    table = accel.brick_table
-    monkeypatch.setattr(accel, "brick_table", lambda *a, **k: built.append(1) or table(*a, **k))
+    job = distances.EmptyWords  # made for new empty bricks' words only
+    monkeypatch.setattr(distances, "EmptyWords", lambda *a, **k: built.append(1) or job(*a, **k))
     rng = np.random.default_rng(5)
     o, d = rng.uniform(-2, 2, (3000, 3)), rng.normal(size=(3000, 3))
     for iso in (later, 0.25, later):

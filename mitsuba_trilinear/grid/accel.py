@@ -10,7 +10,7 @@ samples it covers. So the structure has two parts:
   also decides which bricks' samples are stored (:mod:`.layout`);
 * once per set of stored bricks, :func:`cell_ranges`: each cell's range as two
   8-bit levels of its brick's range (2 bytes per cell);
-* per iso value, :func:`brick_table` and :func:`occupied_cell_bits`: one
+* per iso value, :func:`brick_table` and :class:`CellBits`: one
   32-bit word per brick (empty bricks hold their clearance and, per octant of
   ray directions, how far ahead the bricks stay empty; occupied ones an index
   into the cell bits and which of their 8 half-size sub-bricks hold an
@@ -35,8 +35,8 @@ import mitsuba as mi
 import numpy as np
 
 from ..frozen import frozen_kernel
-from . import layout
-from .distances import CLEARANCE_SHIFT, empty_words
+from . import distances, layout
+from .distances import CLEARANCE_SHIFT
 
 #: Default brick (macrocell) side in cells.
 DEFAULT_BRICK = 4
@@ -137,8 +137,9 @@ def crop(occupied: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, in
     return tuple(lo), tuple(h - l for l, h in zip(lo, hi))
 
 
-def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray,
-                flat: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, tuple, tuple]:
+def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray, flat: np.ndarray | None = None,
+                cells: "CellBits | None" = None, words: mi.UInt32 | None = None,
+                region: tuple | None = None) -> tuple[np.ndarray, np.ndarray, tuple, tuple]:
     """One uint32 word per brick of the crop region (flat ``[z, y, x]`` order within
     it), the occupied bricks' flat indices in the whole brick grid, and the crop
     region itself (``lo``, ``shape`` of :func:`crop`).
@@ -149,29 +150,49 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray,
     An occupied brick's word is ``OCCUPIED | slot << 8 | mask``: ``slot`` is its
     record among the stored bricks (``slot_of``, per brick of the grid; see
     :mod:`.layout`), which also numbers its cell bits (word ``slot *
-    words_per_brick`` of :func:`occupied_cell_bits`, which fills ``mask``: bit
-    ``sx | sy << 1 | sz << 2`` for the sub-brick of side ``size / 2`` at ``(sx,
-    sy, sz)`` that holds an occupied cell; for odd sizes there are no
-    sub-bricks and the mask is all ones). An empty brick's word holds its
+    words_per_brick`` of :class:`CellBits`); ``mask`` has bit ``sx | sy << 1 | sz << 2``
+    for the sub-brick of side ``size / 2`` at ``(sx, sy, sz)`` that holds an occupied
+    cell (from ``cells``; without, 0), all ones for odd sizes, which have no
+    sub-bricks. An empty brick's word holds its
     clearance (1..127, see :func:`~.distances.brick_clearance`) from bit
     :data:`~.distances.CLEARANCE_SHIFT` and its :func:`~.distances.distance_ahead` per octant ``o`` in
     bits ``3 o`` to ``3 o + 2``. The words are a device array.
-    ``flat``: the occupied bricks' flat indices, if already known.
+
+    ``flat``: the occupied bricks' flat indices, if already known. ``cells``: the cell
+    bits to make for these bricks, launched while the host computes the clearance.
+    ``words`` and ``region``: the words and crop region of an earlier table of the same
+    occupied bricks, whose empty words stand (their occupied words are made again).
     """
     if flat is None:
         flat = np.flatnonzero(occupied.ravel())
     slots = slot_of[flat]  # occupied bricks are stored: their count is in the limit (check_stored_count)
     if np.any(slots < 0):
         raise AssertionError("an occupied brick is not stored")  # the pool covers every iso value asked for
-    lo, shape = crop(occupied)
+    lo, shape = crop(occupied) if region is None else region
     (z0, y0, x0), (cz, cy, cx) = lo, shape
-    region = occupied[z0:z0 + cz, y0:y0 + cy, x0:x0 + cx]
-    if region.size == 0:  # nothing occupied: one empty word (drjit cannot gather from nothing)
+    inside = occupied[z0:z0 + cz, y0:y0 + cy, x0:x0 + cx]
+    # Every array to upload first, then the kernels: reaching device memory waits for
+    # the kernels queued before (layout.Uploads).
+    job = distances.EmptyWords(inside) if words is None and inside.size else None
+    first = len(job.sizes) if job is not None else 0
+    uploads = layout.Uploads((job.sizes if job is not None else []) + [flat.size, flat.size]
+                             + (cells.sizes if cells is not None else []))
+    uploads.host[first][:] = slots
+    uploads.host[first + 1][:] = np.flatnonzero(inside.ravel())
+    if job is not None:
+        job.erode(uploads, 0)
+    if cells is not None:
+        cells.launch(uploads, first + 2, uploads.device(first), flat.size)
+    if not inside.size:  # nothing occupied: one empty word (drjit cannot gather from nothing)
         return mi.UInt32(1 << CLEARANCE_SHIFT), flat.astype(np.uint32, copy=False), lo, shape
-    words = empty_words(region)
-    values = OCCUPIED | (slots.astype(np.uint32) << 8) | (0 if size % 2 == 0 else SUB_MASKS)
-    dr.scatter(words, layout.device_uint32(values), layout.device_uint32(np.flatnonzero(region.ravel())))
-    dr.eval(words)  # the scatters run now, before others (the sub-brick masks) are queued on the words
+    if job is not None:
+        words = job.finish(uploads, 0)
+    if size % 2:
+        masks = SUB_MASKS
+    else:
+        masks = cells.masks if cells is not None else 0
+    dr.scatter(words, OCCUPIED | (uploads.device(first) << 8) | masks, uploads.device(first + 1))
+    dr.eval(words)
     return words, flat.astype(np.uint32, copy=False), lo, shape
 
 
@@ -192,7 +213,7 @@ def words_per_brick(size: int) -> int:
 #: A cell's value range is kept per stored brick as two 8-bit levels of its brick's range
 #: (:func:`cell_ranges`): a new iso value reads 2 bytes per cell, not the samples.
 RANGE_LEVELS = 255
-#: Range words of one lane of :func:`occupied_cell_bits`: the 32 cells of one word of bits.
+#: Range words of one lane of :class:`CellBits`: the 32 cells of one word of bits.
 RANGES_PER_BITS = 16
 
 
@@ -215,17 +236,17 @@ def range_scales(brick_min: np.ndarray, brick_max: np.ndarray) -> np.ndarray:
 
 def cell_ranges(pool, dtype, res: tuple[int, int, int], size: int, bricks: np.ndarray, scales: np.ndarray):
     """Per stored brick, each cell's value range as two levels of its brick's range: the
-    device words behind :func:`occupied_cell_bits`, made once per set of stored bricks.
+    device words behind :class:`CellBits`, made once per set of stored bricks.
 
     ``pool``, ``dtype``: the stored samples (:mod:`.layout`); ``bricks``: the flat brick
     index of each record; ``scales``: their :func:`range_scales`. Cell ``l`` (bit order
-    of :func:`occupied_cell_bits`) of record ``s`` is the 16 bits ``(l & 1) * 16`` of word
+    of :class:`CellBits`) of record ``s`` is the 16 bits ``(l & 1) * 16`` of word
     ``s * range_words(size) + (l >> 1)``: ``low | high << 8``, ``low = floor((min - m) * k)``
     and ``high = ceil((max - m) * k)`` of its 8 corners (``(m, k)`` the brick's scale),
     clamped to ``[0, RANGE_LEVELS]``; ``low = RANGE_LEVELS, high = 0`` (never a candidate)
     for a cell with a non-finite corner or beyond the grid. Rounding is monotonic, so a
     cell whose corners bracket a value has levels that bracket the value's level computed
-    the same way: the test of :func:`occupied_cell_bits` keeps every such cell.
+    the same way: the test of :class:`CellBits` keeps every such cell.
 
     Returns ``(words, scales)`` as device arrays.
     """
@@ -276,45 +297,54 @@ def _sub_brick_cells(size: int) -> np.ndarray:
     return table.astype(np.uint32)
 
 
-def occupied_cell_bits(ranges, scales, res: tuple[int, int, int], size: int, occupied_flat: np.ndarray,
-                       slots: np.ndarray, stored: int, iso, bricks: mi.UInt32,
-                       crop_lo: tuple[int, int, int], crop_shape: tuple[int, int, int]) -> tuple:
+class CellBits:
     """One bit per cell of the occupied bricks, computed on the device from the cell ranges
-    (:func:`cell_ranges`), and the words ``bricks`` of :func:`brick_table` (over the crop
-    region ``crop_lo``, ``crop_shape``, ``[z, y, x]``) with their sub-brick masks set:
-    ``(bits, bricks)``.
+    (:func:`cell_ranges`; ``ranges``, ``scales``) of the ``stored`` records, for the
+    kernel's iso value ``iso`` (a drjit array, so the kernel is reused for new values);
+    launched by :func:`brick_table`, which gives the occupied bricks' records.
 
     Cell ``(lx, ly, lz)`` of the brick stored in record ``s`` is bit ``l & 31`` of
-    word ``s * words_per_brick(size) + (l >> 5)``, ``l = (lz*size + ly)*size + lx``;
-    there are ``stored`` records, ``slots`` those of ``occupied_flat``. A cell's bit
-    is set when its range's levels bracket the level of ``iso``: every cell whose
-    8 finite corners bracket ``iso``, and the few others within a level of it, in
-    which the walk's solver finds no crossing. ``iso`` is the kernel's iso value (a
-    drjit array, so the kernel is reused for new values). A lane takes one word of a
+    word ``s * words_per_brick(size) + (l >> 5)``, ``l = (lz*size + ly)*size + lx``.
+    A cell's bit is set when its range's levels bracket the level of ``iso``: every
+    cell whose 8 finite corners bracket ``iso``, and the few others within a level of
+    it, in which the walk's solver finds no crossing. A lane takes one word of a
     brick's bits and reads its cells' 16 range words (2 bytes per cell, where the
     samples take 4 per sample and more): this is what a new iso value costs, with
     the kernel replayed, not traced again.
+
+    After :meth:`launch`: ``bits`` and, for even sizes, ``masks``, per occupied brick the
+    sub-bricks that hold a set bit (see :func:`brick_table`).
     """
-    n_occ = int(occupied_flat.size)
-    wpb = words_per_brick(size)
-    bits = dr.zeros(mi.UInt32, max(stored * wpb, 1))  # not opaque: drjit would copy it before the scatter
-    if n_occ == 0:
-        return bits, bricks
-    table = layout.device_uint32(_sub_brick_cells(size)) if size % 2 == 0 else mi.UInt32(0)
-    # opaque: the crop region changes with the iso value and the samples, the kernel does not
-    crop = tuple(dr.opaque(mi.UInt32, v, 1) for v in (*crop_lo, *crop_shape[1:]))
-    return _cell_bits(ranges, scales, dr.arange(mi.UInt32, n_occ * wpb), layout.device_uint32(occupied_flat),
-                      layout.device_uint32(slots), iso, bits, bricks, table, crop, res, size)
+
+    def __init__(self, ranges, scales, size: int, stored: int, iso) -> None:
+        self.ranges, self.scales, self.size, self.stored, self.iso = ranges, scales, size, stored, iso
+        #: The uploads it fills (:class:`~.layout.Uploads`): the sub-brick table of even sizes.
+        self.sizes = [_sub_brick_cells(size).size] if size % 2 == 0 else []
+        self.bits = self.masks = None
+
+    def launch(self, uploads: layout.Uploads, first: int, slots: mi.UInt32, count: int) -> None:
+        """Launch the kernel for ``count`` occupied bricks in records ``slots`` (a device array)."""
+        wpb = words_per_brick(self.size)
+        bits = dr.zeros(mi.UInt32, max(self.stored * wpb, 1))  # not opaque: drjit would copy it before the scatter
+        table = mi.UInt32(0)
+        if self.size % 2 == 0:
+            uploads.host[first][:] = _sub_brick_cells(self.size).ravel()
+            table = uploads.device(first)
+        if count == 0:
+            self.bits, self.masks = bits, mi.UInt32(0)
+            return
+        masks = dr.zeros(mi.UInt32, count)  # likewise
+        self.bits, self.masks = _cell_bits(self.ranges, self.scales, dr.arange(mi.UInt32, count * wpb), slots,
+                                           self.iso, bits, masks, table, self.size)
 
 
 @frozen_kernel(limit=8)
-def _cell_bits(ranges, scales, lane, occupied, slots, iso, bits, bricks, table, crop, res, size):
-    """The kernel of :func:`occupied_cell_bits` (``lane``: one per word of bits to make;
-    ``table``: :func:`_sub_brick_cells` for even sizes; ``crop``: ``z0, y0, x0, cy, cx``)."""
+def _cell_bits(ranges, scales, lane, slots, iso, bits, masks, table, size):
+    """The kernel of :class:`CellBits` (``lane``: one per word of bits to make; ``table``:
+    :func:`_sub_brick_cells` for even sizes; ``masks``: zeros, a word per occupied brick)."""
     wpb = words_per_brick(size)
     index = lane // wpb
     part = lane - index * wpb  # the word of the brick's bits
-    brick = dr.gather(mi.UInt32, occupied, index)
     slot = dr.gather(mi.UInt32, slots, index)
     low_of, k = dr.gather(mi.Float, scales, 2 * slot), dr.gather(mi.Float, scales, 2 * slot + 1)
     level = dr.select(k == 0, 0.0, dr.clip((iso - low_of) * k, 0, RANGE_LEVELS))
@@ -335,12 +365,8 @@ def _cell_bits(ranges, scales, lane, occupied, slots, iso, bits, bricks, table, 
         for sub in range(8):
             mask = dr.gather(mi.UInt32, table, part * 8 + sub) if wpb > 1 else int(cells[0, sub])
             sub_mask |= dr.select((word & mask) != 0, mi.UInt32(1 << sub), 0)
-        nbx, nby, _ = brick_shape(res, size)
-        bx, by, bz = brick % nbx, (brick // nbx) % nby, brick // (nbx * nby)
-        z0, y0, x0, cy, cx = crop
-        in_crop = ((bz - z0) * cy + (by - y0)) * cx + (bx - x0)
-        dr.scatter_reduce(dr.ReduceOp.Or, bricks, sub_mask, in_crop, sub_mask != 0, mode=dr.ReduceMode.Local)
-    return bits, bricks
+        dr.scatter_reduce(dr.ReduceOp.Or, masks, sub_mask, index, sub_mask != 0, mode=dr.ReduceMode.Local)
+    return bits, masks
 
 
 def vertex_gradients(values: np.ndarray) -> np.ndarray:

@@ -22,7 +22,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..frozen import frozen_kernel
-from .layout import device_uint32
+from .layout import Uploads
 
 #: Bits per octant of ray directions of an empty brick's :func:`distance_ahead` (its
 #: word's bits 0..23, see :func:`brick_table`), and the largest distance they hold.
@@ -31,6 +31,8 @@ MAX_AHEAD = (1 << AHEAD_BITS) - 1
 #: Where an empty brick's word keeps its clearance (bits 24..30), and the largest one kept.
 CLEARANCE_SHIFT = 8 * AHEAD_BITS
 MAX_CLEARANCE = (1 << (31 - CLEARANCE_SHIFT)) - 1
+#: Bit planes of a clearance up to :data:`MAX_CLEARANCE`.
+CLEARANCE_BITS = MAX_CLEARANCE.bit_length()
 
 
 def brick_clearance(occupied: np.ndarray, cap: int = MAX_CLEARANCE) -> np.ndarray:
@@ -109,10 +111,11 @@ def _clearance_planes(occupied: np.ndarray, cap: int) -> list:
     return planes
 
 
-def _device_rows(packed: np.ndarray) -> mi.UInt32:
-    """Packed rows (:func:`_pack_rows`, ``[w, z, y]`` uint64) on the device as uint32
-    words ``[z, y, q]``: bit ``i`` of word ``q`` is x = ``32 q + i``."""
-    return device_uint32(np.ascontiguousarray(np.moveaxis(packed, 0, 2)).view(np.uint32))
+def _fill_rows(dst: np.ndarray, packed: np.ndarray) -> None:
+    """Packed rows (:func:`_pack_rows`, ``[w, z, y]`` uint64) into the uint32 words
+    ``dst`` (flat ``[z, y, q]``, 8-byte aligned): bit ``i`` of word ``q`` is x = ``32 q + i``."""
+    words, nz, ny = packed.shape
+    dst.view(np.uint64).reshape(nz, ny, words)[...] = np.moveaxis(packed, 0, 2)
 
 
 class _Rows:
@@ -181,33 +184,65 @@ def empty_words(occupied: np.ndarray) -> mi.UInt32:
     corner ``k - 1`` bricks back along the octant's negative axes, so the array is
     padded by ``MAX_AHEAD - 1`` empty bricks before it on each axis. Cubes nest: the
     ``k`` whose cube is empty run from 1 up, and the distance is read off where that
-    run ends. The clearance's bit planes come from the host (:func:`_clearance_planes`).
-    A last kernel transposes each word's 32 bit planes into its 32 bricks' words.
+    run ends. The clearance's bit planes come from the host (:func:`_clearance_planes`),
+    made while the device erodes (:class:`EmptyWords`). A last kernel transposes each
+    word's 32 bit planes into its 32 bricks' words.
     """
-    nz, ny, nx = occupied.shape
-    back = MAX_AHEAD - 1
-    padded = np.zeros((nz + back, ny + back, nx + back), bool)
-    padded[back:, back:, back:] = occupied
-    # a spare word ends each row: the words a row's last brick needs stay in the row
-    rows = _Rows(nz + back, ny + back, 2 * (_row_words(nx + back) + 1), lanes=True)
-    empty = _device_rows(~_pack_rows(padded, spare=1))  # past a row's end: empty, as beyond the array
-    # as many clearance planes as it has bits, whatever the data: the same kernels for all
-    clearance = _clearance_planes(occupied, MAX_CLEARANCE)
-    clearance += [np.zeros((_row_words(nx), nz, ny), np.uint64)] * (MAX_CLEARANCE.bit_length() - len(clearance))
-    host_rows = _Rows(nz, ny, 2 * _row_words(nx))  # the host's rows: 64 bricks to a word
-    words = dr.zeros(mi.UInt32, nz * ny * nx)  # not opaque: drjit would copy it before the scatters
-    planes = [_device_rows(c) for c in clearance]
-    return _distance_words(empty, planes, rows, _Rows(nz, ny, -(-nx // 32), lanes=True), host_rows,
-                           dr.opaque(mi.UInt32, nx, 1), words)
+    job = EmptyWords(occupied)
+    uploads = Uploads(job.sizes)
+    job.erode(uploads, 0)
+    return job.finish(uploads, 0)
+
+
+class EmptyWords:
+    """:func:`empty_words` in two steps, for callers that launch other kernels between
+    them: :meth:`erode` launches the device's erosions, :meth:`finish` computes the
+    clearance on the host meanwhile, then launches the kernel that makes the words.
+    ``sizes``: the :class:`~mitsuba_trilinear.grid.layout.Uploads` they fill, from index
+    ``first`` on."""
+
+    def __init__(self, occupied: np.ndarray) -> None:
+        self.occupied = occupied
+        nz, ny, nx = occupied.shape
+        back = MAX_AHEAD - 1
+        # a spare word ends each row: the words a row's last brick needs stay in the row
+        self._rows = _Rows(nz + back, ny + back, 2 * (_row_words(nx + back) + 1), lanes=True)
+        self._host_rows = _Rows(nz, ny, 2 * _row_words(nx))  # the host's rows: 64 bricks to a word
+        plane = nz * ny * 2 * _row_words(nx)
+        # as many clearance planes as it has bits, whatever the data: the same kernels for all
+        self.sizes = [(nz + back) * (ny + back) * 2 * (_row_words(nx + back) + 1)] + [plane] * CLEARANCE_BITS
+        self._levels = None
+
+    def erode(self, uploads: Uploads, first: int) -> None:
+        """Fill the empty bricks' bits and launch the erosions."""
+        nz, ny, nx = self.occupied.shape
+        back = MAX_AHEAD - 1
+        padded = np.zeros((nz + back, ny + back, nx + back), bool)
+        padded[back:, back:, back:] = self.occupied
+        _fill_rows(uploads.host[first], ~_pack_rows(padded, spare=1))  # past a row's end: empty
+        self._levels = _erosions(uploads.device(first), self._rows)
+
+    def finish(self, uploads: Uploads, first: int) -> mi.UInt32:
+        """The clearance (host), then the words' kernel (launched): the device words."""
+        nz, ny, nx = self.occupied.shape
+        clearance = _clearance_planes(self.occupied, MAX_CLEARANCE)
+        planes = []
+        for k in range(CLEARANCE_BITS):
+            dst = uploads.host[first + 1 + k]
+            if k < len(clearance):
+                _fill_rows(dst, clearance[k])
+            else:
+                dst[:] = 0
+            planes.append(uploads.device(first + 1 + k))
+        words = dr.zeros(mi.UInt32, nz * ny * nx)  # not opaque: drjit would copy it before the scatters
+        return _distance_words(self._levels, planes, _Rows(nz, ny, -(-nx // 32), lanes=True), self._host_rows,
+                               self._rows, dr.opaque(mi.UInt32, nx, 1), words)
 
 
 @frozen_kernel(limit=4)
-def _distance_words(empty: mi.UInt32, clearance: list, rows: _Rows, out_rows: _Rows, host_rows: _Rows,
-                    width: mi.UInt32, words: mi.UInt32) -> mi.UInt32:
-    """The device part of :func:`empty_words` (``empty``: the padded array's empty bits,
-    ``clearance``: the clearance's bit planes from the host, ``words``: zeros), replayed:
-    tracing its kernels cost more than running them for all but the largest arrays."""
-    back = MAX_AHEAD - 1
+def _erosions(empty: mi.UInt32, rows: _Rows) -> list:
+    """``E_k`` for ``k = 1 .. MAX_AHEAD`` (see :func:`empty_words`) from the padded array's
+    empty bits: a kernel each."""
     z, y, q = rows.lanes()
     levels = [empty]
     for _ in range(1, MAX_AHEAD):  # E_k: E_(k-1) at b and its 7 neighbours towards +x, +y, +z
@@ -218,7 +253,16 @@ def _distance_words(empty: mi.UInt32, clearance: list, rows: _Rows, out_rows: _R
         level = ends[0] & ((ends[0] >> 1) | (ends[1] << 31))
         dr.eval(level)
         levels.append(level)
+    return levels
 
+
+@frozen_kernel(limit=4)
+def _distance_words(levels: list, clearance: list, out_rows: _Rows, host_rows: _Rows, rows: _Rows,
+                    width: mi.UInt32, words: mi.UInt32) -> mi.UInt32:
+    """The last kernel of :func:`empty_words` (``levels``: :func:`_erosions`, ``clearance``:
+    the clearance's bit planes from the host, ``words``: zeros), replayed: tracing its
+    kernels cost more than running them for all but the largest arrays."""
+    back = MAX_AHEAD - 1
     z, y, q = out_rows.lanes()
     planes = []  # bit p of the words, as 32-brick plane words
     for octant in range(8):

@@ -174,21 +174,16 @@ class Isosurface:
         occupied = accel.brick_occupancy(self._brick_min, self._brick_max, self._kernel_iso(self._iso))
         flat = np.flatnonzero(occupied.ravel()).astype(np.uint32)
         last = self._table
-        if last is not None and last[0] is pool and np.array_equal(last[1], flat):
-            # The same bricks bracket the new value (common for nearby values in sparse
-            # scans): the words stand, but for the sub-brick masks, which are set again below.
-            crop_lo, crop_shape = last[2]
-            bricks = self.grid.bricks
-            if self.grid.brick % 2 == 0:
-                bricks = dr.select(bricks >= accel.OCCUPIED, bricks & ~mi.UInt32(accel.SUB_MASKS), bricks)
-                dr.eval(bricks)  # an array of its own now, whether or not cell bits follow
-        else:
-            bricks, flat, crop_lo, crop_shape = accel.brick_table(occupied, self.grid.brick, pool.slot_of, flat)
+        # The same bricks bracket the new value (common for nearby values in sparse scans):
+        # the empty bricks' words stand, only the occupied ones' are made again.
+        same = last is not None and last[0] is pool and np.array_equal(last[1], flat)
+        cells = accel.CellBits(pool.ranges, pool.scales, self.grid.brick, pool.count, iso)
+        bricks, flat, crop_lo, crop_shape = accel.brick_table(
+            occupied, self.grid.brick, pool.slot_of, flat, cells,
+            words=self.grid.bricks if same else None, region=last[2] if same else None)
         self._table = (pool, flat, (crop_lo, crop_shape))
         self.occupied_bricks = int(flat.size)
-        self.grid.bits, bricks = accel.occupied_cell_bits(pool.ranges, pool.scales, self.grid.res, self.grid.brick,
-                                                          flat, pool.slot_of[flat], pool.count, iso, bricks,
-                                                          crop_lo, crop_shape)
+        self.grid.bits = cells.bits
         self.grid.iso = iso
         self.grid.values = pool.samples
         if self.normals == "smooth":

@@ -60,14 +60,40 @@ def device_uint32(a: np.ndarray) -> mi.UInt32:
     drjit imports a numpy array in place: a kernel that loads one is compiled for the
     array's alignment (which numpy leaves to chance: a new kernel when it changes), and
     a frozen kernel replayed on it may read it after numpy freed it (wrong words seen on
-    the CPU). A copy into memory that drjit allocated, and keeps, has neither problem."""
+    the CPU). A copy into memory that drjit allocated, and keeps, has neither problem.
+    It waits for the kernels queued before it (see :class:`Uploads`)."""
     a = np.asarray(a).ravel()
-    if dr.backend_v(mi.UInt32) != dr.JitBackend.LLVM:  # the others copy anyway
-        return mi.UInt32(a.astype(np.uint32, copy=False))
-    out = dr.empty(mi.UInt32, max(a.size, 1))
-    dr.eval(out)
-    out.numpy()[:a.size] = a  # the CPU view of the device memory
-    return out if a.size else mi.UInt32(0)
+    uploads = Uploads([a.size])
+    uploads.host[0][:] = a
+    return uploads.device(0)
+
+
+class Uploads:
+    """Device uint32 arrays of drjit's own (see :func:`device_uint32`) of the given
+    sizes, filled on the host through ``host[k]`` and taken with :meth:`device` once
+    filled, up to the first kernel that reads them.
+
+    On the CPU (LLVM), ``host[k]`` is the CPU view of the device memory, made while
+    nothing else is queued: reaching device memory waits for the queued kernels, so
+    arrays allocated together up front let the host fill them while kernels launched
+    meanwhile run. Elsewhere ``host[k]`` is a numpy array, copied by :meth:`device`.
+    """
+
+    def __init__(self, sizes) -> None:
+        self._sizes = [int(n) for n in sizes]
+        self._arrays = None
+        if dr.backend_v(mi.UInt32) == dr.JitBackend.LLVM:
+            self._arrays = [dr.empty(mi.UInt32, max(n, 1)) for n in self._sizes]
+            dr.eval(*self._arrays)
+            self.host = [array.numpy()[:n] for array, n in zip(self._arrays, self._sizes)]
+        else:
+            self.host = [np.empty(n, np.uint32) for n in self._sizes]
+
+    def device(self, k: int) -> mi.UInt32:
+        """The device array ``k`` (its host part filled); ``UInt32(0)`` if it has no element."""
+        if not self._sizes[k]:
+            return mi.UInt32(0)
+        return self._arrays[k] if self._arrays is not None else mi.UInt32(self.host[k])
 
 
 def pool_bytes(pool) -> int:
