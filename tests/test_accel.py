@@ -68,7 +68,7 @@ def _word_of_brick(surf, bz, by, bx):
     words = np.array(surf.grid.bricks)
     lz, ly, lx = np.asarray(bz) - z0, np.asarray(by) - y0, np.asarray(bx) - x0
     inside = (lz >= 0) & (lz < cz) & (ly >= 0) & (ly < cy) & (lx >= 0) & (lx < cx)
-    index = np.where(inside, (lz * cy + ly) * cx + lx, 0)
+    index = np.where(inside, (lz * cy + ly) * distances.row_stride(cx) + lx, 0)
     return np.where(inside, words[index], 1 << distances.CLEARANCE_SHIFT)
 
 
@@ -131,7 +131,7 @@ def _brute_distance_ahead(occupied):
     return out
 
 
-@pytest.mark.parametrize("shape, density", [((6, 7, 9), 0.03), ((3, 4, 70), 0.01), ((2, 3, 130), 0.004),
+@pytest.mark.parametrize("shape, density", [((6, 7, 9), 0.03), ((3, 4, 70), 0.01), ((2, 3, 130), 0.004), ((3, 5, 64), 0.01),
                                             ((1, 1, 1), 1.0), ((4, 5, 3), 0.0)])
 def test_distance_ahead_is_the_largest_empty_cube(rng, shape, density):  # rows of more than 64 bricks
     occupied = rng.random(shape) < density
@@ -145,7 +145,7 @@ def test_brick_words_hold_clearance_and_distance_ahead(rng):
     slot_of[np.flatnonzero(occupied)] = np.arange(int(occupied.sum()))
     words, flat, lo, shape = accel.brick_table(occupied, 4, slot_of)
     assert lo == (0, 0, 0) and shape == occupied.shape
-    words = np.array(words).reshape(shape)
+    words = np.array(words).reshape(shape[0], shape[1], -1)[:, :, :shape[2]]
     np.testing.assert_array_equal(words[occupied], accel.OCCUPIED | (np.arange(occupied.sum()) << 8))
     empty = ~occupied
     np.testing.assert_array_equal(words[empty] >> distances.CLEARANCE_SHIFT, distances.brick_clearance(occupied)[empty])
@@ -251,7 +251,7 @@ def test_cell_bits_are_the_level_test(rng, size):
         (z0, y0, x0), (cz, cy, cx) = _crop(surf)
         where = np.argwhere(occupied)
         assert (z0, y0, x0) == tuple(where.min(axis=0)) and (cz, cy, cx) == tuple(where.max(axis=0) + 1 - [z0, y0, x0])
-        assert len(np.array(surf.grid.bricks)) == cz * cy * cx
+        assert len(np.array(surf.grid.bricks)) == cz * cy * distances.row_stride(cx)
         if size % 2 == 0:  # sub-brick masks: exactly the halves holding an occupied cell
             masks = _sub_brick_masks(surf, expected)
             for idx in where:

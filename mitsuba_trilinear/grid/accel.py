@@ -140,9 +140,10 @@ def crop(occupied: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, in
 def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray, flat: np.ndarray | None = None,
                 cells: "CellBits | None" = None, words: mi.UInt32 | None = None,
                 region: tuple | None = None) -> tuple[np.ndarray, np.ndarray, tuple, tuple]:
-    """One uint32 word per brick of the crop region (flat ``[z, y, x]`` order within
-    it), the occupied bricks' flat indices in the whole brick grid, and the crop
-    region itself (``lo``, ``shape`` of :func:`crop`).
+    """One uint32 word per brick of the crop region (``[z, y, x]`` order within it, rows
+    of :func:`~.distances.row_stride` words: past a row's end, empty bricks), the
+    occupied bricks' flat indices in the whole brick grid, and the crop region itself
+    (``lo``, ``shape`` of :func:`crop`).
 
     Only the crop region gets words: rays are clipped to it, and everything
     outside is empty.
@@ -178,7 +179,11 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray, flat: np.n
     uploads = layout.Uploads((job.sizes if job is not None else []) + [flat.size, flat.size]
                              + (cells.sizes if cells is not None else []))
     uploads.host[first][:] = slots
-    uploads.host[first + 1][:] = np.flatnonzero(inside.ravel())
+    at = np.flatnonzero(inside.ravel())
+    stride = distances.row_stride(cx)
+    if stride != cx:  # rows of stride words
+        at += (at // cx) * (stride - cx)
+    uploads.host[first + 1][:] = at
     if job is not None:
         job.erode(uploads, 0)
     if cells is not None:

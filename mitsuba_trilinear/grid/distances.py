@@ -111,6 +111,17 @@ def _clearance_planes(occupied: np.ndarray, cap: int) -> list:
     return planes
 
 
+#: Words that the last kernel of :func:`empty_words` writes as one packet (a vector store):
+#: 32 scatters of a word each took 30 times as long as whole packets.
+WORDS_PACKET = 8
+
+
+def row_stride(nx: int) -> int:
+    """Words per row of :func:`empty_words` for rows of ``nx`` bricks: ``nx`` rounded up to
+    a multiple of :data:`WORDS_PACKET`."""
+    return WORDS_PACKET * -(-nx // WORDS_PACKET)
+
+
 def _fill_rows(dst: np.ndarray, packed: np.ndarray) -> None:
     """Packed rows (:func:`_pack_rows`, ``[w, z, y]`` uint64) into the uint32 words
     ``dst`` (flat ``[z, y, q]``, 8-byte aligned): bit ``i`` of word ``q`` is x = ``32 q + i``."""
@@ -174,9 +185,10 @@ def transpose32(rows: list) -> list:
 
 
 def empty_words(occupied: np.ndarray) -> mi.UInt32:
-    """Device words (``[z, y, x]`` flat) of the bricks of ``occupied`` as if all were
-    empty: :func:`distance_ahead` in bits 0..23 (octant ``o``'s in bits ``3 o`` to
-    ``3 o + 2``) and :func:`brick_clearance` from bit :data:`CLEARANCE_SHIFT` on.
+    """Device words (``[z, y, x]`` flat, rows of :func:`row_stride` words: the bricks past a
+    row's end are empty ones) of the bricks of ``occupied`` as if all were empty:
+    :func:`distance_ahead` in bits 0..23 (octant ``o``'s in bits ``3 o`` to ``3 o + 2``)
+    and :func:`brick_clearance` from bit :data:`CLEARANCE_SHIFT` on.
 
     Bits packed along x, 32 bricks to a word, a lane per word. ``E_k``, the bricks at
     the low corner of an empty cube of side ``k``, is ``E_(k-1)`` eroded by a cube of
@@ -234,9 +246,10 @@ class EmptyWords:
             else:
                 dst[:] = 0
             planes.append(uploads.device(first + 1 + k))
-        words = dr.zeros(mi.UInt32, nz * ny * nx)  # not opaque: drjit would copy it before the scatters
+        row = row_stride(nx)
+        words = dr.zeros(mi.UInt32, nz * ny * row)  # not opaque: drjit would copy it before the scatters
         return _distance_words(self._levels, planes, _Rows(nz, ny, -(-nx // 32), lanes=True), self._host_rows,
-                               self._rows, dr.opaque(mi.UInt32, nx, 1), words)
+                               self._rows, dr.opaque(mi.UInt32, row // WORDS_PACKET, 1), words)
 
 
 @frozen_kernel(limit=4)
@@ -258,10 +271,11 @@ def _erosions(empty: mi.UInt32, rows: _Rows) -> list:
 
 @frozen_kernel(limit=4)
 def _distance_words(levels: list, clearance: list, out_rows: _Rows, host_rows: _Rows, rows: _Rows,
-                    width: mi.UInt32, words: mi.UInt32) -> mi.UInt32:
+                    packets: mi.UInt32, words: mi.UInt32) -> mi.UInt32:
     """The last kernel of :func:`empty_words` (``levels``: :func:`_erosions`, ``clearance``:
-    the clearance's bit planes from the host, ``words``: zeros), replayed: tracing its
-    kernels cost more than running them for all but the largest arrays."""
+    the clearance's bit planes from the host), replayed: tracing its kernels cost more
+    than running them for all but the largest arrays. ``words``: rows of ``packets``
+    packets of :data:`WORDS_PACKET` (:func:`row_stride`), written a packet at a time."""
     back = MAX_AHEAD - 1
     z, y, q = out_rows.lanes()
     planes = []  # bit p of the words, as 32-brick plane words
@@ -288,11 +302,13 @@ def _distance_words(levels: list, clearance: list, out_rows: _Rows, host_rows: _
             planes.append(plane)
     planes += [host_rows.at(c, z, y, q) for c in clearance]
     planes.append(mi.UInt32(0))  # bit 31: not occupied
-    x0 = q * 32
-    for i, word in enumerate(transpose32(planes)):
+    out = transpose32(planes)  # bricks 32 q .. 32 q + 31 of the row
+    per = 32 // WORDS_PACKET
+    for j in range(per):
+        packet = q * per + j
         # added to zeros, each word once: plain scatters into one array would start a kernel each
-        dr.scatter_add(words, word, (z * out_rows.ny + y) * width + x0 + i, x0 + i < width,
-                       mode=dr.ReduceMode.NoConflicts)
+        dr.scatter_add(words, mi.ArrayXu(*out[j * WORDS_PACKET:(j + 1) * WORDS_PACKET]),
+                       (z * out_rows.ny + y) * packets + packet, packet < packets, mode=dr.ReduceMode.NoConflicts)
     return words
 
 
@@ -311,7 +327,8 @@ def distance_ahead(occupied: np.ndarray) -> np.ndarray:
     occupied = np.asarray(occupied, dtype=bool)
     if occupied.size == 0:
         return np.zeros(occupied.shape + (8,), np.uint8)
-    words = np.array(empty_words(occupied)).reshape(occupied.shape)
+    nz, ny, nx = occupied.shape
+    words = np.array(empty_words(occupied)).reshape(nz, ny, row_stride(nx))[:, :, :nx]
     ahead = np.stack([(words >> (AHEAD_BITS * o)) & MAX_AHEAD for o in range(8)], axis=-1).astype(np.uint8)
     ahead[occupied] = 0
     return ahead

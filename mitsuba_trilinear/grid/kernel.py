@@ -49,7 +49,7 @@ import mitsuba as mi
 
 from . import layout
 from .accel import OCCUPIED, brick_shape, words_per_brick
-from .distances import AHEAD_BITS, CLEARANCE_SHIFT, MAX_AHEAD
+from .distances import AHEAD_BITS, CLEARANCE_SHIFT, MAX_AHEAD, row_stride
 from .solvers import (
     IntervalSolver,
     Segment,
@@ -111,6 +111,7 @@ class GridData:
     # bricks. Opaque arrays, so a new iso value reuses compiled kernels.
     crop_lo: mi.Vector3i | None = None
     crop_res: mi.Vector3i | None = None
+    crop_stride: mi.Int32 | None = None  # words per row of ``bricks`` (:func:`.distances.row_stride`)
     dtype: str = "float32"  # the records' storage type (:func:`layout.storage_dtype`)
     # Per brick of the grid: its record, or NOT_STORED (for solvers that sample the
     # field anywhere along the ray, e.g. march; None otherwise).
@@ -125,6 +126,7 @@ class GridData:
         """Set the crop region: first brick ``lo`` and bricks per axis ``res`` (x, y, z)."""
         self.crop_lo = mi.Vector3i(*(dr.opaque(mi.Int32, int(v), 1) for v in lo))
         self.crop_res = mi.Vector3i(*(dr.opaque(mi.Int32, int(v), 1) for v in res))
+        self.crop_stride = dr.opaque(mi.Int32, row_stride(int(res[0])), 1)
 
 
 def _brick_of(size: int, cell: mi.Vector3i) -> mi.Vector3i:
@@ -139,7 +141,7 @@ def _word(grid: GridData, cell: mi.Vector3i, active) -> mi.UInt32:
     """The word of ``cell``'s brick (outside the crop region: an empty brick's, clearance 1)."""
     c = _brick_of(grid.brick, cell) - grid.crop_lo
     in_crop = dr.all((c >= 0) & (c < grid.crop_res))
-    word = dr.gather(mi.UInt32, grid.bricks, mi.UInt32((c.z * grid.crop_res.y + c.y) * grid.crop_res.x + c.x),
+    word = dr.gather(mi.UInt32, grid.bricks, mi.UInt32((c.z * grid.crop_res.y + c.y) * grid.crop_stride + c.x),
                      active & in_crop)
     return dr.select(in_crop, word, 1 << CLEARANCE_SHIFT)
 
