@@ -354,11 +354,14 @@ def _cell_bits(ranges, scales, lane, slots, iso, bits, masks, table, size):
     low_of, k = dr.gather(mi.Float, scales, 2 * slot), dr.gather(mi.Float, scales, 2 * slot + 1)
     level = dr.select(k == 0, 0.0, dr.clip((iso - low_of) * k, 0, RANGE_LEVELS))
     per = range_words(size)
+    if per % RANGES_PER_BITS == 0:  # the lane's 16 range words as one aligned packet (vector loads)
+        packet = dr.gather(mi.ArrayXu, ranges, slot * (per // RANGES_PER_BITS) + part,
+                           shape=(RANGES_PER_BITS, dr.width(lane)))
     word = mi.UInt32(0)
     for i in range(RANGES_PER_BITS):
         pair = part * RANGES_PER_BITS + i
-        there = pair < per
-        levels = dr.gather(mi.UInt32, ranges, slot * per + pair, there)
+        there = mi.Bool(True) if per % RANGES_PER_BITS == 0 else pair < per
+        levels = packet[i] if per % RANGES_PER_BITS == 0 else dr.gather(mi.UInt32, ranges, slot * per + pair, there)
         for h in (0, 1):
             q = levels >> (16 * h)
             on = there & (mi.Float(q & 0xFF) <= level) & (level <= mi.Float((q >> 8) & 0xFF))
@@ -368,7 +371,12 @@ def _cell_bits(ranges, scales, lane, slots, iso, bits, masks, table, size):
         sub_mask = mi.UInt32(0)
         cells = _sub_brick_cells(size)
         for sub in range(8):
-            mask = dr.gather(mi.UInt32, table, part * 8 + sub) if wpb > 1 else int(cells[0, sub])
+            if wpb > 4:
+                mask = dr.gather(mi.UInt32, table, part * 8 + sub)
+            else:  # a few words per brick: the table's column as constants
+                mask = mi.UInt32(int(cells[wpb - 1, sub]))
+                for w in range(wpb - 2, -1, -1):
+                    mask = dr.select(part == w, int(cells[w, sub]), mask)
             sub_mask |= dr.select((word & mask) != 0, mi.UInt32(1 << sub), 0)
         dr.scatter_reduce(dr.ReduceOp.Or, masks, sub_mask, index, sub_mask != 0, mode=dr.ReduceMode.Local)
     return bits, masks
