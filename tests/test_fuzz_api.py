@@ -283,6 +283,46 @@ def test_cell_sizes_beyond_the_kernels_float32_range_are_refused(spacing):
         mt.intersect_rays(mt.data.blobs("cube", 12).values, 0.4, [[0, 0, -5.0]], [[0, 0, 1.0]], spacing=spacing)
 
 
+def _sparse_raw(path, dims, blob=None):
+    """A raw uint8 file of ``dims`` (x, y, z) samples, zero but for a cube of 255 from
+    ``blob`` (x, y, z; 6 samples a side): sparse on disk, written row by row."""
+    nx, ny, nz = dims
+    with open(path, "wb") as f:
+        f.truncate(nx * ny * nz)
+        if blob is not None:
+            x, y, z = blob
+            for k in range(z, z + 6):
+                for j in range(y, y + 6):
+                    f.seek((k * ny + j) * nx + x)
+                    f.write(b"\xff" * 6)
+    return path
+
+
+def test_grids_of_more_cells_than_a_32_bit_index_are_refused_before_reading(tmp_path):
+    vol = mt.load_volume(_sparse_raw(tmp_path / "huge.raw", (2049, 2049, 1025)), dims=(2049, 2049, 1025),
+                         dtype="uint8")
+    with pytest.raises(ValueError, match=r"huge.raw: 2049x2049x1025 samples make 4294967296 cells; expected at "
+                                         r"most 4294967295"):
+        mt.Isosurface(vol, 128)
+
+
+@pytest.mark.slow
+def test_cells_past_2_31_are_named_by_their_index(tmp_path):
+    """A grid of more than 2^31 cells (2.2 GB, sparse on disk): the hit's cell index, its
+    normal and its coordinates come out right where a signed 32-bit index would wrap."""
+    dims = (2049, 1025, 1040)
+    vol = mt.load_volume(_sparse_raw(tmp_path / "big.raw", dims, blob=(2030, 1000, 1030)), dims=dims,
+                         dtype="uint8")
+    surf = mt.Isosurface(vol, 127.5)
+    hits = surf.intersect([[2032.5, 1002.5, -5.0]], [[0.0, 0.0, 1.0]])
+    # the field rises from 0 (z = 1029) to 255 (z = 1030): the crossing at z = 1029.5
+    np.testing.assert_allclose(hits.t, [1034.5], rtol=1e-6)
+    expected = (1029 * (dims[1] - 1) + 1002) * (dims[0] - 1) + 2032
+    assert expected > 2**31 and hits.cell.dtype == np.int64 and int(hits.cell[0]) == expected
+    np.testing.assert_allclose(hits.normal, [[0.0, 0.0, -1.0]], atol=1e-6)
+    np.testing.assert_allclose(hits.local, [[0.5, 0.5, 0.5]], atol=1e-5)
+
+
 @pytest.mark.parametrize("spacing", [1e-12, 1e12, (1e-12, 1, 1e12)])
 def test_cell_sizes_at_the_kernels_limits_are_right(spacing):
     from mitsuba_trilinear.grid.reference import reference_crossings

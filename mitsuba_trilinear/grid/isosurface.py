@@ -390,6 +390,11 @@ KERNEL_CELL_SIZES = (1e-12, 1e12)
 
 
 def _check_kernel_scale(volume: Volume) -> None:
+    cells = int(np.prod([n - 1 for n in volume.resolution], dtype=np.int64))
+    if cells > kernel.MAX_CELLS:
+        nx, ny, nz = volume.resolution
+        raise ValueError(f"{volume.source}: {nx}x{ny}x{nz} samples make {cells} cells; expected at most "
+                         f"{kernel.MAX_CELLS} (hits name their cell by a 32-bit index): crop or downsample the volume")
     sizes = np.linalg.svd(volume.linear, compute_uv=False)
     lo, hi = KERNEL_CELL_SIZES
     if sizes.min() < lo or sizes.max() > hi:

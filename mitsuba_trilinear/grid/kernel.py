@@ -455,12 +455,23 @@ def intersect_grid(
     p_hit = dr.fma(d, hit_t, p0)
     hit_cell = dr.select(in_segment, cell, _cell_of(grid, p_hit))
     hit_local = fclip(dr.select(in_segment, lerp(u_in, u_out, hit_s), p_hit - mi.Vector3f(hit_cell)), 0.0, 1.0)
-    flat = mi.UInt32((hit_cell.z * (ny - 1) + hit_cell.y) * (nx - 1) + hit_cell.x)
+    flat = flat_cell(grid.res, hit_cell)
     return GridHit(
         dr.select(found, t_enter + hit_t, dr.inf),
         dr.select(found, flat, 0),
         dr.select(found, hit_local, 0.0),
     )
+
+
+#: Cells a grid may have: the flat cell index of a hit is 32-bit (``GridHit.cell``).
+MAX_CELLS = 2**32 - 1
+
+
+def flat_cell(res, cell: mi.Vector3i) -> mi.UInt32:
+    """The flat index ``(k*(ny-1) + j)*(nx-1) + i`` of cell ``(i, j, k)``, in unsigned 32-bit
+    arithmetic: exact for every grid of at most :data:`MAX_CELLS` cells."""
+    nx, ny, _ = res
+    return (mi.UInt32(cell.z) * (ny - 1) + mi.UInt32(cell.y)) * (nx - 1) + mi.UInt32(cell.x)
 
 
 def cell_coordinates(res, cell: mi.UInt32) -> mi.Vector3i:

@@ -342,8 +342,7 @@ class TrilinearShape(IsosurfaceShape):
         """The cell holding grid point ``q`` (clamped to the grid), as a hit for ``_field``."""
         nx, ny, nz = self.isosurface.grid.res
         cell = dr.clip(mi.Vector3i(dr.floor(q)), 0, mi.Vector3i(nx - 2, ny - 2, nz - 2))
-        return PreliminaryHit(mi.Float(0.0), mi.UInt32((cell.z * (ny - 1) + cell.y) * (nx - 1) + cell.x),
-                              mi.Vector3f(q) - mi.Vector3f(cell))
+        return PreliminaryHit(mi.Float(0.0), kernel.flat_cell((nx, ny, nz), cell), mi.Vector3f(q) - mi.Vector3f(cell))
 
     def silhouette_point(self, ray: mi.Ray3f, hit: PreliminaryHit, active: mi.Bool) -> SilhouettePoint:
         """See :meth:`IsosurfaceShape.silhouette_point`. Past the hit, ``sign * (f - iso)``
