@@ -139,7 +139,7 @@ def crop(occupied: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, in
 
 def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray, flat: np.ndarray | None = None,
                 cells: "CellBits | None" = None, words: mi.UInt32 | None = None,
-                region: tuple | None = None) -> tuple[np.ndarray, np.ndarray, tuple, tuple]:
+                region: tuple | None = None) -> tuple[mi.UInt32, np.ndarray, tuple, tuple]:
     """One uint32 word per brick of the crop region (``[z, y, x]`` order within it, rows
     of :func:`~.distances.row_stride` words: past a row's end, empty bricks), the
     occupied bricks' flat indices in the whole brick grid, and the crop region itself
