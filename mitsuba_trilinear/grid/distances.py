@@ -112,7 +112,7 @@ def _clearance_planes(occupied: np.ndarray, cap: int) -> list:
 
 
 #: Words that the last kernel of :func:`empty_words` writes as one packet (a vector store):
-#: 32 scatters of a word each took 30 times as long as whole packets.
+#: 32 scatters of a word each took over 20 times as long as 4 packets of 8.
 WORDS_PACKET = 8
 
 
