@@ -123,18 +123,16 @@ def brick_occupancy(brick_min: np.ndarray, brick_max: np.ndarray, iso: float) ->
     return (brick_min <= iso32) & (iso32 <= brick_max)
 
 
-def crop(occupied: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
-    """Bounding box of the occupied bricks: ``(lo, shape)``, both ``[z, y, x]`` in bricks
-    (shape ``(0, 0, 0)`` when none is occupied)."""
-    if not occupied.any():
+def crop(zyx: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+    """Bounding box of the occupied bricks at ``zyx`` (their ``[z, y, x]`` coordinates, in
+    flat order, as :func:`numpy.unravel_index` gives them): ``(lo, shape)``, both ``[z, y, x]``
+    in bricks (shape ``(0, 0, 0)`` when none is occupied)."""
+    z, y, x = zyx
+    if not z.size:
         return (0, 0, 0), (0, 0, 0)
-    lo, hi = [], []
-    for axis in range(3):
-        other = tuple(a for a in range(3) if a != axis)
-        used = np.flatnonzero(occupied.any(axis=other))
-        lo.append(int(used[0]))
-        hi.append(int(used[-1]) + 1)
-    return tuple(lo), tuple(h - l for l, h in zip(lo, hi))
+    lo = (int(z[0]), int(y.min()), int(x.min()))  # flat order: z ascends
+    hi = (int(z[-1]) + 1, int(y.max()) + 1, int(x.max()) + 1)
+    return lo, tuple(h - l for l, h in zip(lo, hi))
 
 
 def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray, flat: np.ndarray | None = None,
@@ -169,7 +167,8 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray, flat: np.n
     slots = slot_of[flat]  # occupied bricks are stored: their count is in the limit (check_stored_count)
     if np.any(slots < 0):
         raise AssertionError("an occupied brick is not stored")  # the pool covers every iso value asked for
-    lo, shape = crop(occupied) if region is None else region
+    zyx = np.unravel_index(flat, occupied.shape)  # a pass over the occupied bricks, not over all
+    lo, shape = crop(zyx) if region is None else region
     (z0, y0, x0), (cz, cy, cx) = lo, shape
     inside = occupied[z0:z0 + cz, y0:y0 + cy, x0:x0 + cx]
     # Every array to upload first, then the kernels: reaching device memory waits for
@@ -179,11 +178,8 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray, flat: np.n
     uploads = layout.Uploads((job.sizes if job is not None else []) + [flat.size, flat.size]
                              + (cells.sizes if cells is not None else []))
     uploads.host[first][:] = slots
-    at = np.flatnonzero(inside.ravel())
-    stride = distances.row_stride(cx)
-    if stride != cx:  # rows of stride words
-        at += (at // cx) * (stride - cx)
-    uploads.host[first + 1][:] = at
+    z, y, x = zyx  # the occupied words, in rows of row_stride words
+    uploads.host[first + 1][:] = ((z - z0) * cy + (y - y0)) * distances.row_stride(cx) + (x - x0)
     if job is not None:
         job.erode(uploads, 0)
     if cells is not None:
