@@ -298,6 +298,11 @@ def _sub_brick_cells(size: int) -> np.ndarray:
     return table.astype(np.uint32)
 
 
+#: Words of cell bits per brick up to which the cell-bit kernel holds the sub-brick table
+#: (:func:`_sub_brick_cells`) as constants, a select per word, instead of gathering it.
+TABLE_CONSTANTS = 4
+
+
 class CellBits:
     """One bit per cell of the occupied bricks, computed on the device from the cell ranges
     (:func:`cell_ranges`; ``ranges``, ``scales``) of the ``stored`` records, for the
@@ -319,8 +324,10 @@ class CellBits:
 
     def __init__(self, ranges, scales, size: int, stored: int, iso) -> None:
         self.ranges, self.scales, self.size, self.stored, self.iso = ranges, scales, size, stored, iso
-        #: The uploads it fills (:class:`~.layout.Uploads`): the sub-brick table of even sizes.
-        self.sizes = [_sub_brick_cells(size).size] if size % 2 == 0 else []
+        #: The uploads it fills (:class:`~.layout.Uploads`): the sub-brick table, for even sizes
+        #: with more than :data:`TABLE_CONSTANTS` words of bits per brick.
+        self._table = size % 2 == 0 and words_per_brick(size) > TABLE_CONSTANTS
+        self.sizes = [_sub_brick_cells(size).size] if self._table else []
         self.bits = self.masks = None
 
     def launch(self, uploads: layout.Uploads, first: int, slots: mi.UInt32, count: int) -> None:
@@ -328,7 +335,7 @@ class CellBits:
         wpb = words_per_brick(self.size)
         bits = dr.zeros(mi.UInt32, max(self.stored * wpb, 1))  # not opaque: drjit would copy it before the scatter
         table = mi.UInt32(0)
-        if self.size % 2 == 0:
+        if self._table:
             uploads.host[first][:] = _sub_brick_cells(self.size).ravel()
             table = uploads.device(first)
         if count == 0:
@@ -342,7 +349,8 @@ class CellBits:
 @frozen_kernel(limit=8)
 def _cell_bits(ranges, scales, lane, slots, iso, bits, masks, table, size):
     """The kernel of :class:`CellBits` (``lane``: one per word of bits to make; ``table``:
-    :func:`_sub_brick_cells` for even sizes; ``masks``: zeros, a word per occupied brick)."""
+    :func:`_sub_brick_cells` for even sizes above :data:`TABLE_CONSTANTS` words per brick;
+    ``masks``: zeros, a word per occupied brick)."""
     wpb = words_per_brick(size)
     index = lane // wpb
     part = lane - index * wpb  # the word of the brick's bits
@@ -367,7 +375,7 @@ def _cell_bits(ranges, scales, lane, slots, iso, bits, masks, table, size):
         sub_mask = mi.UInt32(0)
         cells = _sub_brick_cells(size)
         for sub in range(8):
-            if wpb > 4:
+            if wpb > TABLE_CONSTANTS:
                 mask = dr.gather(mi.UInt32, table, part * 8 + sub)
             else:  # a few words per brick: the table's column as constants
                 mask = mi.UInt32(int(cells[wpb - 1, sub]))
