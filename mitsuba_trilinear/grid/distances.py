@@ -218,11 +218,11 @@ class EmptyWords:
         nz, ny, nx = occupied.shape
         back = MAX_AHEAD - 1
         # a spare word ends each row: the words a row's last brick needs stay in the row
-        self._rows = _Rows(nz + back, ny + back, 2 * (_row_words(nx + back) + 1), lanes=True)
-        self._host_rows = _Rows(nz, ny, 2 * _row_words(nx))  # the host's rows: 64 bricks to a word
-        plane = nz * ny * 2 * _row_words(nx)
+        padded, host = 2 * (_row_words(nx + back) + 1), 2 * _row_words(nx)  # uint32 words per row
+        self._rows = _Rows(nz + back, ny + back, padded, lanes=True)
+        self._host_rows = _Rows(nz, ny, host)  # the host's rows: 64 bricks to a word
         # as many clearance planes as it has bits, whatever the data: the same kernels for all
-        self.sizes = [(nz + back) * (ny + back) * 2 * (_row_words(nx + back) + 1)] + [plane] * CLEARANCE_BITS
+        self.sizes = [(nz + back) * (ny + back) * padded] + [nz * ny * host] * CLEARANCE_BITS
         self._levels = None
 
     def erode(self, uploads: Uploads, first: int) -> None:

@@ -76,24 +76,27 @@ class Uploads:
     On the CPU (LLVM), ``host[k]`` is the CPU view of the device memory, made while
     nothing else is queued: reaching device memory waits for the queued kernels, so
     arrays allocated together up front let the host fill them while kernels launched
-    meanwhile run. Elsewhere ``host[k]`` is a numpy array, copied by :meth:`device`.
+    meanwhile run. Elsewhere ``host[k]`` is a numpy array, copied by the first
+    :meth:`device` call that takes it.
     """
 
     def __init__(self, sizes) -> None:
         self._sizes = [int(n) for n in sizes]
-        self._arrays = None
         if dr.backend_v(mi.UInt32) == dr.JitBackend.LLVM:
             self._arrays = [dr.empty(mi.UInt32, max(n, 1)) for n in self._sizes]
             dr.eval(*self._arrays)
             self.host = [array.numpy()[:n] for array, n in zip(self._arrays, self._sizes)]
         else:
+            self._arrays = [None] * len(self._sizes)
             self.host = [np.empty(n, np.uint32) for n in self._sizes]
 
     def device(self, k: int) -> mi.UInt32:
         """The device array ``k`` (its host part filled); ``UInt32(0)`` if it has no element."""
         if not self._sizes[k]:
             return mi.UInt32(0)
-        return self._arrays[k] if self._arrays is not None else mi.UInt32(self.host[k])
+        if self._arrays[k] is None:
+            self._arrays[k] = mi.UInt32(self.host[k])
+        return self._arrays[k]
 
 
 def pool_bytes(pool) -> int:
