@@ -84,12 +84,23 @@ def test_secondary_rays_leave_the_surface(rng):
     assert np.all(cos > -1e-3) and 0.6 < np.mean(cos) < 0.73  # cosine-distributed: mean 2/3
 
 
-def test_render_comparison_runs_both_integrators():
+def test_render_comparison_runs_both_integrators(tiny):
     r = perf._render_times(32, 2, 17, 1)
     assert r["res"] == 32 and r["triangles"] > 100
     assert r["iso_path_s"] > 0 and r["path_mesh_s"] > 0
     # both integrators rendered the same lit scene (mean radiance within Monte Carlo noise at 2 spp)
     assert min(r["mean_radiance"].values()) > 0.01 and r["mean_radiance_difference"] < 0.1, r
+    # one row per rendered grid size, as the full run writes them (64^3 and 256^3)
+    other = dict(r, n=33, ratio=2 * r["ratio"])
+    md = perf.perf_markdown(dict(tiny[1], render=[r, other]))
+    rows = [line for line in md.splitlines() if line.startswith(("| 17^3", "| 33^3"))]
+    assert [row.split(" |")[0] for row in rows] == [f"| 17^3 ({r['triangles']} triangles)",
+                                                    f"| 33^3 ({r['triangles']} triangles)"]
+    assert rows[0].split(" | ")[4] == f"{r['ratio']:.2f}" and rows[1].split(" | ")[4] == f"{2 * r['ratio']:.2f}"
+
+
+def test_full_run_renders_the_two_grid_sizes_of_the_target():
+    assert [n for _, _, n in perf.RENDER[0]] == [64, 256] and [n for _, _, n in perf.RENDER[1]] == [64]
 
 
 def test_cli_perf(tmp_path, capsys):

@@ -10,9 +10,10 @@
   and the CT volume when installed;
 * **a new iso value to the first finished hits**: ``set_iso`` + the primary
   rays, against marching cubes + scene (BVH) build + the same rays;
-* **a full render**: ``iso_path`` on the paper's blob scene against Mitsuba's
+* **full renders**: ``iso_path`` on the paper's blob scene against Mitsuba's
   ``path`` on the same scene with the marching-cubes mesh in place of the
-  isosurface (same camera, lights, materials, sampler and seed);
+  isosurface (same camera, lights, materials, sampler and seed), with the
+  blobs at 64^3 and 256^3 samples (``--quick``: 64^3 only);
 * **set-up time and memory** per volume: our bytes beyond the samples, the
   mesh's vertex and index buffers, and each structure's growth of the
   process's resident memory;
@@ -52,8 +53,8 @@ CT_NEW_ISO = 850.0
 #: Primary rays per side of the camera image (full, quick).
 CAMERA_SIDE = (512, 256)
 ROUNDS = (7, 3)
-#: Render: (image side, spp, blob samples per axis), full and quick.
-RENDER = ((512, 64, 256), (128, 8, 64))
+#: Renders: (image side, spp, blob samples per axis) of each row, full and quick.
+RENDER = (((512, 64, 64), (512, 64, 256)), ((128, 8, 64),))
 RENDER_ROUNDS = (3, 2)
 #: The target sizes of the issue: ratios at this size are the headline.
 HEADLINE_N = 256
@@ -296,7 +297,8 @@ def run_perf(out=None, quick: bool = False, sizes=None, rounds: int | None = Non
         raise BenchError(str(exc)) from None
     side = CAMERA_SIDE[bool(quick)]
     vols = perf_volumes(sizes, ct, notes)
-    bar = progress_display(len(vols) * 4 + (1 if render else 0) + 1, progress, stream)
+    renders = RENDER[bool(quick)] if render else ()
+    bar = progress_display(len(vols) * 4 + len(renders) + 1, progress, stream)
     started = time.perf_counter()
     records = []
     for vol, new_iso in vols:
@@ -345,11 +347,10 @@ def run_perf(out=None, quick: bool = False, sizes=None, rounds: int | None = Non
             "public_intersect": public,
         })
         del built, surf
-    rend = None
-    if render:
-        res, spp, n = RENDER[bool(quick)]
-        rend = _render_times(res, spp, n, RENDER_ROUNDS[bool(quick)])
-        bar.step(f"render {res}^2 x {spp} spp")
+    rend = []
+    for res, spp, n in renders:
+        rend.append(_render_times(res, spp, n, RENDER_ROUNDS[bool(quick)]))
+        bar.step(f"render {res}^2 x {spp} spp, blobs {n}^3")
     comp = compile_time()
     bar.step("compile time")
     bar.close()
@@ -359,7 +360,7 @@ def run_perf(out=None, quick: bool = False, sizes=None, rounds: int | None = Non
                      "elapsed_s": time.perf_counter() - started},
         "records": records,
         "scaling": scaling(records),
-        "render": rend,
+        "render": rend or None,
         "compile": comp,
         "notes": notes,
     }
@@ -437,12 +438,14 @@ def perf_markdown(results: dict) -> str:
     if sc:
         lines += ["", "Time per ray grows as N^a from the smallest to the largest blob grid: "
                   + ", ".join(f"{k.replace('_', ' ')} a = {v:.2f}" for k, v in sc.items()) + "."]
-    rend = results.get("render")
-    if rend:
-        lines += ["", f"## Render: {rend['res']}^2, {rend['spp']} spp, blobs {rend['n']}^3", "",
-                  "| iso_path (ours) | path on the mesh | ratio | first frames (with compile) |", "|---|---|---|---|",
-                  f"| {rend['iso_path_s']:.2f} s | {rend['path_mesh_s']:.2f} s | {rend['ratio']:.2f} "
-                  f"| {rend['iso_path_first_s']:.2f} s / {rend['path_mesh_first_s']:.2f} s |"]
+    rows = results.get("render") or []
+    if rows:
+        lines += ["", "## Render: `iso_path` on the blob scene vs `path` with the marching-cubes mesh", "",
+                  "| blobs | image, spp | iso_path (ours) | path on the mesh | ratio | first frames (with compile) |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {r['n']}^3 ({r['triangles']} triangles) | {r['res']}^2, {r['spp']} | {r['iso_path_s']:.2f} s "
+                  f"| {r['path_mesh_s']:.2f} s | {r['ratio']:.2f} "
+                  f"| {r['iso_path_first_s']:.2f} s / {r['path_mesh_first_s']:.2f} s |" for r in rows]
     comp = results.get("compile")
     if comp:
         lines += ["", f"JIT: our first call in a fresh process with an empty kernel cache took "
