@@ -230,7 +230,7 @@ def device_hits(t, normal, cell, local, valid, rows, lanes) -> tuple:
     local = dr.select(valid, local, 0.0)
     row = [normal.x, normal.y, normal.z, local.x, local.y, local.z] + [mi.Float(0.0)] * (PACKET - 6)
     dr.scatter(rows, mi.ArrayXf(*row), lanes)  # one packet per lane
-    return dr.select(valid, t, dr.inf), dr.select(valid, mi.Int64(mi.UInt32(cell)), -1), rows
+    return dr.select(valid, t, dr.inf), dr.select(valid, mi.Int64(cell), -1), rows  # (unsigned 32- or 64-bit cells)
 
 
 def hits_from_device(t, cell, rows) -> Hits:

@@ -285,25 +285,66 @@ def test_cell_sizes_beyond_the_kernels_float32_range_are_refused(spacing):
 
 def _sparse_raw(path, dims, blob=None):
     """A raw uint8 file of ``dims`` (x, y, z) samples, zero but for a cube of 255 from
-    ``blob`` (x, y, z; 6 samples a side): sparse on disk, written row by row."""
+    ``blob`` (x, y, z; 6 samples a side, cut at the grid's end): sparse on disk, written row by row."""
     nx, ny, nz = dims
     with open(path, "wb") as f:
         f.truncate(nx * ny * nz)
         if blob is not None:
             x, y, z = blob
-            for k in range(z, z + 6):
-                for j in range(y, y + 6):
+            for k in range(z, min(z + 6, nz)):
+                for j in range(y, min(y + 6, ny)):
                     f.seek((k * ny + j) * nx + x)
-                    f.write(b"\xff" * 6)
+                    f.write(b"\xff" * min(6, nx - x))
     return path
 
 
-def test_grids_of_more_cells_than_a_32_bit_index_are_refused_before_reading(tmp_path):
-    vol = mt.load_volume(_sparse_raw(tmp_path / "huge.raw", (2049, 2049, 1025)), dims=(2049, 2049, 1025),
-                         dtype="uint8")
-    with pytest.raises(ValueError, match=r"huge.raw: 2049x2049x1025 samples make 4294967296 cells; expected at "
-                                         r"most 4294967295"):
+def test_grids_beyond_the_kernels_indices_are_refused_before_reading(tmp_path):
+    dims = (2049, 1025, 1040)  # 2.2 GB, sparse: one brick word per cell exceeds the 31-bit word index
+    vol = mt.load_volume(_sparse_raw(tmp_path / "wide.raw", dims), dims=dims, dtype="uint8")
+    with pytest.raises(ValueError, match=r"wide.raw: 2049x1025x1040 samples make 2178940928 brick words with "
+                                         r"macrocell 1; expected at most 2147483647: use larger macrocells"):
+        mt.Isosurface(vol, 128, macrocell=1)
+    dims = (2**24 + 1, 2, 2)  # float32 grid coordinates no longer name every cell
+    vol = mt.load_volume(_sparse_raw(tmp_path / "long.raw", dims), dims=dims, dtype="uint8")
+    with pytest.raises(ValueError, match=r"long.raw: 16777217x2x2 samples; expected at most 16777216 per axis"):
         mt.Isosurface(vol, 128)
+
+
+def test_cell_indices_of_grids_past_2_32_cells_are_64_bit():
+    """Hits of grids of more than 2^32 - 1 cells carry 64-bit flat cell indices, which map
+    back to the cells exactly; smaller grids keep 32-bit ones."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from mitsuba_trilinear.grid import kernel
+
+    for res, wide in (((2049, 2049, 1024), False), ((2049, 2049, 1025), True), ((40001, 30001, 9001), True)):
+        assert (kernel.hit_type(res) is kernel.WideGridHit) == wide
+        last = [n - 2 for n in res]
+        cells = mi.Vector3i([0, last[0], 17, last[0]], [0, last[1], 3, 0], [0, last[2], 1, last[2]])
+        flat = kernel.flat_cell(res, cells)
+        assert dr.type_v(flat) == (dr.VarType.UInt64 if wide else dr.VarType.UInt32)
+        expected = [(int(k) * (res[1] - 1) + int(j)) * (res[0] - 1) + int(i) for i, j, k in zip(*(np.array(c) for c in cells))]
+        assert [int(v) for v in np.array(flat)] == expected
+        assert np.array_equal(np.array(kernel.cell_coordinates(res, flat)), np.array(cells))
+
+
+@pytest.mark.slow
+def test_a_grid_of_more_than_2_32_cells_is_traced(tmp_path):
+    """A 4.3 GB scan (sparse on disk) of more cells than a 32-bit index names: a hit in
+    its last layer of cells has the cell index, normal and coordinates of the crossing."""
+    dims = (2049, 2049, 1026)
+    vol = mt.load_volume(_sparse_raw(tmp_path / "huge.raw", dims, blob=(2030, 2030, 1025)), dims=dims,
+                         dtype="uint8")
+    surf = mt.Isosurface(vol, 127.5)
+    assert surf.stored_bricks < 100  # only the blob's bricks
+    hits = surf.intersect([[2032.5, 2033.5, -5.0], [10.0, 10.0, -5.0]], [[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    # the field rises from 0 (z = 1024) to 255 (z = 1025, the last layer): the crossing at z = 1024.5
+    np.testing.assert_allclose(hits.t, [1029.5, np.inf], rtol=1e-6)
+    expected = (1024 * (dims[1] - 1) + 2033) * (dims[0] - 1) + 2032
+    assert expected > 2**32 and hits.cell.dtype == np.int64 and hits.cell.tolist() == [expected, -1]
+    np.testing.assert_allclose(hits.normal[0], [0.0, 0.0, -1.0], atol=1e-6)
+    np.testing.assert_allclose(hits.local[0], [0.5, 0.5, 0.5], atol=1e-5)
 
 
 @pytest.mark.slow

@@ -16,6 +16,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import accel, kernel, solvers
+from .distances import row_stride
 from .. import clipping
 from ..checks import as_int
 from ..hits import (Hits, check_ray_faults, device_hits, device_rays, hit_buffers, hits_from_device, kernel_rays,
@@ -95,9 +96,9 @@ class Isosurface:
         ):
             raise ValueError("spacing/offset: a Volume carries its own; do not pass them as well")
         self.volume = as_volume(values, spacing, offset)
-        _check_kernel_scale(self.volume)
         normals = validated_normals(options.pop("normals", "analytic"))
         brick = as_int(options.pop("macrocell", DEFAULT_MACROCELL), "macrocell", minimum=1)
+        _check_kernel_scale(self.volume, brick)
         iso_range = _iso_range(options.pop("iso_range", None))
         self.method = method
         self.normals = normals
@@ -389,12 +390,23 @@ def _frozen_world_hits(grid, clip, cuts, o, d, tmin, tmax, to_grid, offset, norm
 KERNEL_CELL_SIZES = (1e-12, 1e12)
 
 
-def _check_kernel_scale(volume: Volume) -> None:
-    cells = int(np.prod([n - 1 for n in volume.resolution], dtype=np.int64))
-    if cells > kernel.MAX_CELLS:
-        nx, ny, nz = volume.resolution
-        raise ValueError(f"{volume.source}: {nx}x{ny}x{nz} samples make {cells} cells; expected at most "
-                         f"{kernel.MAX_CELLS} (hits name their cell by a 32-bit index): crop or downsample the volume")
+#: Samples per axis the kernel takes: it finds a point's cell from float32 grid coordinates,
+#: exact integers up to 2^24.
+MAX_AXIS_SAMPLES = 2**24
+#: Brick words the kernel indexes (32-bit signed arithmetic over the rows of bricks).
+MAX_BRICK_WORDS = 2**31 - 1
+
+
+def _check_kernel_scale(volume: Volume, brick: int) -> None:
+    nx, ny, nz = volume.resolution
+    if max(volume.resolution) > MAX_AXIS_SAMPLES:
+        raise ValueError(f"{volume.source}: {nx}x{ny}x{nz} samples; expected at most {MAX_AXIS_SAMPLES} per axis "
+                         "(the kernel locates cells in float32 grid coordinates): crop or downsample the volume")
+    nbx, nby, nbz = accel.brick_shape(volume.resolution, brick)
+    words = row_stride(nbx) * nby * nbz
+    if words > MAX_BRICK_WORDS:
+        raise ValueError(f"{volume.source}: {nx}x{ny}x{nz} samples make {words} brick words with macrocell {brick}; "
+                         f"expected at most {MAX_BRICK_WORDS}: use larger macrocells, or crop or downsample the volume")
     sizes = np.linalg.svd(volume.linear, compute_uv=False)
     lo, hi = KERNEL_CELL_SIZES
     if sizes.min() < lo or sizes.max() > hi:

@@ -62,7 +62,7 @@ from .solvers import (
     strictly_opposite,
 )
 
-__all__ = ["GridData", "GridHit", "intersect_grid"]
+__all__ = ["GridData", "GridHit", "WideGridHit", "intersect_grid"]
 
 #: ``GridData.slots`` of a brick whose samples are not stored.
 NOT_STORED = 0xFFFFFFFF
@@ -84,6 +84,13 @@ class GridHit:
 
     def is_valid(self) -> mi.Bool:
         return self.t < dr.inf
+
+
+class WideGridHit(GridHit):
+    """A :class:`GridHit` of a grid of more than :data:`MAX_CELLS` cells, whose flat cell
+    index needs 64 bits (see :func:`hit_type`)."""
+
+    DRJIT_STRUCT = {"t": mi.Float, "cell": mi.UInt64, "local": mi.Vector3f}
 
 
 @dataclass
@@ -456,26 +463,42 @@ def intersect_grid(
     hit_cell = dr.select(in_segment, cell, _cell_of(grid, p_hit))
     hit_local = fclip(dr.select(in_segment, lerp(u_in, u_out, hit_s), p_hit - mi.Vector3f(hit_cell)), 0.0, 1.0)
     flat = flat_cell(grid.res, hit_cell)
-    return GridHit(
+    return hit_type(grid.res)(
         dr.select(found, t_enter + hit_t, dr.inf),
         dr.select(found, flat, 0),
         dr.select(found, hit_local, 0.0),
     )
 
 
-#: Cells a grid may have: the flat cell index of a hit is 32-bit (``GridHit.cell``).
+#: Cells of a grid whose hits name their cell by a 32-bit index (:class:`GridHit`); the
+#: hits of larger grids are :class:`WideGridHit`.
 MAX_CELLS = 2**32 - 1
 
 
-def flat_cell(res, cell: mi.Vector3i) -> mi.UInt32:
-    """The flat index ``(k*(ny-1) + j)*(nx-1) + i`` of cell ``(i, j, k)``, in unsigned 32-bit
-    arithmetic: exact for every grid of at most :data:`MAX_CELLS` cells."""
+def cell_count(res) -> int:
+    """Cells of a grid of ``res = (nx, ny, nz)`` samples."""
+    nx, ny, nz = res
+    return (nx - 1) * (ny - 1) * (nz - 1)
+
+
+def hit_type(res) -> type:
+    """The hit type of a grid of ``res`` samples: :class:`GridHit`, or :class:`WideGridHit`
+    beyond :data:`MAX_CELLS` cells (chosen when the kernel is traced, so the common grids
+    keep 32-bit cell indices and their kernels' outputs)."""
+    return WideGridHit if cell_count(res) > MAX_CELLS else GridHit
+
+
+def flat_cell(res, cell: mi.Vector3i):
+    """The flat index ``(k*(ny-1) + j)*(nx-1) + i`` of cell ``(i, j, k)``, exact: unsigned
+    32-bit arithmetic up to :data:`MAX_CELLS` cells, 64-bit beyond (the ``cell`` type of
+    :func:`hit_type`)."""
     nx, ny, _ = res
-    return (mi.UInt32(cell.z) * (ny - 1) + mi.UInt32(cell.y)) * (nx - 1) + mi.UInt32(cell.x)
+    index = hit_type(res).DRJIT_STRUCT["cell"]
+    return (index(cell.z) * (ny - 1) + index(cell.y)) * (nx - 1) + index(cell.x)
 
 
-def cell_coordinates(res, cell: mi.UInt32) -> mi.Vector3i:
-    """Inverse of the flat cell index: ``(i, j, k)``."""
+def cell_coordinates(res, cell) -> mi.Vector3i:
+    """Inverse of the flat cell index (32- or 64-bit, see :func:`flat_cell`): ``(i, j, k)``."""
     nx, ny, _ = res
     i = cell % (nx - 1)
     rest = cell // (nx - 1)

@@ -499,7 +499,9 @@ def surface_interaction(shape: mi.Shape, ray: mi.Ray3f, t, p, n, prim_index, val
     si.wi = dr.select(valid, si.to_local(-dr.normalize(ray.d)), 0.0)
     si.time = ray.time
     si.wavelengths = ray.wavelengths
-    si.prim_index = dr.select(valid, prim_index, 0)
+    # Mitsuba's primitive index is 32-bit: a 64-bit cell index (grids of more than 2^32 - 1
+    # cells) keeps its low 32 bits.
+    si.prim_index = dr.select(valid, mi.UInt32(prim_index), 0)
     si.shape = dr.select(valid, mi.ShapePtr(shape), dr.zeros(mi.ShapePtr))
     return si
 

@@ -22,7 +22,7 @@ from .placement import opaque_affine
 from .sources import grid_to_object_matrix, placement_from_props, source_from_props
 
 #: What :meth:`TrilinearShape.intersect_preliminary` returns.
-PreliminaryHit = kernel.GridHit
+PreliminaryHit = kernel.GridHit  # (kernel.WideGridHit for grids of more than kernel.MAX_CELLS cells)
 
 #: Golden-section steps of the search for a silhouette point (the bracket shrinks 0.618x a step).
 _GOLDEN_STEPS = 40
@@ -342,7 +342,8 @@ class TrilinearShape(IsosurfaceShape):
         """The cell holding grid point ``q`` (clamped to the grid), as a hit for ``_field``."""
         nx, ny, nz = self.isosurface.grid.res
         cell = dr.clip(mi.Vector3i(dr.floor(q)), 0, mi.Vector3i(nx - 2, ny - 2, nz - 2))
-        return PreliminaryHit(mi.Float(0.0), kernel.flat_cell((nx, ny, nz), cell), mi.Vector3f(q) - mi.Vector3f(cell))
+        return kernel.hit_type((nx, ny, nz))(mi.Float(0.0), kernel.flat_cell((nx, ny, nz), cell),
+                                             mi.Vector3f(q) - mi.Vector3f(cell))
 
     def silhouette_point(self, ray: mi.Ray3f, hit: PreliminaryHit, active: mi.Bool) -> SilhouettePoint:
         """See :meth:`IsosurfaceShape.silhouette_point`. Past the hit, ``sign * (f - iso)``

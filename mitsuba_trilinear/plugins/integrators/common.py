@@ -86,7 +86,8 @@ def interaction(
     ``shapes`` and ``ray``). Only the winner of each lane builds it: the scene where it
     wins or nothing is hit (so that misses carry the usual ``wi``/``t = inf`` that
     environment emitters expect), the winning isosurface shape elsewhere; there
-    ``si.prim_index`` is the hit cell and ``si.shape`` the isosurface shape.
+    ``si.prim_index`` is the hit cell (the low 32 bits of its index on grids of more than
+    2^32 - 1 cells) and ``si.shape`` the isosurface shape.
     ``ray_flags`` as Mitsuba's (``DetachShape``, ``FollowShape`` for derivatives)."""
     active = mi.Bool(active)
     si = hit.scene.compute_surface_interaction(ray, ray_flags, active & (hit.winner == 0))

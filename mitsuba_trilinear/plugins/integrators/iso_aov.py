@@ -65,7 +65,8 @@ class IsoAOVIntegrator(mi.SamplingIntegrator):
     - ``prim_index``: primitive index; on isosurfaces the flat cell index
     - ``shape_index``: shape identifier
     - ``cell``: flat index of the hit cell on isosurface hits, -1 elsewhere
-      (so it tells isosurface pixels apart)
+      (so it tells isosurface pixels apart); a float32 channel, so exact for
+      grids of up to 2^24 cells (``Isosurface.intersect`` gives every index)
 
     All values are 0 where the camera ray misses everything (``cell``: -1).
     As with any AOV, integer-valued channels are only meaningful with full
