@@ -386,6 +386,13 @@ def test_too_many_bricks_is_refused_before_the_samples_are_read(monkeypatch):
                                          "use larger macrocells or a narrower iso_range"):
         mt.Isosurface(mt.data.blobs("cube", 17), 0.25, macrocell=1)
     assert read == []
+    # large bricks reach the 32-bit sample index first: 8^3-cell records of 732 samples
+    monkeypatch.setattr(accel, "MAX_OCCUPIED_BRICKS", 1 << 23)
+    monkeypatch.setattr(accel, "MAX_STORED_SAMPLES", 732 * 3)
+    with pytest.raises(ValueError, match=r"macrocell: 8 stored bricks of 8\^3 cells hold 5856 samples, more than "
+                                         r"the limit of 2196; use smaller macrocells or a narrower iso_range"):
+        mt.Isosurface(mt.data.blobs("cube", 17), 0.25, macrocell=8)
+    assert read == []
 
 
 @pytest.mark.parametrize("size", [1, 3, 4, 5])

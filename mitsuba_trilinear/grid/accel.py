@@ -45,6 +45,8 @@ OCCUPIED = 1 << 31
 #: The sub-brick mask bits of an occupied brick's word (see :func:`brick_table`).
 SUB_MASKS = 0xFF
 MAX_OCCUPIED_BRICKS = 1 << 23
+#: Samples the stored records may hold: the kernel indexes them in unsigned 32-bit arithmetic.
+MAX_STORED_SAMPLES = 2**32
 
 
 def brick_shape(res: tuple[int, int, int], size: int) -> tuple[int, int, int]:
@@ -197,13 +199,18 @@ def brick_table(occupied: np.ndarray, size: int, slot_of: np.ndarray, flat: np.n
     return words, flat.astype(np.uint32, copy=False), lo, shape
 
 
-def check_stored_count(count: int) -> None:
-    """``ValueError`` if ``count`` stored bricks do not fit the brick word's slot field
-    (every occupied brick is stored, so this bounds them too): checked before the
+def check_stored_count(count: int, size: int) -> None:
+    """``ValueError`` if ``count`` stored bricks of ``size`` do not fit the brick word's slot
+    field (every occupied brick is stored, so this bounds them too), or their records hold
+    more samples than the kernel's 32-bit sample index reaches: checked before the
     samples are read for them."""
     if count >= MAX_OCCUPIED_BRICKS:
         raise ValueError(f"macrocell: {count} stored bricks exceed the limit of {MAX_OCCUPIED_BRICKS}; "
                          "use larger macrocells or a narrower iso_range")
+    samples = count * layout.record_stride(size)
+    if samples > MAX_STORED_SAMPLES:
+        raise ValueError(f"macrocell: {count} stored bricks of {size}^3 cells hold {samples} samples, more than "
+                         f"the limit of {MAX_STORED_SAMPLES}; use smaller macrocells or a narrower iso_range")
 
 
 def words_per_brick(size: int) -> int:

@@ -153,7 +153,7 @@ class SharedSamples:
             stored = np.zeros(lo.shape, bool)
             for a, b in covers:
                 stored |= valued & (lo <= b) & (hi >= a)
-        accel.check_stored_count(int(np.count_nonzero(stored)))  # before reading anything
+        accel.check_stored_count(int(np.count_nonzero(stored)), brick)  # before reading anything
         if current is not None and np.array_equal(stored.ravel(), current.slot_of >= 0):
             # the same bricks: keep their records (nothing is read again)
             return Pool(current.samples, current.dtype, current.slot_of, current.count, tuple(covers),
