@@ -159,6 +159,10 @@ def test_scale_bench_measures_scans_read_from_raw_files(tmp_path, capsys):
     md = (out / "scale.md").read_text()
     assert "| 2048^3 (from 56^3) |" in md and data["machine"]["cpu"] in md and data["machine"]["vector"] in md
     assert not list(tmp_path.glob("**/*.raw"))  # the scans are removed
+    # a measured 2048^3 scan (or larger) leaves nothing to extrapolate
+    big = dict(data["records"][-1], n=2048)
+    md = scale.scale_markdown(dict(data, records=[big], extrapolated=None))
+    assert "| 2048^3 |" in md and "(from" not in md
 
 
 def test_synthetic_scan_is_written_slab_by_slab(tmp_path):

@@ -94,6 +94,10 @@ def test_readme_scale_table_is_the_generated_one():
     assert table.strip() in README.read_text()
     header = md.split("\n\n")[0]
     assert header in README.read_text()
+    # and the measured 2048^3 scan (``--sizes 1024,2048``), shown below it
+    md = (README.parent / "docs" / "scale_2048" / "scale.md").read_text()
+    (table,) = [block for block in md.split("\n\n") if block.startswith("| ")]
+    assert "| 2048^3 |" in table and "(from" not in table and table.strip() in README.read_text()
 
 
 def test_readme_tet_table_is_the_generated_one():

@@ -17,8 +17,9 @@ fresh process per size:
 * **hits**: rays/s of ``intersect_kernel(..., frozen=True)`` on a 512^2 pinhole
   camera's rays (median of the rounds after two warm-up calls).
 
-A 2048^3 row extrapolates from the largest size: memory and set-up in
-proportion to the voxels (the surface's share of the bricks held fixed).
+A 2048^3 row extrapolates from the largest size (unless 2048^3 or more was
+measured): memory and set-up in proportion to the voxels (the surface's share
+of the bricks held fixed).
 Outputs ``scale.json`` and ``scale.md`` in ``DIR``; the raw files are removed.
 """
 
@@ -48,6 +49,8 @@ CAMERA_SIDE = 512
 ROUNDS = 5
 #: Fresh processes per scan (set-up and memory: the run of the median set-up).
 PROCESSES = 3
+#: The scan the largest measured one is scaled to, if smaller (a 16 GiB micro-CT).
+EXTRAPOLATED_N = 2048
 
 
 def spheres(n: int) -> list[tuple[np.ndarray, float]]:
@@ -168,8 +171,8 @@ class _Box:
 
 
 def run_scale(out: Path | None = None, quick: bool = False, sizes=None, rounds: int | None = None) -> dict:
-    """Write each scan, measure it in a fresh process, extrapolate to 2048^3; write ``scale.json`` and
-    ``scale.md`` into ``out`` (if given)."""
+    """Write each scan, measure it in a fresh process, extrapolate to 2048^3 (if smaller); write
+    ``scale.json`` and ``scale.md`` into ``out`` (if given)."""
     try:
         sizes = [as_int(n, "sizes", minimum=16) for n in (sizes or (QUICK_SIZES if quick else SIZES))]
         rounds = as_int(rounds, "rounds", minimum=1) if rounds is not None else ROUNDS
@@ -202,7 +205,9 @@ def run_scale(out: Path | None = None, quick: bool = False, sizes=None, rounds: 
             record["peak_runs"] = [r["rss_peak_growth"] for r in runs]
             record["write_s"] = written
             records.append(record)
-    results = {"machine": machine_info(), "records": records, "extrapolated": extrapolate(records[-1], 2048),
+    largest = records[-1]
+    results = {"machine": machine_info(), "records": records,
+               "extrapolated": extrapolate(largest, EXTRAPOLATED_N) if largest["n"] < EXTRAPOLATED_N else None,
                "settings": {"sizes": sizes, "rounds": rounds, "elapsed_s": time.perf_counter() - started}}
     if out is not None:
         write_results(out, {"scale.json": json_bytes(results), "scale.md": (scale_markdown(results) + "\n").encode()})
@@ -243,6 +248,8 @@ def scale_markdown(results: dict) -> str:
                      f"{ratio(r)} | {_gib(r['rss_steady_growth'])} | {share} | "
                      f"{r['bytes_per_voxel']:.3f} | {r['mrays_per_s']:.2f} | {100 * r['hits'] / r['rays']:.0f} % |")
     e = results["extrapolated"]
+    if e is None:
+        return "\n".join(lines)
     lines.append(f"| {e['n']}^3 (from {e['from_n']}^3) | {_gib(e['file_bytes'])} | {e['setup_s']:.1f} | "
                  f"{_gib(e['rss_peak_growth'])} | {ratio(e)} | {_gib(e['rss_steady_growth'])} | - | "
                  f"{e['bytes_per_voxel']:.3f} | - | - |")
