@@ -72,7 +72,8 @@ class GridHit:
     """Result of :func:`intersect_grid`: where a ray first crosses the iso value.
 
     ``t`` is ``+inf`` on a miss; ``cell`` is the flat cell index ``(k*(ny-1) +
-    j)*(nx-1) + i``; ``local`` the hit's coordinates in that cell, in [0, 1]^3.
+    j)*(nx-1) + i`` (32-bit; 64-bit in a :class:`WideGridHit`, see :func:`hit_type`);
+    ``local`` the hit's coordinates in that cell, in [0, 1]^3.
     """
 
     DRJIT_STRUCT = {"t": mi.Float, "cell": mi.UInt32, "local": mi.Vector3f}
@@ -174,8 +175,10 @@ def _gather_corners(grid: GridData, cell: mi.Vector3i, active, word=None) -> lis
     return _corners_in(grid, (word >> 8) & 0x7FFFFF, cell, active)
 
 
-def _cell_of(grid: GridData, p: mi.Point3f) -> mi.Vector3i:
-    nx, ny, nz = grid.res
+def cell_of(res, p: mi.Point3f) -> mi.Vector3i:
+    """The cell holding grid-space point ``p`` of a grid of ``res = (nx, ny, nz)`` samples
+    (clamped to the grid)."""
+    nx, ny, nz = res
     return dr.clip(mi.Vector3i(dr.floor(p)), 0, mi.Vector3i(nx - 2, ny - 2, nz - 2))
 
 
@@ -212,7 +215,7 @@ def field_at(grid: GridData, p: mi.Point3f, active) -> mi.Float:
 
     Needs ``grid.slots`` (every brick's record); NaN in a brick that is not stored.
     """
-    cell = _cell_of(grid, p)
+    cell = cell_of(grid.res, p)
     u = fclip(p - mi.Vector3f(cell), 0.0, 1.0)
     nbx, nby, _ = grid.brick_res
     b = cell // grid.brick
@@ -330,7 +333,7 @@ def intersect_grid(
         )
         return u_in, u_out, t_out
 
-    cell = _cell_of(grid, p0)
+    cell = cell_of(grid.res, p0)
     ahead_at = AHEAD_BITS * octant_of(d)
     t_in = mi.Float(0.0)
     # Axis through which the ray entered ``cell`` (3: it starts there, at p0).
@@ -460,7 +463,7 @@ def intersect_grid(
     # hit may lie in an earlier cell and is located from the ray instead.
     in_segment = hit_s >= 0
     p_hit = dr.fma(d, hit_t, p0)
-    hit_cell = dr.select(in_segment, cell, _cell_of(grid, p_hit))
+    hit_cell = dr.select(in_segment, cell, cell_of(grid.res, p_hit))
     hit_local = fclip(dr.select(in_segment, lerp(u_in, u_out, hit_s), p_hit - mi.Vector3f(hit_cell)), 0.0, 1.0)
     flat = flat_cell(grid.res, hit_cell)
     return hit_type(grid.res)(

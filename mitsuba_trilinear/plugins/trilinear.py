@@ -340,10 +340,9 @@ class TrilinearShape(IsosurfaceShape):
 
     def _cell_hit(self, q: mi.Point3f) -> PreliminaryHit:
         """The cell holding grid point ``q`` (clamped to the grid), as a hit for ``_field``."""
-        nx, ny, nz = self.isosurface.grid.res
-        cell = dr.clip(mi.Vector3i(dr.floor(q)), 0, mi.Vector3i(nx - 2, ny - 2, nz - 2))
-        return kernel.hit_type((nx, ny, nz))(mi.Float(0.0), kernel.flat_cell((nx, ny, nz), cell),
-                                             mi.Vector3f(q) - mi.Vector3f(cell))
+        res = self.isosurface.grid.res
+        cell = kernel.cell_of(res, q)
+        return kernel.hit_type(res)(mi.Float(0.0), kernel.flat_cell(res, cell), mi.Vector3f(q) - mi.Vector3f(cell))
 
     def silhouette_point(self, ray: mi.Ray3f, hit: PreliminaryHit, active: mi.Bool) -> SilhouettePoint:
         """See :meth:`IsosurfaceShape.silhouette_point`. Past the hit, ``sign * (f - iso)``
