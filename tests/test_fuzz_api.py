@@ -283,6 +283,15 @@ def test_cell_sizes_beyond_the_kernels_float32_range_are_refused(spacing):
         mt.intersect_rays(mt.data.blobs("cube", 12).values, 0.4, [[0, 0, -5.0]], [[0, 0, 1.0]], spacing=spacing)
 
 
+@pytest.fixture
+def sparse_dir(tmp_path):
+    """``tmp_path``, rid of its raw files after the test: they are sparse but gigabytes
+    long, and pytest keeps the directories of its last runs."""
+    yield tmp_path
+    for path in tmp_path.glob("*.raw"):
+        path.unlink()
+
+
 def _sparse_raw(path, dims, blob=None):
     """A raw uint8 file of ``dims`` (x, y, z) samples, zero but for a cube of 255 from
     ``blob`` (x, y, z; 6 samples a side, cut at the grid's end): sparse on disk, written row by row."""
@@ -298,14 +307,14 @@ def _sparse_raw(path, dims, blob=None):
     return path
 
 
-def test_grids_beyond_the_kernels_indices_are_refused_before_reading(tmp_path):
+def test_grids_beyond_the_kernels_indices_are_refused_before_reading(sparse_dir):
     dims = (2049, 1025, 1040)  # 2.2 GB, sparse: one brick word per cell exceeds the 31-bit word index
-    vol = mt.load_volume(_sparse_raw(tmp_path / "wide.raw", dims), dims=dims, dtype="uint8")
+    vol = mt.load_volume(_sparse_raw(sparse_dir / "wide.raw", dims), dims=dims, dtype="uint8")
     with pytest.raises(ValueError, match=r"wide.raw: 2049x1025x1040 samples make 2178940928 brick words with "
                                          r"macrocell 1; expected at most 2147483647: use larger macrocells"):
         mt.Isosurface(vol, 128, macrocell=1)
     dims = (2**24 + 1, 2, 2)  # float32 grid coordinates no longer name every cell
-    vol = mt.load_volume(_sparse_raw(tmp_path / "long.raw", dims), dims=dims, dtype="uint8")
+    vol = mt.load_volume(_sparse_raw(sparse_dir / "long.raw", dims), dims=dims, dtype="uint8")
     with pytest.raises(ValueError, match=r"long.raw: 16777217x2x2 samples; expected at most 16777216 per axis"):
         mt.Isosurface(vol, 128)
 
@@ -330,11 +339,11 @@ def test_cell_indices_of_grids_past_2_32_cells_are_64_bit():
 
 
 @pytest.mark.slow
-def test_a_grid_of_more_than_2_32_cells_is_traced(tmp_path):
+def test_a_grid_of_more_than_2_32_cells_is_traced(sparse_dir):
     """A 4.3 GB scan (sparse on disk) of more cells than a 32-bit index names: a hit in
     its last layer of cells has the cell index, normal and coordinates of the crossing."""
     dims = (2049, 2049, 1026)
-    vol = mt.load_volume(_sparse_raw(tmp_path / "huge.raw", dims, blob=(2030, 2030, 1025)), dims=dims,
+    vol = mt.load_volume(_sparse_raw(sparse_dir / "huge.raw", dims, blob=(2030, 2030, 1025)), dims=dims,
                          dtype="uint8")
     surf = mt.Isosurface(vol, 127.5)
     assert surf.stored_bricks < 100  # only the blob's bricks
@@ -348,11 +357,11 @@ def test_a_grid_of_more_than_2_32_cells_is_traced(tmp_path):
 
 
 @pytest.mark.slow
-def test_cells_past_2_31_are_named_by_their_index(tmp_path):
+def test_cells_past_2_31_are_named_by_their_index(sparse_dir):
     """A grid of more than 2^31 cells (2.2 GB, sparse on disk): the hit's cell index, its
     normal and its coordinates come out right where a signed 32-bit index would wrap."""
     dims = (2049, 1025, 1040)
-    vol = mt.load_volume(_sparse_raw(tmp_path / "big.raw", dims, blob=(2030, 1000, 1030)), dims=dims,
+    vol = mt.load_volume(_sparse_raw(sparse_dir / "big.raw", dims, blob=(2030, 1000, 1030)), dims=dims,
                          dtype="uint8")
     surf = mt.Isosurface(vol, 127.5)
     hits = surf.intersect([[2032.5, 1002.5, -5.0]], [[0.0, 0.0, 1.0]])
