@@ -354,6 +354,20 @@ def test_a_grid_of_more_than_2_32_cells_is_traced(sparse_dir):
     assert expected > 2**32 and hits.cell.dtype == np.int64 and hits.cell.tolist() == [expected, -1]
     np.testing.assert_allclose(hits.normal[0], [0.0, 0.0, -1.0], atol=1e-6)
     np.testing.assert_allclose(hits.local[0], [0.5, 0.5, 0.5], atol=1e-5)
+    # the same scan as a Mitsuba shape (placed at its grid coordinates): the interaction's
+    # point, and Mitsuba's 32-bit primitive index holding the cell's low 32 bits
+    import mitsuba as mi
+    from mitsuba_trilinear.plugins.base import iso_shapes
+
+    scene = mi.load_dict({"type": "scene", "blob": {
+        "type": "trilinear", "filename": str(sparse_dir / "huge.raw"), "dims": "2049, 2049, 1026", "dtype": "uint8",
+        "iso": 127.5, "placement": "volume"}})
+    (shape,) = iso_shapes(scene)
+    ray = mi.Ray3f(mi.Point3f([2032.5, 10.0], [2033.5, 10.0], [-5.0, -5.0]), mi.Vector3f(0.0, 0.0, 1.0))
+    si = shape.compute_interaction(ray, shape.intersect_preliminary(ray))
+    np.testing.assert_allclose(np.array(si.t), [1029.5, np.inf], rtol=1e-6)
+    np.testing.assert_allclose(np.array(si.p)[:, 0], [2032.5, 2033.5, 1024.5], rtol=1e-6)
+    assert np.array(si.prim_index).tolist() == [expected % 2**32, 0]
 
 
 @pytest.mark.slow
