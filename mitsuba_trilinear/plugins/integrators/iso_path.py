@@ -81,13 +81,20 @@ class IsoPathIntegrator(common.PathIntegrator):
         prev_bsdf_pdf = mi.Float(1.0)  # its BSDF-sampling density
         prev_bsdf_delta = mi.Bool(True)  # was that sample a delta lobe?
 
-        # Current vertex: the camera ray's first hit (through hidden emitters).
-        hit = common.intersect_preliminary(scene, shapes, ray, active, coherent=True)
-        if dr.hint(self.hide_emitters, mode="scalar"):
-            ray, hit = common.skip_area_emitters(scene, shapes, ray, hit, active)
-        si = common.interaction(scene, shapes, ray, hit, active)
         with common.loops_traced_once():
             while dr.hint(active, label="iso_path", exclude=[bsdf_ctx, scene, shapes]):
+                # The vertex the ray leads to (camera rays: coherent, and through hidden
+                # emitters). One query in the loop, not one before it as well: the traced
+                # kernel holds a single copy of each isosurface's walk, and the
+                # interaction is not loop state.
+                hit = common.intersect_preliminary(scene, shapes, ray, active, coherent=depth == 0)
+                if dr.hint(self.hide_emitters, mode="scalar"):
+                    camera = active & (depth == 0)
+                    ray_skip, hit_skip = common.skip_area_emitters(scene, shapes, ray, hit, camera)
+                    ray = dr.select(camera, ray_skip, ray)
+                    hit = dr.select(camera, hit_skip, hit)
+                si = common.interaction(scene, shapes, ray, hit, active)
+
                 # Emission seen by the previous BSDF sample (or the camera):
                 # MIS-weighted against emitter sampling at the previous vertex.
                 ds = mi.DirectionSample3f(scene, si, prev_si)
@@ -138,8 +145,5 @@ class IsoPathIntegrator(common.PathIntegrator):
                 rr_continue = sampler.next_1d() < rr_prob
                 throughput[rr_active] *= dr.rcp(rr_prob)
                 active = active_next & (~rr_active | rr_continue) & (throughput_max != 0.0)
-
-                # Next vertex.
-                si = common.intersect(scene, shapes, ray, active)[0]
 
         return dr.select(valid_ray, result, 0.0), valid_ray, []
