@@ -535,7 +535,7 @@ def interpolant(values: mi.Float, res, cell: mi.Vector3i, local: mi.Vector3f, ac
     in ``local`` (how hits are attached to scene parameters).
     """
     nx, ny, _ = res
-    base = mi.UInt32((cell.z * ny + cell.y) * nx + cell.x)
+    base = (mi.UInt32(cell.z) * ny + mi.UInt32(cell.y)) * nx + mi.UInt32(cell.x)  # (unsigned: arrays of up to 2^32)
     c = [dr.gather(mi.Float, values, base + (k & 1) + ((k >> 1) & 1) * nx + (k >> 2) * nx * ny, active)
          for k in range(8)]
     u, v, w = local.x, local.y, local.z
