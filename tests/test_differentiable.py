@@ -170,3 +170,26 @@ def test_derivatives_flow_through_instances():
     assert np.allclose(np.array(si.p).ravel(), [0.5, 2.5, 0.5], atol=1e-5)
     assert np.allclose(dr.grad(si.t), -1.0, atol=1e-5)
     assert np.allclose(np.array(dr.grad(si.p)).ravel(), [0, 0, 1], atol=1e-5)
+
+
+def test_an_empty_scene_hit_has_the_types_of_the_shapes_queries():
+    """``common.no_hit`` (the path replay's loop state before its first query) holds, per
+    isosurface shape (direct, tetrahedral, instanced), zeros of the type its query returns."""
+    from mitsuba_trilinear.plugins.integrators import common
+
+    scene = mt.load_dict({
+        "type": "scene",
+        "grid": {"type": "trilinear", "data": PLANE, "iso": 0.0},
+        "tets": {"type": "tetrahedral", "mesh": mt.cube_grid_tets(PLANE), "iso": 0.0,
+                 "to_world": mi.ScalarTransform4f().translate([3, 0, 0])},
+        "group": {"type": "shapegroup", "s": {"type": "trilinear", "data": PLANE, "iso": 0.0}},
+        "placed": {"type": "instance", "shape": {"type": "ref", "id": "group"},
+                   "to_world": mi.ScalarTransform4f().translate([0, 3, 0])},
+    })
+    shapes = mt.iso_shapes(scene)
+    ray = mi.Ray3f(mi.Point3f(0.5, 0.5, 2.0), mi.Vector3f(0, 0, -1))
+    empty = common.no_hit(shapes)
+    assert len(empty.shapes) == len(shapes) == 3 and int(empty.winner[0]) == 0 and not empty.scene.is_valid()[0]
+    for shape, hit in zip(shapes, empty.shapes):
+        assert type(hit) is type(shape.intersect_preliminary(ray))
+        assert float(hit.t[0]) == 0.0

@@ -173,6 +173,10 @@ class InstancedShape:
         """The shape's first crossing with ``0 <= t <= ray.maxt`` (``t`` in units of ``ray.d``)."""
         return self.shape.intersect_preliminary(self._local_ray(ray), active)
 
+    def hit_type(self) -> type:
+        """The type :meth:`intersect_preliminary` returns: the shape's."""
+        return self.shape.hit_type()
+
     def ray_test(self, ray: mi.Ray3f, active: mi.Bool = True) -> mi.Bool:
         """Does the ray cross the placed surface with ``0 <= t <= ray.maxt``?"""
         return self.shape.ray_test(self._local_ray(ray), active)

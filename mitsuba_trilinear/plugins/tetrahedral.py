@@ -169,6 +169,10 @@ class TetrahedralShape(IsosurfaceShape):
         """First crossing with ``0 <= t <= ray.maxt`` (``t`` in units of ``ray.d``; inf on a miss)."""
         return self.isosurface.intersect_kernel(*self._local_ray(ray), 0.0, ray.maxt, active)
 
+    def hit_type(self) -> type:
+        """The type :meth:`intersect_preliminary` returns."""
+        return tet_kernel.TetHit
+
     def ray_test(self, ray: mi.Ray3f, active: mi.Bool = True) -> mi.Bool:
         """Does the ray cross the surface with ``0 <= t <= ray.maxt``?"""
         return self.isosurface.intersect_kernel(*self._local_ray(ray), 0.0, ray.maxt, active, any_hit=True).is_valid()

@@ -311,6 +311,10 @@ class TrilinearShape(IsosurfaceShape):
         """First crossing with ``0 <= t <= ray.maxt`` (``t`` in units of ``ray.d``; inf on a miss)."""
         return self.isosurface.intersect_kernel(*self._grid_ray(ray), 0.0, ray.maxt, active)
 
+    def hit_type(self) -> type:
+        """The type :meth:`intersect_preliminary` returns (by the grid's size, see :func:`kernel.hit_type`)."""
+        return kernel.hit_type(self.isosurface.grid.res)
+
     def ray_test(self, ray: mi.Ray3f, active: mi.Bool = True) -> mi.Bool:
         """Does the ray cross the surface with ``0 <= t <= ray.maxt``? (Any crossing will do.)"""
         return self.isosurface.intersect_kernel(*self._grid_ray(ray), 0.0, ray.maxt, active, any_hit=True).is_valid()

@@ -78,6 +78,13 @@ def intersect_preliminary(
     return SceneHit(pi, tuple(hits), winner)
 
 
+def no_hit(shapes: list) -> SceneHit:
+    """A :class:`SceneHit` of nothing (zeros, one lane) for ``shapes``: the initial value of
+    loop state that holds a hit, before the loop's first query."""
+    return SceneHit(dr.zeros(mi.PreliminaryIntersection3f), tuple(dr.zeros(shape.hit_type()) for shape in shapes),
+                    mi.UInt32(0))
+
+
 def interaction(
     scene: mi.Scene, shapes: list, ray: mi.Ray3f, hit: SceneHit, active: mi.Bool = True,
     ray_flags=mi.RayFlags.All,

@@ -88,10 +88,7 @@ class IsoPathReplay:
         seed_count, ray_seed, active_seed = (mi.UInt32(0), dr.zeros(mi.Ray3f), mi.Bool(False)) if project \
             else (None, None, None)
 
-        hit = common.intersect_preliminary(scene, shapes, ray, active & ~mi.Bool(shaded), coherent=True)
-        if dr.hint(self.hide and not shaded, mode="scalar"):
-            ray, hit = common.skip_area_emitters(scene, shapes, ray, hit, active)
-        hit_prev = hit
+        hit_prev = common.no_hit(shapes)  # the previous vertex's hit (none before the first)
 
         with common.loops_traced_once():
             # (what the loop only reads stays out of its state, as in Mitsuba's prb: drjit would
@@ -99,13 +96,25 @@ class IsoPathReplay:
             while dr.hint(active, max_iterations=max_depth, label=f"{self.PLUGIN} ({mode.name})",
                           exclude=[bsdf_ctx, depth_init, scene, self, shapes, si_shade, δL_in]):
                 active_next = mi.Bool(active)
+                later = depth > depth_init
+
+                # The vertex the ray leads to: one query in the loop, not one before it as
+                # well, so that the traced kernel holds a single copy of each isosurface's
+                # walk (the first ray: coherent, not traced when given shaded, through
+                # hidden emitters).
+                hit = common.intersect_preliminary(scene, shapes, ray, active & (later | ~mi.Bool(shaded)),
+                                                   coherent=~later)
+                if dr.hint(self.hide and not shaded, mode="scalar"):
+                    first = active & ~later
+                    ray_skip, hit_skip = common.skip_area_emitters(scene, shapes, ray, hit, first)
+                    ray = dr.select(first, ray_skip, ray)
+                    hit = dr.select(first, hit_skip, hit)
 
                 # Interaction, attached to the scene parameters in the replay: the vertex
                 # slides along its ray as surfaces move, and with the ray's origin (the
                 # previous vertex, recomputed attached) as that one moves.
                 with dr.resume_grad(when=not primal):
                     ray_att = mi.Ray3f(ray)
-                    later = depth > depth_init
                     if dr.hint(not primal, mode="scalar"):
                         si_prev = common.interaction(scene, shapes, ray_prev, hit_prev, later, mi.RayFlags.Minimal)
                         ray_att.o = dr.select(later, dr.replace_grad(ray.o, si_prev.p), ray.o)
@@ -174,8 +183,6 @@ class IsoPathReplay:
                 β[rr_active] *= dr.rcp(rr_prob)
                 active_next &= ~rr_active | (sampler.next_1d() < rr_prob)
 
-                hit_next = common.intersect_preliminary(scene, shapes, ray_next, active_next)
-
                 # Replay only: this vertex's differentiable contributions, propagated. The
                 # sampled direction is fixed in world space (detached sampling): the radiance
                 # L arriving along it changes here through the BSDF value in the moving frame.
@@ -191,7 +198,7 @@ class IsoPathReplay:
                 depth[si.is_valid()] += 1
                 active = active_next
                 ray_prev, hit_prev = ray, hit
-                ray, hit = ray_next, hit_next
+                ray = ray_next
 
         return (L if primal else δL_in if δL is None else δL), depth != 0, [], ([dr.detach(ray_seed), active_seed] if project else L)
 
