@@ -81,7 +81,7 @@ def test_readme_avx512_8_tables_are_the_generated_ones():
     machine = next(line for line in perf.splitlines() if line.startswith("Machine: "))
     assert "AVX-512 (8 lanes; LLVM narrowed" in machine and machine in text
     tables = [block for block in perf.split("\n\n") if block.startswith("| ")]
-    assert tables[-1].startswith("| iso_path (ours)")
+    assert tables[-1].startswith("| blobs | image, spp | iso_path (ours)")
     for table in tables[:3] + tables[-1:]:  # rays per second, the public call, a new iso value; the render
         assert table in text, table.splitlines()[0]
 
