@@ -139,7 +139,8 @@ def skip_area_emitters(
     """Continue ``ray`` through every area emitter it hits (for ``hide_emitters``).
 
     ``hit`` is the ray's first hit; returns the ray that leaves the last emitter
-    passed and its first hit that is not on an area emitter (or a miss).
+    passed and its first hit that is not on an area emitter (or a miss). Lanes
+    outside ``active`` keep their ray and hit.
     """
     return _skip_area_emitters(scene, shapes, mi.Ray3f(ray), hit, mi.Bool(active))
 

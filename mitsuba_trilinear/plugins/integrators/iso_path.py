@@ -89,10 +89,7 @@ class IsoPathIntegrator(common.PathIntegrator):
                 # interaction is not loop state.
                 hit = common.intersect_preliminary(scene, shapes, ray, active, coherent=depth == 0)
                 if dr.hint(self.hide_emitters, mode="scalar"):
-                    camera = active & (depth == 0)
-                    ray_skip, hit_skip = common.skip_area_emitters(scene, shapes, ray, hit, camera)
-                    ray = dr.select(camera, ray_skip, ray)
-                    hit = dr.select(camera, hit_skip, hit)
+                    ray, hit = common.skip_area_emitters(scene, shapes, ray, hit, active & (depth == 0))
                 si = common.interaction(scene, shapes, ray, hit, active)
 
                 # Emission seen by the previous BSDF sample (or the camera):

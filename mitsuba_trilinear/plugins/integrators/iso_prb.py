@@ -105,10 +105,7 @@ class IsoPathReplay:
                 hit = common.intersect_preliminary(scene, shapes, ray, active & (later | ~mi.Bool(shaded)),
                                                    coherent=~later)
                 if dr.hint(self.hide and not shaded, mode="scalar"):
-                    first = active & ~later
-                    ray_skip, hit_skip = common.skip_area_emitters(scene, shapes, ray, hit, first)
-                    ray = dr.select(first, ray_skip, ray)
-                    hit = dr.select(first, hit_skip, hit)
+                    ray, hit = common.skip_area_emitters(scene, shapes, ray, hit, active & ~later)
 
                 # Interaction, attached to the scene parameters in the replay: the vertex
                 # slides along its ray as surfaces move, and with the ray's origin (the

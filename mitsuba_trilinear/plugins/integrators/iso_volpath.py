@@ -148,10 +148,8 @@ class IsoVolpathIntegrator(common.PathIntegrator):
                 intersect = active & needs_intersection
                 hit = common.intersect_preliminary(scene, shapes, ray, intersect)
                 if dr.hint(hide_emitters, mode="scalar"):
-                    skip = intersect & act_surface & (depth == 0)
-                    ray_skip, hit_skip = common.skip_area_emitters(scene, shapes, ray, hit, skip)
-                    ray = dr.select(skip, ray_skip, ray)
-                    hit = dr.select(skip, hit_skip, hit)
+                    first = intersect & act_surface & (depth == 0)
+                    ray, hit = common.skip_area_emitters(scene, shapes, ray, hit, first)
                 si = dr.select(intersect, common.interaction(scene, shapes, ray, hit, intersect), si)
                 needs_intersection &= ~intersect
 
