@@ -56,6 +56,33 @@ def test_silhouette_derivatives_match_finite_differences(name):
     _check(r)
 
 
+@pytest.mark.parametrize("name", ["iso", "to_world"])
+def test_silhouettes_of_a_large_sparse_scan_read_its_stored_bricks(name, monkeypatch):
+    # A scan too large to store every brick or to offer its samples as a parameter: the
+    # silhouette search reads the stored records (the bricks next to the surface are kept
+    # for it), not a float32 copy of every sample, and the derivative stays right.
+    from mitsuba_trilinear.grid import accel, samples
+    from mitsuba_trilinear.plugins import trilinear
+    from mitsuba_trilinear.plugins.base import iso_shapes
+
+    monkeypatch.setattr(samples, "ALL_BRICKS_SAMPLES", 1000)
+    monkeypatch.setattr(trilinear, "DATA_PARAM_SAMPLES", 1000)
+    scenes = []
+
+    def load():
+        scenes.append(_ball())
+        return scenes[-1]
+
+    move, eps = MOVES[name]
+    r = dv.directional_derivatives(load, move, eps, spp=FD_SPP, ad_spp=AD_SPP)
+    assert abs(r["fd"]) > 100.0
+    _check(r)
+    shape = iso_shapes(scenes[0])[0]
+    surf = shape.isosurface
+    assert "data" not in shape._params  # no copy of the samples was made
+    assert surf.occupied_bricks < surf.stored_bricks < np.prod(accel.brick_shape(surf.volume.resolution, 4))
+
+
 def test_iso_prb_misses_the_silhouette_term():
     move, eps = MOVES["iso"]
     r = dv.directional_derivatives(lambda: _ball("iso_prb"), move, eps, spp=FD_SPP, ad_spp=AD_SPP, modes=("forward",))

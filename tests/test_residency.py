@@ -77,6 +77,64 @@ def test_large_volumes_store_by_iso_value_by_default(blobs, monkeypatch):
     assert surf.stored_bricks == surf.occupied_bricks
 
 
+@pytest.mark.parametrize("macrocell, kind", [(1, "float32"), (4, "uint16")])
+def test_the_field_near_the_surface_is_read_from_the_stored_bricks(blobs, rng, macrocell, kind):
+    import mitsuba as mi
+
+    from mitsuba_trilinear.grid import samples
+
+    values, iso = blobs.values, 0.25
+    if kind == "uint16":
+        values, iso = np.round(blobs.values * 1000).astype(np.uint16), 250
+    surf = mt.Isosurface(mt.Volume(values), iso, iso_range="iso", macrocell=macrocell)
+    nz, ny, nx = values.shape
+    cells = np.stack([rng.integers(0, n - 1, 20000) for n in (nx, ny, nz)], axis=1)  # (i, j, k)
+    local = rng.uniform(-0.5, 1.5, (cells.shape[0], 3)).astype(np.float32)  # also the polynomial beyond its cell
+
+    def field():
+        value, gradient = surf.field_kernel(mi.Vector3i(*cells.T.astype(np.int32)), mi.Vector3f(*local.T))
+        return np.array(value), np.array(gradient).T
+
+    # Reference: the interpolant of the raw samples minus iso, and its gradient, in float64.
+    i, j, k = cells.T
+    c = np.stack([values[k + dz, j + dy, i + dx].astype(np.float64) - iso
+                  for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)], axis=1)  # bit order x | y << 1 | z << 2
+    u, v, w = local.astype(np.float64).T
+
+    reference = _trilinear_at(c, u, v, w, 0, 0.0)
+    h = 1e-3  # linear along each axis: central differences are exact up to float64 rounding
+    ref_gradient = np.stack([(_trilinear_at(c, u, v, w, axis, h) - _trilinear_at(c, u, v, w, axis, -h)) / (2 * h)
+                             for axis in range(3)], axis=1)
+    # Cells whose corners bracket the iso value (every hit's), and those within two cells of one.
+    corners = np.stack([values[dz:nz - 1 + dz, dy:ny - 1 + dy, dx:nx - 1 + dx].astype(np.float64) - iso
+                        for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
+    bracket = (corners.min(axis=0) <= 0) & (corners.max(axis=0) >= 0)
+    at_hits = bracket[k, j, i]
+    near = samples.dilated(bracket, surf.NEAR_FIELD_CELLS)[k, j, i]
+    assert at_hits.sum() > 100 and (near & ~at_hits).sum() > 100 and (~near).sum() > 100
+    scale = np.abs(reference).max()
+
+    value, gradient = field()  # at first: the cells of hits (from the occupied bricks' words)
+    np.testing.assert_allclose(value[at_hits], reference[at_hits], rtol=0, atol=1e-5 * scale)
+    assert np.isnan(value[~near]).any()  # not stored: no value
+    stored_before = surf.stored_bricks
+    surf.keep_field_near_surface()
+    assert stored_before < surf.stored_bricks < np.prod(accel.brick_shape(surf.volume.resolution, macrocell))
+    value, gradient = field()
+    np.testing.assert_allclose(value[near], reference[near], rtol=0, atol=1e-5 * scale)
+    np.testing.assert_allclose(gradient[near], ref_gradient[near], rtol=0, atol=1e-4 * scale)
+    # and for a later iso value (its own neighbourhood)
+    surf.set_iso(iso * 1.2)
+    assert surf.stored_bricks > surf.occupied_bricks
+
+
+def _trilinear_at(c, u, v, w, axis, step):
+    """The trilinear interpolant of corners ``c`` at ``(u, v, w)`` moved by ``step`` along ``axis``."""
+    u, v, w = (q + step if a == axis else q for a, q in enumerate((u, v, w)))
+    x = [c[:, 2 * e] * (1 - u) + c[:, 2 * e + 1] * u for e in range(4)]
+    return (x[0] * (1 - v) + x[1] * v) * (1 - w) + (x[2] * (1 - v) + x[3] * v) * w
+
+
 @pytest.mark.parametrize("dtype", ["uint8", "int8", "uint16", "int16", "float16"])
 def test_native_types_stay_native_and_hit_like_float32(dtype, rng):
     scale = {"uint8": 200, "int8": 100, "uint16": 60000, "int16": 30000, "float16": 1.0}[dtype]

@@ -116,6 +116,8 @@ class Isosurface:
                                         bricks=mi.UInt32(0), bits=mi.UInt32(0), dtype=str(shared.dtype))
             self._brick_min, self._brick_max = shared.kernel_ranges(brick)
             self._pool = None
+            self._halo = 0  # bricks stored around the needed ones (see keep_field_near_surface)
+            self._near_field = False
             self._table = None  # (pool, occupied bricks, crop region) of the brick words in use
             self._transform = None  # (volume geometry, device arrays) of _world_transform
             self.clip = clipping.ClipData()
@@ -170,7 +172,7 @@ class Isosurface:
         """Stored bricks (if the iso value needs others), brick words and occupied-brick
         cell bits for the current iso value (with :attr:`_lock` held)."""
         self._stale = False
-        pool = self._pool = self._shared.pool(self.grid.brick, self._needed(), user=self)
+        pool = self._pool = self._shared.pool(self.grid.brick, self._needed(), user=self, halo=self._halo)
         iso = dr.opaque(mi.Float, self._kernel_iso(self._iso), 1)
         occupied = accel.brick_occupancy(self._brick_min, self._brick_max, self._kernel_iso(self._iso))
         flat = np.flatnonzero(occupied.ravel()).astype(np.uint32)
@@ -190,7 +192,7 @@ class Isosurface:
         if self.normals == "smooth":
             self.grid.gradients = self._shared.gradient_records(pool, self.grid.brick)
         self.grid.bricks = bricks
-        if self.solver.uses_field:
+        if self.solver.uses_field or self._near_field:
             self.grid.slots = mi.UInt32(pool.slot_of.astype(np.uint32))  # -1 -> kernel.NOT_STORED
         self.grid.set_crop(crop_lo[::-1], crop_shape[::-1])
 
@@ -214,6 +216,24 @@ class Isosurface:
                     self._update_acceleration()
             finally:
                 self._lock.release()
+
+    #: How far from the surface (cells) :meth:`keep_field_near_surface` keeps the field.
+    NEAR_FIELD_CELLS = 2
+
+    @package_call()
+    def keep_field_near_surface(self) -> None:
+        """Keep the field readable within :data:`NEAR_FIELD_CELLS` cells of the surface
+        (:func:`kernel.cell_field`), for this and every later iso value: the bricks around
+        those that the iso value needs are stored too (unless every brick is), and each
+        brick's record slot is kept. For searches next to the surface, such as the
+        silhouette points of ``iso_prb_projective``, without a float32 copy of every sample."""
+        if self._near_field:
+            return
+        with self._changing():
+            self._near_field = True
+            if self._iso_range != _samples.ALL:
+                self._halo = -(-self.NEAR_FIELD_CELLS // self.grid.brick)
+            self._update_acceleration()
 
     @property
     def stored_bricks(self) -> int:
@@ -286,6 +306,15 @@ class Isosurface:
         """
         with self._changing():
             return _grid_gradient(self.grid, hit, mi.Bool(active), self.normals)
+
+    @package_call()
+    def field_kernel(self, cell: mi.Vector3i, local: mi.Vector3f, active=True) -> tuple[mi.Float, mi.Vector3f]:
+        """Field minus iso value and its gradient (grid units) in ``cell`` at cell-local
+        ``local``, from the stored samples (:func:`kernel.cell_field`): readable in the cells
+        of hits, and within :data:`NEAR_FIELD_CELLS` of the surface after
+        :meth:`keep_field_near_surface`; NaN where the samples are not stored."""
+        with self._changing():
+            return kernel.cell_field(self.grid, cell, local, mi.Bool(active))
 
     # -- numpy level -------------------------------------------------------
     @package_call()

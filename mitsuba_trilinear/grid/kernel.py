@@ -62,7 +62,7 @@ from .solvers import (
     strictly_opposite,
 )
 
-__all__ = ["GridData", "GridHit", "WideGridHit", "intersect_grid"]
+__all__ = ["GridData", "GridHit", "WideGridHit", "cell_field", "intersect_grid"]
 
 #: ``GridData.slots`` of a brick whose samples are not stored.
 NOT_STORED = 0xFFFFFFFF
@@ -216,13 +216,7 @@ def field_at(grid: GridData, p: mi.Point3f, active) -> mi.Float:
     Needs ``grid.slots`` (every brick's record); NaN in a brick that is not stored.
     """
     cell = cell_of(grid.res, p)
-    u = fclip(p - mi.Vector3f(cell), 0.0, 1.0)
-    nbx, nby, _ = grid.brick_res
-    b = cell // grid.brick
-    slot = dr.gather(mi.UInt32, grid.slots, mi.UInt32((b.z * nby + b.y) * nbx + b.x), active)
-    stored = slot != NOT_STORED
-    value = bernstein_coefficients(_corners_in(grid, slot, cell, active & stored), u, u)[0]
-    return dr.select(stored, value, dr.nan)
+    return cell_field(grid, cell, fclip(p - mi.Vector3f(cell), 0.0, 1.0), active)[0]
 
 
 def clip_to_box(lo: mi.Vector3f, hi: mi.Vector3f, o: mi.Point3f, d: mi.Vector3f, tmin: mi.Float, tmax: mi.Float):
@@ -538,9 +532,36 @@ def interpolant(values: mi.Float, res, cell: mi.Vector3i, local: mi.Vector3f, ac
     base = (mi.UInt32(cell.z) * ny + mi.UInt32(cell.y)) * nx + mi.UInt32(cell.x)  # (unsigned: arrays of up to 2^32)
     c = [dr.gather(mi.Float, values, base + (k & 1) + ((k >> 1) & 1) * nx + (k >> 2) * nx * ny, active)
          for k in range(8)]
+    return _trilinear(c, local), _corner_gradient(c, local.x, local.y, local.z)
+
+
+def cell_field(grid: GridData, cell: mi.Vector3i, local: mi.Vector3f, active) -> tuple[mi.Float, mi.Vector3f]:
+    """Value minus iso and gradient (grid units) of ``cell``'s trilinear interpolant at
+    cell-local coordinates ``local`` (beyond [0, 1]^3: the cell's polynomial extended), from
+    the stored record of the cell's brick: found through ``grid.slots`` where the grid keeps
+    them, else through the brick's word (occupied bricks, which hold every hit).
+
+    NaN where the brick is not stored. Plain gathers and arithmetic: differentiable in
+    ``local`` (the samples are constants).
+    """
+    if grid.slots is not None:
+        nbx, nby, _ = grid.brick_res
+        b = _brick_of(grid.brick, cell)
+        slot = dr.gather(mi.UInt32, grid.slots, mi.UInt32((b.z * nby + b.y) * nbx + b.x), active)
+    else:
+        word = _word(grid, cell, active)
+        slot = dr.select(word >= OCCUPIED, (word >> 8) & 0x7FFFFF, NOT_STORED)
+    stored = mi.Bool(active) & (slot != NOT_STORED)
+    c = _corners_in(grid, slot, cell, stored)
+    value, gradient = _trilinear(c, local), _corner_gradient(c, local.x, local.y, local.z)
+    return dr.select(stored, value, dr.nan), dr.select(stored, gradient, dr.nan)
+
+
+def _trilinear(c: list, local: mi.Vector3f) -> mi.Float:
+    """The trilinear interpolant of corners ``c`` (bit order) at ``local``: along x, then y,
+    then z (the order that keeps shared faces bit-exact, see the module doc)."""
     u, v, w = local.x, local.y, local.z
-    value = lerp(lerp(lerp(c[0], c[1], u), lerp(c[2], c[3], u), v), lerp(lerp(c[4], c[5], u), lerp(c[6], c[7], u), v), w)
-    return value, _corner_gradient(c, u, v, w)
+    return lerp(lerp(lerp(c[0], c[1], u), lerp(c[2], c[3], u), v), lerp(lerp(c[4], c[5], u), lerp(c[6], c[7], u), v), w)
 
 
 def smooth_gradient(grid: GridData, hit: GridHit, active) -> mi.Vector3f:

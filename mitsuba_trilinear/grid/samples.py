@@ -3,9 +3,11 @@
 Which bricks are stored (sparse residency): those whose value range meets
 one of the value intervals the volume's isosurfaces asked for (each its iso
 value, or an ``iso_range`` declared for later ``set_iso`` calls, or all
-bricks). An isosurface asking for values not covered yet makes a new set of
-stored bricks for everybody: the isosurfaces of the volume are told and
-rebuild their acceleration words (nothing is recompiled).
+bricks), and, for an isosurface that evaluates its field near the surface
+(silhouette derivatives), their neighbours within a ``halo`` of bricks. An
+isosurface asking for values not covered yet makes a new set of stored bricks
+for everybody: the isosurfaces of the volume are told and rebuild their
+acceleration words (nothing is recompiled).
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ class Pool:
     ``samples``: the device records (:mod:`.layout`; one of zeros when no brick is
     stored), ``dtype`` their storage type; ``slot_of``: per brick (flat ``[z, y, x]``)
     its record, -1 if not stored; ``count``: the stored bricks;
-    ``covers``: the value intervals (kernel units, or :data:`ALL`) it was made for;
+    ``covers``: the ``(interval, halo)`` requests it was made for (intervals in kernel
+    units, or :data:`ALL`; ``halo``: the bricks stored around those meeting the interval);
     ``ranges``, ``scales``: the records' cell ranges (:func:`accel.cell_ranges`).
     """
 
@@ -59,13 +62,13 @@ class Pool:
 
         return 4 * (dr.width(self.ranges) + dr.width(self.scales))
 
-    def covered(self, interval) -> bool:
-        if ALL in self.covers:
+    def covered(self, interval, halo: int = 0) -> bool:
+        if any(given == ALL for given, _ in self.covers):
             return True
         if interval == ALL:
             return False
         lo, hi = interval
-        return any(a <= lo and hi <= b for a, b in self.covers)
+        return any(a <= lo and hi <= b and h >= halo for (a, b), h in self.covers)
 
 
 class SharedSamples:
@@ -119,21 +122,23 @@ class SharedSamples:
             return tuple(self.kernel_value(r) for r in self.ranges(brick))  # NaN stays NaN
         return self._derived.get_or_make(("kernel ranges", brick), make)
 
-    def pool(self, brick: int, interval, user=None) -> Pool:
+    def pool(self, brick: int, interval, user=None, halo: int = 0) -> Pool:
         """The stored bricks of size ``brick`` covering ``interval`` (kernel units ``(lo, hi)``
-        or :data:`ALL`); ``user`` (an isosurface) is told through ``user._pool_changed()``
-        when a later request stores another set."""
+        or :data:`ALL`) and, with ``halo`` > 0, every brick within ``halo`` bricks
+        (Chebyshev distance) of those; ``user`` (an isosurface) is told through
+        ``user._pool_changed()`` when a later request stores another set."""
+        request = (interval, int(halo))
         with self._lock:
             current = self._pools.get(brick)
             if user is not None:
                 self._users.setdefault(brick, weakref.WeakSet()).add(user)
-            if current is not None and current.covered(interval):
+            if current is not None and current.covered(*request):
                 return current
-            covers = (interval,) if current is None else current.covers + (interval,)
+            covers = (request,) if current is None else current.covers + (request,)
         made = self._make_pool(brick, covers, current)  # outside the lock: it reads the samples
         with self._lock:
             current = self._pools.get(brick)
-            if current is not None and current.covered(interval) and set(covers) <= set(current.covers):
+            if current is not None and current.covered(*request) and set(covers) <= set(current.covers):
                 return current  # another thread stored at least as much meanwhile
             self._pools[brick] = made
             others = [u for u in self._users.get(brick, ()) if u is not user]
@@ -147,12 +152,13 @@ class SharedSamples:
         # float32 after centring (data near float32's limits): such a brick is stored, and
         # occupied when its bounds bracket the iso value, as brick_occupancy says.
         valued = ~np.isnan(lo)
-        if ALL in covers:
+        if any(interval == ALL for interval, _ in covers):
             stored = valued
         else:
             stored = np.zeros(lo.shape, bool)
-            for a, b in covers:
-                stored |= valued & (lo <= b) & (hi >= a)
+            for (a, b), halo in covers:
+                stored |= dilated(valued & (lo <= b) & (hi >= a), halo)
+            stored &= valued
         accel.check_stored_count(int(np.count_nonzero(stored)), brick)  # before reading anything
         if current is not None and np.array_equal(stored.ravel(), current.slot_of >= 0):
             # the same bricks: keep their records (nothing is read again)
@@ -230,6 +236,22 @@ class SharedSamples:
             by, bx = np.nonzero(stored[bz])
             out[slot_of[(bz * nby + by) * nbx + bx], :side**3] = view[by, bx].reshape(by.size, side**3, 3)
         return out
+
+
+def dilated(mask: np.ndarray, radius: int) -> np.ndarray:
+    """``mask`` (3-D bools) grown by ``radius`` cells in Chebyshev distance: every cell within
+    ``radius`` of a true one along each axis, one axis after the other."""
+    out = np.array(mask, dtype=bool)
+    for axis in range(out.ndim):
+        grown = out.copy()
+        for step in range(1, min(radius, out.shape[axis] - 1) + 1):
+            lead = [slice(None)] * out.ndim
+            tail = [slice(None)] * out.ndim
+            lead[axis], tail[axis] = slice(step, None), slice(None, -step)
+            grown[tuple(lead)] |= out[tuple(tail)]
+            grown[tuple(tail)] |= out[tuple(lead)]
+        out = grown
+    return out
 
 
 # One entry per Volume object (Volumes compare by identity) while an Isosurface

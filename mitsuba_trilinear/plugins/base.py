@@ -399,8 +399,13 @@ class IsosurfaceShape(mi.Mesh):
 
     def _field(self, hit, q: mi.Point3f, active) -> tuple[mi.Float, mi.Vector3f]:
         """Field minus iso value, and its gradient, at kernel point ``q`` in the hit's cell,
-        differentiable in the parameters offered and in ``q``."""
+        differentiable in the parameters offered and in ``q``. Readable at the hits; near
+        them (within two cells) after :meth:`prepare_field_near_surface`."""
         raise NotImplementedError
+
+    def prepare_field_near_surface(self) -> None:
+        """Make :meth:`_field` readable within two cells of the surface, for searches next
+        to the hits (silhouette points); called outside kernels. Nothing to do by default."""
 
     def _attach(self, si: mi.SurfaceInteraction3f, ray: mi.Ray3f, hit, q0: mi.Point3f, valid: mi.Bool,
                 ray_flags) -> mi.SurfaceInteraction3f:

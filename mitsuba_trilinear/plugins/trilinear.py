@@ -385,9 +385,25 @@ class TrilinearShape(IsosurfaceShape):
     def _field(self, hit: PreliminaryHit, q: mi.Point3f, active) -> tuple[mi.Float, mi.Vector3f]:
         res = self.isosurface.grid.res
         cell = kernel.cell_coordinates(res, hit.cell)
-        values = self._param("data").array
-        value, gradient = kernel.interpolant(values, res, cell, mi.Vector3f(q) - mi.Vector3f(cell), active)
-        return value - self._param("iso"), gradient
+        local = mi.Vector3f(q) - mi.Vector3f(cell)
+        iso = self._param("iso")
+        if self._samples_tracked():  # derivatives in the samples: through the parameter
+            value, gradient = kernel.interpolant(self._params["data"].array, res, cell, local, active)
+            return value - iso, gradient
+        # Else from the stored records, in the samples' own type: no float32 copy of every
+        # sample (4 GiB for a 1024^3 scan). The value is already minus iso; the iso value's
+        # derivative is attached (-1), the primal unchanged.
+        value, gradient = self.isosurface.field_kernel(cell, local, active)
+        return value + (dr.detach(iso) - iso), gradient
+
+    def prepare_field_near_surface(self) -> None:
+        if not self._samples_tracked():
+            self.isosurface.keep_field_near_surface()
+
+    def _samples_tracked(self) -> bool:
+        """Does the ``data`` parameter (if offered yet) track derivatives?"""
+        data = self._params.get("data")
+        return data is not None and dr.grad_enabled(data)
 
 
 @dr.syntax

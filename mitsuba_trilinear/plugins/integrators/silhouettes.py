@@ -269,6 +269,8 @@ def silhouette_image(integrator, scene: mi.Scene, sensor: mi.Sensor, seed, passe
     shapes = iso_shapes(scene)
     if not any(shape._moving_params() for shape in shapes):
         return None
+    for shape in shapes:  # the silhouette points are searched for next to the hits
+        shape.prepare_field_near_surface()
     with dr.suspend_grad():
         image = ImageSpace(sensor, integrator.PLUGIN)
         sampler = mi.load_dict({"type": "independent"})
