@@ -395,6 +395,23 @@ def test_too_many_bricks_is_refused_before_the_samples_are_read(monkeypatch):
     assert read == []
 
 
+def test_too_many_gradient_values_for_smooth_normals_are_refused(monkeypatch):
+    from mitsuba_trilinear.grid import samples
+
+    vol = mt.data.blobs("cube", 17)
+    surf = mt.Isosurface(vol, 0.25, normals="smooth")  # every brick: 64 records of 128 samples
+    assert surf.stored_bricks == 64
+    made = []
+    monkeypatch.setattr(samples.SharedSamples, "_gradient_records", lambda self, *a: made.append(a))
+    monkeypatch.setattr(samples, "MAX_GRADIENT_VALUES", 3 * 128 * 64 - 1)
+    with pytest.raises(ValueError, match=r"normals='smooth': 64 stored bricks of 4\^3 cells need 24576 gradient "
+                                         r"values, more than the limit of 24575 \(32-bit indices\); use "
+                                         r"normals='analytic' or a narrower iso_range"):
+        mt.Isosurface(mt.Volume(vol.values), 0.25, normals="smooth")
+    assert made == []  # refused before the host array is made
+    mt.Isosurface(mt.Volume(vol.values), 0.25, normals="analytic")
+
+
 @pytest.mark.parametrize("size", [1, 3, 4, 5])
 def test_gradient_records_are_the_whole_grids_central_differences(rng, size):
     """Smooth normals read gradients per stored brick: each record sample holds the

@@ -27,6 +27,10 @@ from . import accel, layout
 #: never reads the samples again); larger ones only the bricks their iso values need.
 ALL_BRICKS_SAMPLES = 1 << 24
 
+#: Gradient values (three per record sample) that smooth normals may keep: drjit arrays and
+#: the kernel's index into them are 32-bit.
+MAX_GRADIENT_VALUES = 2**32 - 1
+
 #: ``iso_range`` value that stores every brick with a finite sample.
 ALL = "all"
 
@@ -208,6 +212,11 @@ class SharedSamples:
             kept = self._gradients.get(size)
             if kept is not None and kept[0] is pool.slot_of:
                 return kept[1]
+        values = 3 * layout.record_stride(size) * pool.count
+        if values > MAX_GRADIENT_VALUES:  # before the host array (16 GiB and more) is made
+            raise ValueError(f"normals='smooth': {pool.count} stored bricks of {size}^3 cells need {values} gradient "
+                             f"values, more than the limit of {MAX_GRADIENT_VALUES} (32-bit indices); "
+                             "use normals='analytic' or a narrower iso_range")
         records = mi.Float(self._gradient_records(size, pool.slot_of, pool.count).ravel())
         with self._lock:
             self._gradients[size] = (pool.slot_of, records)
