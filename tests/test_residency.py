@@ -77,6 +77,28 @@ def test_large_volumes_store_by_iso_value_by_default(blobs, monkeypatch):
     assert surf.stored_bricks == surf.occupied_bricks
 
 
+def test_numpy_data_of_a_scene_dict_keep_their_type_uncopied(rng):
+    import mitsuba as mi
+
+    values = np.round(mt.data.blobs("cube", 24).values * 1000).astype(np.uint16)
+    shape = {"type": "trilinear", "data": values, "iso": 250.0}
+    scene = mt.load_dict({"type": "scene", "a": shape, "b": dict(shape)})  # equal entries: still two shapes
+    shapes = iso_shapes(scene)
+    assert len(shapes) == 2 and shapes[0] is not shapes[1]
+    for s in shapes:
+        assert np.shares_memory(s.isosurface.volume.values, values)  # no copy, let alone a float32 one
+        assert s.isosurface.grid.dtype == "uint16"
+    # the same surface as the float32 tensor that plain mi.load_dict takes
+    plain = mt.load_dict({"type": "scene", "a": {**shape, "data": mi.TensorXf(values.astype(np.float32))}})
+    assert iso_shapes(plain)[0].isosurface.grid.dtype == "float32"
+    o, d = _rays(rng, 2000)
+    ray = mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+    t = [np.array(iso_shapes(sc)[0].intersect_preliminary(ray).t) for sc in (scene, plain)]
+    assert np.isfinite(t[0]).sum() > 200
+    np.testing.assert_array_equal(np.isfinite(t[0]), np.isfinite(t[1]))
+    np.testing.assert_allclose(t[0][np.isfinite(t[0])], t[1][np.isfinite(t[1])], rtol=1e-5)
+
+
 @pytest.mark.parametrize("macrocell, kind", [(1, "float32"), (4, "uint16")])
 def test_the_field_near_the_surface_is_read_from_the_stored_bricks(blobs, rng, macrocell, kind):
     import mitsuba as mi

@@ -7,6 +7,7 @@ Mitsuba classes and is never re-imported, so tokens survive a change of variant.
 
 from __future__ import annotations
 
+import itertools
 import weakref
 
 import mitsuba as mi
@@ -15,12 +16,16 @@ _REFS: "weakref.WeakValueDictionary[str, object]" = weakref.WeakValueDictionary(
 
 
 _HELD: dict[str, object] = {}  # objects made while rewriting a scene dict, until a shape takes them
+_COUNT = itertools.count()
 
 
 def object_reference(obj, hold: bool = False) -> str:
     """A token for ``obj`` that a shape's ``*_ref`` property resolves while ``obj`` lives;
-    ``hold=True`` keeps ``obj`` alive until a shape has resolved the token."""
-    token = f"{type(obj).__name__}-{id(obj):x}"
+    ``hold=True`` keeps ``obj`` alive until a shape has resolved the token.
+
+    Each call gives a new token: Mitsuba's loader merges entries whose properties are
+    equal, and two entries that refer to one object are still two shapes."""
+    token = f"{type(obj).__name__}-{id(obj):x}-{next(_COUNT)}"
     _REFS[token] = obj
     if hold:
         _HELD[token] = obj

@@ -44,12 +44,14 @@ def source_from_props(props: mi.Properties, owner: str) -> tuple[Volume | Volume
     :func:`~mitsuba_trilinear.io.series.load_series`), or a VolumeSeries handed over by
     :func:`mitsuba_trilinear.load_dict`. Returns the Volume or VolumeSeries and whether its
     placement is known."""
-    refs = [name for name in ("volume_ref", "series_ref") if name in props]
+    refs = [name for name in ("volume_ref", "series_ref", "array_ref") if name in props]
     if refs:
-        kind = Volume if refs[0] == "volume_ref" else VolumeSeries
+        kind = {"volume_ref": Volume, "series_ref": VolumeSeries, "array_ref": np.ndarray}[refs[0]]
         source = resolve_reference(props, refs[0], kind, owner)
         if len(refs) > 1 or any(name in props for name in ("data", "filename", "dataset")):
             raise ValueError(f"{owner}: give exactly one of 'filename', 'data' or 'dataset' (got several)")
+        if kind is np.ndarray:  # numpy data handed over by mitsuba_trilinear.load_dict
+            return _data_volume(source, owner), False
         return source, True
     sources = [name for name in ("filename", "data", "dataset") if name in props]
     if len(sources) != 1:
@@ -81,12 +83,16 @@ def source_from_props(props: mi.Properties, owner: str) -> tuple[Volume | Volume
             return series, series.placed
         volume = load(path, **options)
         return volume, volume.placed
-    array = np.array(props["data"])
+    return _data_volume(np.array(props["data"]), owner), False
+
+
+def _data_volume(array: np.ndarray, owner: str) -> Volume:
+    """The Volume of a shape's ``data`` samples (``[z, y, x]``, or Mitsuba's ``[z, y, x, 1]``)."""
     if array.ndim == 4:  # Mitsuba grid convention [z, y, x, channels]
         if array.shape[3] != 1:
             raise ValueError(f"{owner}: 'data' has {array.shape[3]} channels, expected 1 (a scalar volume)")
         array = array[..., 0]
-    return Volume(array, source=f"{owner} parameter 'data'"), False
+    return Volume(array, source=f"{owner} parameter 'data'")
 
 
 def placement_from_props(props: mi.Properties, placed: bool, owner: str) -> str:

@@ -2,7 +2,7 @@
 
 Besides the integrator policy, :func:`rewrite_dict` turns what
 ``mi.load_dict`` cannot take into what the shapes read: a ``trilinear``
-shape's numpy ``data`` becomes a ``mi.TensorXf``, and Python objects (a
+shape's numpy ``data`` and Python objects (a
 :class:`~mitsuba_trilinear.Volume` or :class:`~mitsuba_trilinear.VolumeSeries` as ``data``, a
 :class:`~mitsuba_trilinear.TetMesh` as ``mesh``, or ``points`` / ``tets`` /
 ``values`` arrays) become reference tokens (:mod:`~mitsuba_trilinear.plugins.refs`).
@@ -70,11 +70,14 @@ def _dict_has_iso(d: Mapping) -> bool:
 
 
 def _grid_data(value: Mapping) -> Mapping:
-    """A ``trilinear`` entry whose numpy ``data`` becomes a TensorXf, or whose Volume or
-    VolumeSeries a reference."""
+    """A ``trilinear`` entry whose numpy ``data``, Volume or VolumeSeries becomes a reference."""
     data = value.get("data")
     if isinstance(data, np.ndarray) and data.dtype.kind in "biuf":
-        return {**value, "data": mi.TensorXf(np.ascontiguousarray(data, dtype=np.float32))}
+        # A reference: the samples keep their own type, uncopied (a property would hold them
+        # as a float32 tensor, which the shape copies again); placed as plain data is.
+        out = {k: v for k, v in value.items() if k != "data"}
+        out["array_ref"] = object_reference(data, hold=True)
+        return out
     if isinstance(data, (Volume, VolumeSeries)):
         # Properties cannot hold Python objects: pass a reference the shape resolves
         out = {k: v for k, v in value.items() if k != "data"}
