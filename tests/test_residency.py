@@ -103,8 +103,6 @@ def test_numpy_data_of_a_scene_dict_keep_their_type_uncopied(rng):
 def test_the_field_near_the_surface_is_read_from_the_stored_bricks(blobs, rng, macrocell, kind):
     import mitsuba as mi
 
-    from mitsuba_trilinear.grid import samples
-
     values, iso = blobs.values, 0.25
     if kind == "uint16":
         values, iso = np.round(blobs.values * 1000).astype(np.uint16), 250
@@ -132,7 +130,7 @@ def test_the_field_near_the_surface_is_read_from_the_stored_bricks(blobs, rng, m
                         for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)])
     bracket = (corners.min(axis=0) <= 0) & (corners.max(axis=0) >= 0)
     at_hits = bracket[k, j, i]
-    near = samples.dilated(bracket, surf.NEAR_FIELD_CELLS)[k, j, i]
+    near = _grown(bracket, surf.NEAR_FIELD_CELLS)[k, j, i]
     assert at_hits.sum() > 100 and (near & ~at_hits).sum() > 100 and (~near).sum() > 100
     scale = np.abs(reference).max()
 
@@ -148,6 +146,18 @@ def test_the_field_near_the_surface_is_read_from_the_stored_bricks(blobs, rng, m
     # and for a later iso value (its own neighbourhood)
     surf.set_iso(iso * 1.2)
     assert surf.stored_bricks > surf.occupied_bricks
+
+
+def _grown(mask, radius):
+    """``mask`` with every cell within ``radius`` (Chebyshev) of a true one also true."""
+    padded = np.pad(mask, radius)
+    out = np.zeros_like(mask)
+    nz, ny, nx = mask.shape
+    for dz in range(2 * radius + 1):
+        for dy in range(2 * radius + 1):
+            for dx in range(2 * radius + 1):
+                out |= padded[dz:dz + nz, dy:dy + ny, dx:dx + nx]
+    return out
 
 
 def _trilinear_at(c, u, v, w, axis, step):

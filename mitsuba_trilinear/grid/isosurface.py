@@ -116,8 +116,7 @@ class Isosurface:
                                         bricks=mi.UInt32(0), bits=mi.UInt32(0), dtype=str(shared.dtype))
             self._brick_min, self._brick_max = shared.kernel_ranges(brick)
             self._pool = None
-            self._halo = 0  # bricks stored around the needed ones (see keep_field_near_surface)
-            self._near_field = False
+            self._near_field = False  # see keep_field_near_surface
             self._table = None  # (pool, occupied bricks, crop region) of the brick words in use
             self._transform = None  # (volume geometry, device arrays) of _world_transform
             self.clip = clipping.ClipData()
@@ -172,7 +171,9 @@ class Isosurface:
         """Stored bricks (if the iso value needs others), brick words and occupied-brick
         cell bits for the current iso value (with :attr:`_lock` held)."""
         self._stale = False
-        pool = self._pool = self._shared.pool(self.grid.brick, self._needed(), user=self, halo=self._halo)
+        # Near the surface: the bricks within NEAR_FIELD_CELLS of those needed (unless all are stored).
+        halo = -(-self.NEAR_FIELD_CELLS // self.grid.brick) if self._near_field and self._iso_range != _samples.ALL else 0
+        pool = self._pool = self._shared.pool(self.grid.brick, self._needed(), user=self, halo=halo)
         iso = dr.opaque(mi.Float, self._kernel_iso(self._iso), 1)
         occupied = accel.brick_occupancy(self._brick_min, self._brick_max, self._kernel_iso(self._iso))
         flat = np.flatnonzero(occupied.ravel()).astype(np.uint32)
@@ -231,8 +232,6 @@ class Isosurface:
             return
         with self._changing():
             self._near_field = True
-            if self._iso_range != _samples.ALL:
-                self._halo = -(-self.NEAR_FIELD_CELLS // self.grid.brick)
             self._update_acceleration()
 
     @property

@@ -22,6 +22,7 @@ from ..cache import SharedCache
 from ..io.mapped import for_each_slab
 from ..volume import Volume
 from . import accel, layout
+from .distances import brick_clearance
 
 #: Volumes of at most this many samples store every brick by default (a new iso value
 #: never reads the samples again); larger ones only the bricks their iso values need.
@@ -161,7 +162,9 @@ class SharedSamples:
         else:
             stored = np.zeros(lo.shape, bool)
             for (a, b), halo in covers:
-                stored |= dilated(valued & (lo <= b) & (hi >= a), halo)
+                meets = valued & (lo <= b) & (hi >= a)
+                # within ``halo`` bricks of one that meets the interval (a capped Chebyshev distance)
+                stored |= meets if halo == 0 else brick_clearance(meets, cap=halo + 1) <= halo
             stored &= valued
         accel.check_stored_count(int(np.count_nonzero(stored)), brick)  # before reading anything
         if current is not None and np.array_equal(stored.ravel(), current.slot_of >= 0):
@@ -245,22 +248,6 @@ class SharedSamples:
             by, bx = np.nonzero(stored[bz])
             out[slot_of[(bz * nby + by) * nbx + bx], :side**3] = view[by, bx].reshape(by.size, side**3, 3)
         return out
-
-
-def dilated(mask: np.ndarray, radius: int) -> np.ndarray:
-    """``mask`` (3-D bools) grown by ``radius`` cells in Chebyshev distance: every cell within
-    ``radius`` of a true one along each axis, one axis after the other."""
-    out = np.array(mask, dtype=bool)
-    for axis in range(out.ndim):
-        grown = out.copy()
-        for step in range(1, min(radius, out.shape[axis] - 1) + 1):
-            lead = [slice(None)] * out.ndim
-            tail = [slice(None)] * out.ndim
-            lead[axis], tail[axis] = slice(step, None), slice(None, -step)
-            grown[tuple(lead)] |= out[tuple(tail)]
-            grown[tuple(tail)] |= out[tuple(lead)]
-        out = grown
-    return out
 
 
 # One entry per Volume object (Volumes compare by identity) while an Isosurface
