@@ -72,18 +72,18 @@ def _dict_has_iso(d: Mapping) -> bool:
 def _grid_data(value: Mapping) -> Mapping:
     """A ``trilinear`` entry whose numpy ``data``, Volume or VolumeSeries becomes a reference."""
     data = value.get("data")
+    # Properties cannot hold Python objects: a reference the shape resolves. Numpy samples go
+    # so too, in their own type and uncopied (a property would hold them as a float32 tensor,
+    # which the shape copies again); they are placed as plain data is.
     if isinstance(data, np.ndarray) and data.dtype.kind in "biuf":
-        # A reference: the samples keep their own type, uncopied (a property would hold them
-        # as a float32 tensor, which the shape copies again); placed as plain data is.
-        out = {k: v for k, v in value.items() if k != "data"}
-        out["array_ref"] = object_reference(data, hold=True)
-        return out
-    if isinstance(data, (Volume, VolumeSeries)):
-        # Properties cannot hold Python objects: pass a reference the shape resolves
-        out = {k: v for k, v in value.items() if k != "data"}
-        out["volume_ref" if isinstance(data, Volume) else "series_ref"] = object_reference(data)
-        return out
-    return value
+        name, hold = "array_ref", True
+    elif isinstance(data, (Volume, VolumeSeries)):
+        name, hold = ("volume_ref" if isinstance(data, Volume) else "series_ref"), False
+    else:
+        return value
+    out = {k: v for k, v in value.items() if k != "data"}
+    out[name] = object_reference(data, hold=hold)
+    return out
 
 
 def _tet_mesh_reference(value: Mapping) -> Mapping:
